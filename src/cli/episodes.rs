@@ -1,0 +1,64 @@
+//! Episode generation options shared by `covplan eval` and `covplan scenarios`.
+
+use clap::Args;
+use covplan::core::Scenario;
+use covplan::core::map::WindowOptions;
+use covplan::core::rng::derive_seed;
+use covplan::core::sim::{EpisodeOptions, generate_scenario};
+
+use super::map_source::LoadedMap;
+
+/// How generated episodes are laid out (defaults: the paper's).
+#[derive(Debug, Clone, Args)]
+pub(crate) struct EpisodeArgs {
+    /// Number of episodes to generate.
+    #[arg(long, default_value_t = 100)]
+    pub(crate) episodes: usize,
+    /// Seed of the episode set; episode i uses a seed derived from it and i.
+    #[arg(long, default_value_t = 0)]
+    pub(crate) seed: u64,
+    /// Team size.
+    #[arg(long, default_value_t = 4)]
+    pub(crate) robots: usize,
+    /// Moves per robot.
+    #[arg(long, default_value_t = 49)]
+    pub(crate) horizon: u32,
+    /// Fraction of waypoints that need a visit.
+    #[arg(long, default_value_t = 0.5)]
+    pub(crate) interest_fraction: f64,
+    /// Draw each episode on a random window 1/DIVISOR of the map wide (the paper uses 3), keeping its
+    /// largest component of at least --min-waypoints waypoints.
+    #[arg(long)]
+    pub(crate) window: Option<f64>,
+    /// Smallest window graph accepted.
+    #[arg(long, default_value_t = 200)]
+    pub(crate) min_waypoints: usize,
+    /// Place robots anywhere instead of in a breadth-first ball of 5 x robots waypoints.
+    #[arg(long)]
+    pub(crate) spread_starts: bool,
+}
+
+impl EpisodeArgs {
+    /// Generates the episodes on `map`.
+    pub(crate) fn generate(&self, map: &LoadedMap) -> anyhow::Result<Vec<Scenario>> {
+        let options = EpisodeOptions {
+            robots: self.robots,
+            interest_fraction: self.interest_fraction,
+            horizon: self.horizon,
+            nearby_starts: !self.spread_starts,
+            window: self.window.map(|divisor| WindowOptions {
+                divisor,
+                min_waypoints: self.min_waypoints,
+                ..WindowOptions::default()
+            }),
+            ..EpisodeOptions::default()
+        };
+        (0..self.episodes)
+            .map(|i| {
+                let name = format!("gen-{}-{i:03}", self.seed);
+                let source = format!("{} seed={} episode={i}", map.label, self.seed);
+                Ok(generate_scenario(&map.graph, &options, derive_seed(self.seed, i as u64), name, source)?)
+            })
+            .collect()
+    }
+}

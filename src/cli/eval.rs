@@ -1,0 +1,107 @@
+//! `covplan eval`: run a controller on scenarios and report rewards recomputed by the checker.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use covplan::core::sim::{DEFAULT_SENSING_RADIUS, Task};
+use covplan::eval::{CONTROLLER_NAMES, build_controller, evaluate};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::episodes::EpisodeArgs;
+use super::map_source::{MapArgs, load_scenarios};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum TaskArg {
+    Coverage,
+    Exploration,
+}
+
+/// Options of `covplan eval`.
+#[derive(Debug, Args)]
+pub(crate) struct EvalCmd {
+    /// Controller to run.
+    #[arg(long, default_value = "greedy", value_parser = clap::builder::PossibleValuesParser::new(CONTROLLER_NAMES))]
+    controller: String,
+    /// Receptive field in hops (greedy: search radius). Unlimited when absent.
+    #[arg(long)]
+    k: Option<u32>,
+    /// Task to run.
+    #[arg(long, value_enum, default_value_t = TaskArg::Coverage)]
+    task: TaskArg,
+    /// Exploration sensing radius in metres.
+    #[arg(long, default_value_t = DEFAULT_SENSING_RADIUS)]
+    sensing_radius: f64,
+    /// Scenario file (JSON Lines). Without it, episodes are generated on the map given by --source.
+    #[arg(long)]
+    scenarios: Option<PathBuf>,
+    #[command(flatten)]
+    map: MapArgs,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
+    /// Seed for controllers that use randomness (derived per episode).
+    #[arg(long, default_value_t = 0)]
+    controller_seed: u64,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+    /// Also write one CSV row per episode to this file.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
+    let scenarios = match &cmd.scenarios {
+        Some(path) => load_scenarios(path)?,
+        None => cmd.episodes.generate(&cmd.map.load()?)?,
+    };
+    let task = match cmd.task {
+        TaskArg::Coverage => Task::Coverage,
+        TaskArg::Exploration => Task::Exploration { sensing_radius: cmd.sensing_radius },
+    };
+    let mut controller =
+        build_controller(&cmd.controller, cmd.k, cmd.controller_seed).map_err(anyhow::Error::msg)?;
+    let bar = if cmd.quiet { ProgressBar::hidden() } else { ProgressBar::new(scenarios.len() as u64) };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({elapsed}, eta {eta})",
+        )?
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(controller.name());
+    let mut sum = 0u64;
+    let report = evaluate(&scenarios, task, controller.as_mut(), cmd.controller_seed, |i, r| {
+        sum += u64::from(r.reward);
+        bar.set_message(format!("mean {:.2}", sum as f64 / (i + 1) as f64));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    if let Some(path) = &cmd.out {
+        let mut w =
+            csv::Writer::from_path(path).with_context(|| format!("cannot write {}", path.display()))?;
+        for d in &report.details {
+            w.serialize(d)?;
+        }
+        w.flush()?;
+    }
+    if cmd.json {
+        let mut value = serde_json::to_value(&report)?;
+        if let Some(obj) = value.as_object_mut() {
+            obj.remove("details");
+        }
+        println!("{value}");
+    } else {
+        println!(
+            "{} on {} ({} episodes): mean {:.2} ± {:.2} (sem {:.2})",
+            report.controller, report.task, report.episodes, report.mean, report.std, report.sem
+        );
+        let held: u32 = report.details.iter().map(|d| d.held_back).sum();
+        let ms: f64 = report.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>()
+            / report.episodes.max(1) as f64;
+        println!("held-back moves {held}, decision time {ms:.3} ms per step");
+    }
+    Ok(())
+}

@@ -1,0 +1,36 @@
+//! Command-line interface: subcommand definitions and dispatch. The only place that reads files.
+
+mod episodes;
+mod eval;
+mod map;
+mod map_source;
+mod scenarios;
+
+use clap::{Parser, Subcommand};
+
+/// Multi-robot coverage and exploration planning on waypoint graphs.
+#[derive(Debug, Parser)]
+#[command(name = "covplan", version, about, long_about = None)]
+pub(crate) struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Build a waypoint graph from a map source and print its figures.
+    Map(map::MapCmd),
+    /// Run a controller on scenarios (from a file or generated) and report checked rewards.
+    Eval(eval::EvalCmd),
+    /// Generate scenarios on a map and write them as JSON Lines.
+    Scenarios(scenarios::ScenariosCmd),
+}
+
+/// Runs the parsed command.
+pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Map(cmd) => map::run(cmd),
+        Command::Eval(cmd) => eval::run(cmd),
+        Command::Scenarios(cmd) => scenarios::run(cmd),
+    }
+}

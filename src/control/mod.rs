@@ -1,0 +1,49 @@
+//! Controllers: a snapshot in, one next waypoint per robot out; and the simple ones (greedy, random).
+//!
+//! Architecture invariant: controllers see only a [`Snapshot`], never simulator internals, so whatever
+//! runs in evaluation runs unchanged behind the service.
+
+pub mod greedy;
+pub mod random;
+
+pub use greedy::Greedy;
+pub use random::RandomController;
+
+use crate::core::snapshot::{Snapshot, WaypointId};
+
+/// Result alias for controllers.
+pub type Result<T> = std::result::Result<T, ControlError>;
+
+/// Why a controller could not answer.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControlError {
+    /// The snapshot is valid but the controller cannot work with it (e.g. too large for a model).
+    #[error("invalid input for {controller}: {reason}")]
+    InvalidInput {
+        /// The controller's name.
+        controller: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The controller failed on its own (model, solver).
+    #[error("{controller} failed: {reason}")]
+    Internal {
+        /// The controller's name.
+        controller: String,
+        /// What failed.
+        reason: String,
+    },
+}
+
+/// A policy over snapshots. One call decides one step for every robot.
+pub trait Controller: Send {
+    /// A short name with its parameters, e.g. `greedy(k=5)`.
+    fn name(&self) -> String;
+
+    /// The next waypoint of each robot, in the snapshot's robot order: the robot's own waypoint (stay) or
+    /// one of its neighbours. Conflicts between robots are resolved by the caller's move rule.
+    fn next_waypoints(&mut self, snapshot: &Snapshot) -> Result<Vec<WaypointId>>;
+
+    /// Called at the start of every episode with the episode's seed; stateless controllers ignore it.
+    fn reset(&mut self, _seed: u64) {}
+}

@@ -1,0 +1,426 @@
+//! The waypoint graph: positions in metres, undirected edges in CSR form, hop distances and components.
+//!
+//! Waypoints are dense indices `0..n`. Neighbour lists are sorted ascending, so every "lowest id"
+//! tie-break in the controllers is a plain scan in order.
+
+use std::collections::VecDeque;
+
+use super::error::{CoreError, Result};
+
+/// Marks an unreachable waypoint in hop-distance arrays.
+pub const UNREACHABLE: u32 = u32::MAX;
+
+/// Marks an unreachable pair in [`AllPairsHops`].
+pub const UNREACHABLE_U16: u16 = u16::MAX;
+
+/// An undirected waypoint graph with positions, stored as compressed sparse rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WaypointGraph {
+    positions: Vec<[f64; 2]>,
+    offsets: Vec<u32>,
+    neighbours: Vec<u32>,
+}
+
+impl WaypointGraph {
+    /// Builds a graph from positions and undirected edges `(a, b)`.
+    ///
+    /// Duplicate edges (in either direction) are merged. Rejects non-finite positions, edges with an
+    /// endpoint out of range and self-loops, naming the offending index.
+    pub fn new(positions: Vec<[f64; 2]>, edges: &[(u32, u32)]) -> Result<Self> {
+        for (idx, p) in positions.iter().enumerate() {
+            if !p[0].is_finite() || !p[1].is_finite() {
+                return Err(CoreError::invalid(
+                    format!("positions[{idx}]"),
+                    format!("coordinates must be finite, got [{}, {}]", p[0], p[1]),
+                ));
+            }
+        }
+        let n = positions.len();
+        if n >= u32::MAX as usize {
+            return Err(CoreError::invalid("positions", format!("too many waypoints ({n})")));
+        }
+        let mut degree = vec![0u32; n];
+        for (idx, &(a, b)) in edges.iter().enumerate() {
+            for end in [a, b] {
+                if end as usize >= n {
+                    return Err(CoreError::invalid(
+                        format!("edges[{idx}]"),
+                        format!("waypoint {end} is out of range (graph has {n} waypoints)"),
+                    ));
+                }
+            }
+            if a == b {
+                return Err(CoreError::invalid(
+                    format!("edges[{idx}]"),
+                    format!("self-loop on waypoint {a}"),
+                ));
+            }
+            degree[a as usize] += 1;
+            degree[b as usize] += 1;
+        }
+        let mut offsets = Vec::with_capacity(n + 1);
+        offsets.push(0u32);
+        for d in &degree {
+            offsets.push(offsets.last().copied().unwrap_or(0) + d);
+        }
+        let mut fill: Vec<u32> = offsets[..n].to_vec();
+        let mut neighbours = vec![0u32; *offsets.last().unwrap_or(&0) as usize];
+        for &(a, b) in edges {
+            neighbours[fill[a as usize] as usize] = b;
+            fill[a as usize] += 1;
+            neighbours[fill[b as usize] as usize] = a;
+            fill[b as usize] += 1;
+        }
+        // Sort and dedup each row, then compact.
+        let mut compact = Vec::with_capacity(neighbours.len());
+        let mut new_offsets = Vec::with_capacity(n + 1);
+        new_offsets.push(0u32);
+        for v in 0..n {
+            let row = &mut neighbours[offsets[v] as usize..offsets[v + 1] as usize];
+            row.sort_unstable();
+            let start = compact.len();
+            for &w in row.iter() {
+                if compact.len() == start || *compact.last().unwrap_or(&u32::MAX) != w {
+                    compact.push(w);
+                }
+            }
+            new_offsets.push(compact.len() as u32);
+        }
+        Ok(Self { positions, offsets: new_offsets, neighbours: compact })
+    }
+
+    /// Number of waypoints.
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// True when the graph has no waypoints.
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    /// Number of undirected edges.
+    pub fn num_edges(&self) -> usize {
+        self.neighbours.len() / 2
+    }
+
+    /// All positions, indexed by waypoint.
+    pub fn positions(&self) -> &[[f64; 2]] {
+        &self.positions
+    }
+
+    /// Position of waypoint `v` in metres.
+    pub fn position(&self, v: u32) -> [f64; 2] {
+        self.positions[v as usize]
+    }
+
+    /// Sorted neighbours of waypoint `v`.
+    pub fn neighbours(&self, v: u32) -> &[u32] {
+        &self.neighbours[self.offsets[v as usize] as usize..self.offsets[v as usize + 1] as usize]
+    }
+
+    /// Degree of waypoint `v`.
+    pub fn degree(&self, v: u32) -> usize {
+        self.neighbours(v).len()
+    }
+
+    /// True when `a` and `b` are adjacent.
+    pub fn has_edge(&self, a: u32, b: u32) -> bool {
+        self.neighbours(a).binary_search(&b).is_ok()
+    }
+
+    /// Undirected edges as `(a, b)` with `a < b`, sorted.
+    pub fn edges(&self) -> impl Iterator<Item = (u32, u32)> + '_ {
+        (0..self.len() as u32)
+            .flat_map(move |a| self.neighbours(a).iter().filter(move |&&b| a < b).map(move |&b| (a, b)))
+    }
+
+    /// Median Euclidean edge length, or `None` for a graph without edges.
+    pub fn median_edge_length(&self) -> Option<f64> {
+        let mut lengths: Vec<f64> =
+            self.edges().map(|(a, b)| distance(self.position(a), self.position(b))).collect();
+        if lengths.is_empty() {
+            return None;
+        }
+        lengths.sort_unstable_by(f64::total_cmp);
+        Some(lengths[lengths.len() / 2])
+    }
+
+    /// Breadth-first hop distances from `source`, at most `max_hops` (None = unbounded).
+    /// Waypoints further away, or unreachable, get [`UNREACHABLE`].
+    pub fn hop_distances(&self, source: u32, max_hops: Option<u32>) -> Vec<u32> {
+        let mut dist = vec![UNREACHABLE; self.len()];
+        let mut queue = VecDeque::new();
+        dist[source as usize] = 0;
+        queue.push_back(source);
+        let limit = max_hops.unwrap_or(UNREACHABLE - 1);
+        while let Some(u) = queue.pop_front() {
+            let du = dist[u as usize];
+            if du >= limit {
+                continue;
+            }
+            for &w in self.neighbours(u) {
+                if dist[w as usize] == UNREACHABLE {
+                    dist[w as usize] = du + 1;
+                    queue.push_back(w);
+                }
+            }
+        }
+        dist
+    }
+
+    /// Hop distance between every pair of waypoints, computed on demand (n breadth-first searches).
+    pub fn all_pairs_hops(&self) -> AllPairsHops {
+        let n = self.len();
+        let mut data = vec![UNREACHABLE_U16; n * n];
+        let mut queue = Vec::with_capacity(n);
+        for s in 0..n {
+            let row = &mut data[s * n..(s + 1) * n];
+            row[s] = 0;
+            queue.clear();
+            queue.push(s as u32);
+            let mut head = 0;
+            while head < queue.len() {
+                let u = queue[head];
+                head += 1;
+                let du = row[u as usize];
+                for &w in self.neighbours(u) {
+                    if row[w as usize] == UNREACHABLE_U16 {
+                        // Hop counts above u16::MAX - 1 cannot occur below 65535 waypoints; saturate beyond.
+                        row[w as usize] = du.saturating_add(1).min(UNREACHABLE_U16 - 1);
+                        queue.push(w);
+                    }
+                }
+            }
+        }
+        AllPairsHops { n, data }
+    }
+
+    /// Connected component label of every waypoint (labels `0..count`, in order of lowest member) and the
+    /// number of components.
+    pub fn components(&self) -> (Vec<u32>, usize) {
+        let mut label = vec![UNREACHABLE; self.len()];
+        let mut count = 0u32;
+        let mut stack = Vec::new();
+        for s in 0..self.len() as u32 {
+            if label[s as usize] != UNREACHABLE {
+                continue;
+            }
+            label[s as usize] = count;
+            stack.push(s);
+            while let Some(u) = stack.pop() {
+                for &w in self.neighbours(u) {
+                    if label[w as usize] == UNREACHABLE {
+                        label[w as usize] = count;
+                        stack.push(w);
+                    }
+                }
+            }
+            count += 1;
+        }
+        (label, count as usize)
+    }
+
+    /// Members of the largest connected component, ascending (the lowest label wins ties).
+    pub fn largest_component(&self) -> Vec<u32> {
+        let (label, count) = self.components();
+        let mut sizes = vec![0usize; count];
+        for &l in &label {
+            sizes[l as usize] += 1;
+        }
+        let best = (0..count).max_by_key(|&c| (sizes[c], std::cmp::Reverse(c))).unwrap_or(0) as u32;
+        (0..self.len() as u32).filter(|&v| label[v as usize] == best).collect()
+    }
+
+    /// The subgraph induced by `keep` (ascending, distinct), re-indexed `0..keep.len()` in that order.
+    pub fn induced_subgraph(&self, keep: &[u32]) -> WaypointGraph {
+        let mut new_index = vec![UNREACHABLE; self.len()];
+        for (i, &v) in keep.iter().enumerate() {
+            new_index[v as usize] = i as u32;
+        }
+        let positions = keep.iter().map(|&v| self.position(v)).collect();
+        let mut offsets = Vec::with_capacity(keep.len() + 1);
+        offsets.push(0u32);
+        let mut neighbours = Vec::new();
+        for &v in keep {
+            // Rows stay sorted because `keep` is ascending and re-indexing preserves order.
+            neighbours.extend(
+                self.neighbours(v).iter().map(|&w| new_index[w as usize]).filter(|&w| w != UNREACHABLE),
+            );
+            offsets.push(neighbours.len() as u32);
+        }
+        WaypointGraph { positions, offsets, neighbours }
+    }
+
+    /// The largest connected component as a graph of its own, with the original index of each waypoint.
+    pub fn largest_component_graph(&self) -> (WaypointGraph, Vec<u32>) {
+        let keep = self.largest_component();
+        (self.induced_subgraph(&keep), keep)
+    }
+
+    /// The largest finite hop distance between two waypoints of one component (0 for an empty graph).
+    pub fn diameter(&self) -> u32 {
+        let mut best = 0;
+        let mut dist = vec![UNREACHABLE; self.len()];
+        let mut queue = Vec::with_capacity(self.len());
+        for s in 0..self.len() as u32 {
+            dist.fill(UNREACHABLE);
+            dist[s as usize] = 0;
+            queue.clear();
+            queue.push(s);
+            let mut head = 0;
+            while head < queue.len() {
+                let u = queue[head];
+                head += 1;
+                let du = dist[u as usize];
+                best = best.max(du);
+                for &w in self.neighbours(u) {
+                    if dist[w as usize] == UNREACHABLE {
+                        dist[w as usize] = du + 1;
+                        queue.push(w);
+                    }
+                }
+            }
+        }
+        best
+    }
+
+    /// Axis-aligned bounding box `([min_x, min_y], [max_x, max_y])`, or `None` when empty.
+    pub fn bounding_box(&self) -> Option<([f64; 2], [f64; 2])> {
+        let first = *self.positions.first()?;
+        Some(self.positions.iter().fold((first, first), |(lo, hi), p| {
+            ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])])
+        }))
+    }
+}
+
+/// Euclidean distance between two points.
+pub fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// All-pairs hop distances, two bytes per pair.
+#[derive(Debug, Clone)]
+pub struct AllPairsHops {
+    n: usize,
+    data: Vec<u16>,
+}
+
+impl AllPairsHops {
+    /// Hops from `a` to `b`, or [`UNREACHABLE_U16`].
+    pub fn get(&self, a: u32, b: u32) -> u16 {
+        self.data[a as usize * self.n + b as usize]
+    }
+
+    /// The row of hop distances from `a`.
+    pub fn row(&self, a: u32) -> &[u16] {
+        &self.data[a as usize * self.n..(a as usize + 1) * self.n]
+    }
+}
+
+/// Reusable breadth-first search state, so that repeated searches on one graph allocate nothing.
+#[derive(Debug, Default, Clone)]
+pub struct BfsScratch {
+    dist: Vec<u32>,
+    stamp: Vec<u32>,
+    epoch: u32,
+    queue: Vec<u32>,
+}
+
+impl BfsScratch {
+    /// Prepares for a search on a graph of `n` waypoints and returns the visit epoch.
+    pub fn begin(&mut self, n: usize) {
+        if self.stamp.len() != n || self.epoch == u32::MAX {
+            self.dist = vec![0; n];
+            self.stamp = vec![0; n];
+            self.epoch = 0;
+        }
+        self.epoch += 1;
+        self.queue.clear();
+    }
+
+    /// Hop distance of `v` found by the current search, if it was reached.
+    pub fn dist(&self, v: u32) -> Option<u32> {
+        (self.stamp[v as usize] == self.epoch).then(|| self.dist[v as usize])
+    }
+
+    /// Marks `v` reached at `d` hops and queues it; false when it was already reached.
+    pub fn visit(&mut self, v: u32, d: u32) -> bool {
+        if self.stamp[v as usize] == self.epoch {
+            return false;
+        }
+        self.stamp[v as usize] = self.epoch;
+        self.dist[v as usize] = d;
+        self.queue.push(v);
+        true
+    }
+
+    /// The queue of the current search in visiting order (a breadth-first order).
+    pub fn queue(&self) -> &[u32] {
+        &self.queue
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn path(n: u32) -> WaypointGraph {
+        let positions = (0..n).map(|i| [i as f64 * 5.0, 0.0]).collect();
+        let edges: Vec<(u32, u32)> = (1..n).map(|i| (i - 1, i)).collect();
+        WaypointGraph::new(positions, &edges).unwrap()
+    }
+
+    #[test]
+    fn csr_rows_are_sorted_and_deduplicated() {
+        let g = WaypointGraph::new(vec![[0.0, 0.0]; 4], &[(2, 0), (0, 1), (1, 0), (3, 0)]).unwrap();
+        assert_eq!(g.neighbours(0), &[1, 2, 3]);
+        assert_eq!(g.num_edges(), 3);
+        assert_eq!(g.edges().collect::<Vec<_>>(), vec![(0, 1), (0, 2), (0, 3)]);
+        assert!(g.has_edge(3, 0));
+        assert!(!g.has_edge(1, 2));
+    }
+
+    #[test]
+    fn rejects_bad_edges_and_positions() {
+        let err = WaypointGraph::new(vec![[0.0, 0.0]; 2], &[(0, 2)]).unwrap_err();
+        assert!(err.to_string().contains("edges[0]"), "{err}");
+        let err = WaypointGraph::new(vec![[0.0, 0.0]; 2], &[(1, 1)]).unwrap_err();
+        assert!(err.to_string().contains("self-loop"), "{err}");
+        let err = WaypointGraph::new(vec![[0.0, f64::NAN]], &[]).unwrap_err();
+        assert!(err.to_string().contains("positions[0]"), "{err}");
+    }
+
+    #[test]
+    fn bounded_bfs_diameter_components() {
+        let g = path(6);
+        assert_eq!(g.hop_distances(0, None), vec![0, 1, 2, 3, 4, 5]);
+        assert_eq!(g.hop_distances(0, Some(2)), vec![0, 1, 2, UNREACHABLE, UNREACHABLE, UNREACHABLE]);
+        assert_eq!(g.diameter(), 5);
+        let apsp = g.all_pairs_hops();
+        assert_eq!(apsp.get(1, 4), 3);
+        assert_eq!(apsp.row(5)[0], 5);
+
+        let two = WaypointGraph::new(vec![[0.0, 0.0]; 5], &[(0, 1), (2, 3), (3, 4)]).unwrap();
+        let (labels, count) = two.components();
+        assert_eq!(count, 2);
+        assert_eq!(labels, vec![0, 0, 1, 1, 1]);
+        assert_eq!(two.largest_component(), vec![2, 3, 4]);
+        let (sub, keep) = two.largest_component_graph();
+        assert_eq!(keep, vec![2, 3, 4]);
+        assert_eq!(sub.neighbours(1), &[0, 2]);
+        assert_eq!(two.all_pairs_hops().get(0, 2), UNREACHABLE_U16);
+        assert_eq!(two.diameter(), 2);
+    }
+
+    #[test]
+    fn scratch_bfs_reuses_state() {
+        let mut s = BfsScratch::default();
+        s.begin(3);
+        assert!(s.visit(1, 0));
+        assert!(!s.visit(1, 4));
+        assert_eq!(s.dist(1), Some(0));
+        s.begin(3);
+        assert_eq!(s.dist(1), None);
+    }
+}

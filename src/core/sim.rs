@@ -1,0 +1,527 @@
+//! The coverage and exploration task simulator: conflict-free moves, visits, sensing and rewards.
+//!
+//! # The move rule
+//! Every step each robot asks for its own waypoint (stay) or a neighbour. Moves are resolved so that after
+//! the step no two robots share a waypoint and no two robots have swapped along an edge:
+//! 1. Robots that ask to stay hold their waypoint.
+//! 2. The movers are scanned in robot index order. A mover is held back (it stays) when its target is held
+//!    by a robot that stays, is already taken by a lower-index mover, or is the waypoint of a robot that is
+//!    moving onto the mover's own waypoint (a swap: both are held back).
+//! 3. A held-back robot now holds its own waypoint, which may block movers that were heading there, so the
+//!    scan repeats until nothing changes (at most one scan per robot).
+//!
+//! Priority therefore goes to the lower robot index, and a held-back robot never moves in that step. This
+//! differs from gym-flock's rule (reference 2.4), which lets robots swap and lets a blocked robot fall back
+//! onto a waypoint that another robot has just entered.
+
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+
+use rand::Rng;
+use rand::seq::index::sample;
+
+use super::error::{CoreError, Result};
+use super::graph::{WaypointGraph, distance};
+use super::map::window::{WindowOptions, sample_window};
+use super::rng::seeded;
+use super::scenario::Scenario;
+use super::snapshot::{Snapshot, WaypointId};
+
+/// The default exploration sensing radius in metres (reference 2.6: 4 x 5.5 m).
+pub const DEFAULT_SENSING_RADIUS: f64 = 22.0;
+
+/// Which task an episode runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Task {
+    /// Every waypoint is known; visit as many interest waypoints as possible.
+    Coverage,
+    /// Waypoints are hidden until a robot comes within `sensing_radius` metres (Euclidean).
+    Exploration {
+        /// Sensing radius in metres; a robot always senses its own waypoint.
+        sensing_radius: f64,
+    },
+}
+
+impl Task {
+    /// Exploration with the default sensing radius.
+    pub fn exploration() -> Self {
+        Self::Exploration { sensing_radius: DEFAULT_SENSING_RADIUS }
+    }
+
+    /// `coverage` or `exploration`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Coverage => "coverage",
+            Self::Exploration { .. } => "exploration",
+        }
+    }
+}
+
+/// What one step did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StepOutcome {
+    /// Interest waypoints newly visited in this step.
+    pub reward: u32,
+    /// For each robot, true when it asked to move and was held back by the move rule.
+    pub held_back: Vec<bool>,
+}
+
+/// Resolves requested moves into conflict-free ones (see the module docs). `targets[i]` is robot i's
+/// requested waypoint; on return it is where robot i ends up. Returns which robots were held back.
+/// `current` must hold distinct waypoints.
+pub fn resolve_moves(current: &[u32], targets: &mut [u32]) -> Vec<bool> {
+    let n = current.len();
+    let mut held = vec![false; n];
+    let mut stays: Vec<bool> = (0..n).map(|i| targets[i] == current[i]).collect();
+    let robot_on: HashMap<u32, usize> = current.iter().copied().zip(0..n).collect();
+    let mut claimed: HashSet<u32> = HashSet::with_capacity(n);
+    loop {
+        let mut changed = false;
+        claimed.clear();
+        claimed.extend((0..n).filter(|&i| stays[i]).map(|i| current[i]));
+        for i in 0..n {
+            if stays[i] {
+                continue;
+            }
+            let t = targets[i];
+            let swap = robot_on.get(&t).is_some_and(|&j| !stays[j] && targets[j] == current[i]);
+            // `claimed` holds the waypoints of robots that stay and the targets of lower-index movers.
+            if swap || !claimed.insert(t) {
+                stays[i] = true;
+                held[i] = true;
+                changed = true;
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
+    for i in 0..n {
+        if stays[i] {
+            targets[i] = current[i];
+        }
+    }
+    held
+}
+
+/// A running episode of one task on one scenario.
+#[derive(Debug, Clone)]
+pub struct Simulator {
+    graph: Arc<WaypointGraph>,
+    task: Task,
+    horizon: u32,
+    positions: Vec<u32>,
+    is_interest: Vec<bool>,
+    visited: Vec<bool>,
+    discovered: Vec<bool>,
+    n_discovered: usize,
+    remaining: usize,
+    step: u32,
+    total_reward: u32,
+    /// The graph over discovered waypoints and their ids, rebuilt only when discovery grows.
+    visible: Option<(usize, Arc<WaypointGraph>, Vec<WaypointId>)>,
+}
+
+impl Simulator {
+    /// Starts an episode: robots on their start waypoints, which count as visited (without reward).
+    pub fn new(scenario: &Scenario, task: Task) -> Result<Self> {
+        if let Task::Exploration { sensing_radius } = task
+            && !(sensing_radius.is_finite() && sensing_radius >= 0.0)
+        {
+            return Err(CoreError::invalid(
+                "sensing_radius",
+                format!("must be non-negative, got {sensing_radius}"),
+            ));
+        }
+        let n = scenario.graph.len();
+        let mut is_interest = vec![false; n];
+        for &w in &scenario.interest {
+            is_interest[w as usize] = true;
+        }
+        let mut visited = vec![false; n];
+        for &w in &scenario.robots {
+            visited[w as usize] = true;
+        }
+        let remaining = (0..n).filter(|&v| is_interest[v] && !visited[v]).count();
+        let mut sim = Self {
+            graph: scenario.graph.clone(),
+            task,
+            horizon: scenario.horizon,
+            positions: scenario.robots.clone(),
+            is_interest,
+            visited,
+            discovered: vec![matches!(task, Task::Coverage); n],
+            n_discovered: if matches!(task, Task::Coverage) { n } else { 0 },
+            remaining,
+            step: 0,
+            total_reward: 0,
+            visible: None,
+        };
+        sim.sense();
+        Ok(sim)
+    }
+
+    fn sense(&mut self) {
+        let Task::Exploration { sensing_radius } = self.task else {
+            return;
+        };
+        for &r in &self.positions {
+            let p = self.graph.position(r);
+            if !self.discovered[r as usize] {
+                self.discovered[r as usize] = true;
+                self.n_discovered += 1;
+            }
+            for v in 0..self.graph.len() {
+                if !self.discovered[v] && distance(p, self.graph.position(v as u32)) <= sensing_radius {
+                    self.discovered[v] = true;
+                    self.n_discovered += 1;
+                }
+            }
+        }
+    }
+
+    /// The task.
+    pub fn task(&self) -> Task {
+        self.task
+    }
+
+    /// The full graph (simulator internals: evaluation code only, never controllers).
+    pub fn graph(&self) -> &Arc<WaypointGraph> {
+        &self.graph
+    }
+
+    /// Robot waypoints, by robot index.
+    pub fn positions(&self) -> &[u32] {
+        &self.positions
+    }
+
+    /// Moves made so far.
+    pub fn steps_taken(&self) -> u32 {
+        self.step
+    }
+
+    /// Moves per robot in the episode.
+    pub fn horizon(&self) -> u32 {
+        self.horizon
+    }
+
+    /// Reward collected so far.
+    pub fn total_reward(&self) -> u32 {
+        self.total_reward
+    }
+
+    /// Interest waypoints not yet visited.
+    pub fn remaining_interest(&self) -> usize {
+        self.remaining
+    }
+
+    /// True when waypoint `v` has been visited.
+    pub fn is_visited(&self, v: u32) -> bool {
+        self.visited[v as usize]
+    }
+
+    /// True when waypoint `v` has been discovered (always in coverage).
+    pub fn is_discovered(&self, v: u32) -> bool {
+        self.discovered[v as usize]
+    }
+
+    /// True when the horizon is used up or nothing is left to visit.
+    pub fn done(&self) -> bool {
+        self.step >= self.horizon || self.remaining == 0
+    }
+
+    /// What the controllers see: in coverage the whole graph; in exploration only discovered waypoints and
+    /// the edges between them, with frontier flags. Waypoint ids are the scenario's waypoint indices and
+    /// robot ids are robot indices.
+    pub fn snapshot(&mut self) -> Snapshot {
+        let robot_ids: Vec<u64> = (0..self.positions.len() as u64).collect();
+        let n = self.graph.len();
+        let flags = |v: usize| self.is_interest[v] && !self.visited[v];
+        let snapshot = match self.task {
+            Task::Coverage => {
+                let ids = (0..n as u64).collect();
+                let interest = (0..n).map(flags).collect();
+                Snapshot::from_parts(
+                    ids,
+                    self.graph.clone(),
+                    interest,
+                    vec![false; n],
+                    robot_ids,
+                    self.positions.clone(),
+                )
+            }
+            Task::Exploration { .. } => {
+                let fresh = self.visible.as_ref().is_some_and(|(count, _, _)| *count == self.n_discovered);
+                if !fresh {
+                    let keep: Vec<u32> = (0..n as u32).filter(|&v| self.discovered[v as usize]).collect();
+                    let sub = self.graph.induced_subgraph(&keep);
+                    let ids = keep.iter().map(|&v| u64::from(v)).collect();
+                    self.visible = Some((self.n_discovered, Arc::new(sub), ids));
+                }
+                let (_, sub, ids) = self.visible.as_ref().expect("visible graph was just built");
+                let interest = ids.iter().map(|&v| flags(v as usize)).collect();
+                let frontier = ids
+                    .iter()
+                    .map(|&v| self.graph.neighbours(v as u32).iter().any(|&w| !self.discovered[w as usize]))
+                    .collect();
+                // Robots always stand on discovered waypoints, so their dense index exists.
+                let robot_at = self
+                    .positions
+                    .iter()
+                    .map(|&p| ids.binary_search(&u64::from(p)).unwrap_or(0) as u32)
+                    .collect();
+                Snapshot::from_parts(ids.clone(), sub.clone(), interest, frontier, robot_ids, robot_at)
+            }
+        };
+        // The simulator's own state is always a valid snapshot.
+        snapshot.expect("simulator state forms a valid snapshot")
+    }
+
+    /// Applies one step. `targets[i]` is the waypoint id robot i asks for (its own or a neighbour's).
+    /// An invalid request is rejected before anything changes.
+    pub fn step(&mut self, targets: &[WaypointId]) -> Result<StepOutcome> {
+        if self.step >= self.horizon {
+            return Err(CoreError::invalid("step", format!("the episode is over ({} moves)", self.horizon)));
+        }
+        if targets.len() != self.positions.len() {
+            return Err(CoreError::invalid(
+                "targets",
+                format!("{} targets for {} robots", targets.len(), self.positions.len()),
+            ));
+        }
+        let mut dense = Vec::with_capacity(targets.len());
+        for (i, &t) in targets.iter().enumerate() {
+            let at = self.positions[i];
+            let ok = t < self.graph.len() as u64 && (t == u64::from(at) || self.graph.has_edge(at, t as u32));
+            if !ok {
+                return Err(CoreError::invalid(
+                    format!("targets[{i}]"),
+                    format!("waypoint {t} is neither robot {i}'s waypoint {at} nor a neighbour of it"),
+                ));
+            }
+            if !self.discovered[t as usize] {
+                return Err(CoreError::invalid(
+                    format!("targets[{i}]"),
+                    format!("waypoint {t} is not discovered"),
+                ));
+            }
+            dense.push(t as u32);
+        }
+        let held_back = resolve_moves(&self.positions, &mut dense);
+        self.positions = dense;
+        let mut reward = 0;
+        for &p in &self.positions {
+            if !self.visited[p as usize] {
+                self.visited[p as usize] = true;
+                if self.is_interest[p as usize] {
+                    reward += 1;
+                    self.remaining -= 1;
+                }
+            }
+        }
+        self.step += 1;
+        self.total_reward += reward;
+        self.sense();
+        Ok(StepOutcome { reward, held_back })
+    }
+}
+
+/// How generated episodes are laid out (the paper's defaults, reference 2.2).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeOptions {
+    /// Team size.
+    pub robots: usize,
+    /// Fraction of waypoints that are interest waypoints (0.5).
+    pub interest_fraction: f64,
+    /// Moves per robot (49).
+    pub horizon: u32,
+    /// Start robots in a breadth-first ball around a random waypoint (true) or anywhere (false).
+    pub nearby_starts: bool,
+    /// The ball holds at least `robots x nearby_density` waypoints (5).
+    pub nearby_density: usize,
+    /// Draw a sub-map window per episode.
+    pub window: Option<WindowOptions>,
+}
+
+impl Default for EpisodeOptions {
+    fn default() -> Self {
+        Self {
+            robots: 4,
+            interest_fraction: 0.5,
+            horizon: 49,
+            nearby_starts: true,
+            nearby_density: 5,
+            window: None,
+        }
+    }
+}
+
+/// Generates one scenario on `graph` from `seed` (window, then starts, then interest, from one stream).
+pub fn generate_scenario(
+    graph: &WaypointGraph,
+    options: &EpisodeOptions,
+    seed: u64,
+    name: String,
+    source: String,
+) -> Result<Scenario> {
+    if !(0.0..=1.0).contains(&options.interest_fraction) {
+        return Err(CoreError::invalid(
+            "interest_fraction",
+            format!("must be in [0, 1], got {}", options.interest_fraction),
+        ));
+    }
+    if options.robots == 0 {
+        return Err(CoreError::invalid("robots", "at least one robot is needed"));
+    }
+    let mut rng = seeded(seed);
+    let sub;
+    let graph = match &options.window {
+        Some(w) => {
+            sub = sample_window(graph, w, &mut rng)?.0;
+            &sub
+        }
+        None => graph,
+    };
+    let n = graph.len();
+    if options.robots > n {
+        return Err(CoreError::invalid(
+            "robots",
+            format!("{} robots do not fit on {n} waypoints", options.robots),
+        ));
+    }
+    let pool: Vec<u32> = if options.nearby_starts {
+        nearby_ball(graph, rng.random_range(0..n as u32), options.robots * options.nearby_density.max(1))
+    } else {
+        (0..n as u32).collect()
+    };
+    // A small component may hold fewer waypoints than robots; fall back to the whole graph then.
+    let pool = if pool.len() < options.robots { (0..n as u32).collect() } else { pool };
+    let robots: Vec<u32> =
+        sample(&mut rng, pool.len(), options.robots).into_iter().map(|i| pool[i]).collect();
+    let n_interest = (n as f64 * options.interest_fraction).floor() as usize;
+    let mut interest: Vec<u32> = sample(&mut rng, n, n_interest)
+        .into_iter()
+        .map(|i| i as u32)
+        .filter(|w| !robots.contains(w))
+        .collect();
+    interest.sort_unstable();
+    Scenario::new(name, source, Arc::new(graph.clone()), robots, interest, options.horizon)
+}
+
+/// Grows a breadth-first ball around `seed`, one whole ring at a time, until it holds `target` waypoints
+/// or its component is exhausted. Returned ascending.
+pub fn nearby_ball(graph: &WaypointGraph, seed: u32, target: usize) -> Vec<u32> {
+    let mut in_ball = vec![false; graph.len()];
+    in_ball[seed as usize] = true;
+    let mut ball = vec![seed];
+    let mut ring = vec![seed];
+    while ball.len() < target && !ring.is_empty() {
+        let mut next = Vec::new();
+        for &u in &ring {
+            for &w in graph.neighbours(u) {
+                if !in_ball[w as usize] {
+                    in_ball[w as usize] = true;
+                    next.push(w);
+                }
+            }
+        }
+        ball.extend_from_slice(&next);
+        ring = next;
+    }
+    ball.sort_unstable();
+    ball
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn move_rule() {
+        // Two robots swapping: both held back.
+        let mut t = vec![1, 0];
+        assert_eq!(resolve_moves(&[0, 1], &mut t), vec![true, true]);
+        assert_eq!(t, vec![0, 1]);
+        // Same target: lower index wins.
+        let mut t = vec![2, 2];
+        assert_eq!(resolve_moves(&[0, 1], &mut t), vec![false, true]);
+        assert_eq!(t, vec![2, 1]);
+        // A chain: robot 1 blocked by a stayer, which then blocks robot 0 moving onto robot 1's waypoint.
+        let mut t = vec![1, 2, 2];
+        assert_eq!(resolve_moves(&[0, 1, 2], &mut t), vec![true, true, false]);
+        assert_eq!(t, vec![0, 1, 2]);
+        // A rotation of three is no swap: all move.
+        let mut t = vec![1, 2, 0];
+        assert_eq!(resolve_moves(&[0, 1, 2], &mut t), vec![false, false, false]);
+        assert_eq!(t, vec![1, 2, 0]);
+        // Following a leader into the waypoint it leaves is fine.
+        let mut t = vec![1, 2];
+        assert_eq!(resolve_moves(&[0, 1], &mut t), vec![false, false]);
+    }
+
+    fn line_scenario(robots: Vec<u32>, interest: Vec<u32>) -> Scenario {
+        let positions = (0..6).map(|i| [i as f64 * 10.0, 0.0]).collect();
+        let edges: Vec<(u32, u32)> = (1..6).map(|i| (i - 1, i)).collect();
+        let graph = Arc::new(WaypointGraph::new(positions, &edges).unwrap());
+        Scenario::new("t".into(), "t".into(), graph, robots, interest, 3).unwrap()
+    }
+
+    #[test]
+    fn coverage_rewards_and_errors() {
+        let mut sim = Simulator::new(&line_scenario(vec![0], vec![0, 1, 2]), Task::Coverage).unwrap();
+        assert_eq!(sim.remaining_interest(), 2);
+        assert_eq!(sim.step(&[1]).unwrap().reward, 1);
+        assert_eq!(sim.step(&[0]).unwrap().reward, 0);
+        let err = sim.step(&[3]).unwrap_err();
+        assert!(err.to_string().contains("targets[0]"), "{err}");
+        assert_eq!(sim.positions(), &[0]);
+        assert_eq!(sim.step(&[1]).unwrap().reward, 0);
+        assert!(sim.done());
+        assert!(sim.step(&[1]).is_err());
+        assert_eq!(sim.total_reward(), 1);
+    }
+
+    #[test]
+    fn exploration_reveals_within_radius() {
+        let mut sim =
+            Simulator::new(&line_scenario(vec![0], vec![3]), Task::Exploration { sensing_radius: 15.0 })
+                .unwrap();
+        let snap = sim.snapshot();
+        assert_eq!(snap.ids(), &[0, 1]);
+        assert!(snap.is_frontier(1) && !snap.is_frontier(0));
+        assert!(!snap.interest_flags().iter().any(|&f| f));
+        sim.step(&[1]).unwrap();
+        let snap = sim.snapshot();
+        assert_eq!(snap.ids(), &[0, 1, 2]);
+        assert_eq!(snap.robot_waypoints(), &[1]);
+        assert_eq!(snap.graph().num_edges(), 2);
+    }
+
+    #[test]
+    fn generated_scenarios_follow_the_options() {
+        let positions = (0..100).map(|i| [(i % 10) as f64 * 5.0, (i / 10) as f64 * 5.0]).collect();
+        let mut edges = Vec::new();
+        for i in 0..100u32 {
+            if i % 10 != 9 {
+                edges.push((i, i + 1));
+            }
+            if i < 90 {
+                edges.push((i, i + 10));
+            }
+        }
+        let g = WaypointGraph::new(positions, &edges).unwrap();
+        let opts = EpisodeOptions { robots: 4, ..EpisodeOptions::default() };
+        let a = generate_scenario(&g, &opts, 9, "a".into(), "grid".into()).unwrap();
+        let b = generate_scenario(&g, &opts, 9, "a".into(), "grid".into()).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(a.robots.len(), 4);
+        assert!(a.interest.len() <= 50 && a.interest.len() >= 46);
+        assert!(a.robots.iter().all(|r| !a.interest.contains(r)));
+        let c = generate_scenario(&g, &opts, 10, "a".into(), "grid".into()).unwrap();
+        assert_ne!(a, c);
+        assert!(
+            generate_scenario(&g, &EpisodeOptions { robots: 101, ..opts }, 1, "x".into(), "g".into())
+                .is_err()
+        );
+    }
+}

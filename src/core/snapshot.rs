@@ -1,0 +1,296 @@
+//! Snapshots: what fleet software sends the planner and the only thing controllers ever see.
+//!
+//! A snapshot is validated when it is built, so holding one means its ids are unique, its edges join
+//! known waypoints, its positions are finite and no two robots share a waypoint.
+
+use std::sync::Arc;
+
+use super::error::{CoreError, Result};
+use super::graph::WaypointGraph;
+
+/// External waypoint identifier.
+pub type WaypointId = u64;
+
+/// External robot identifier.
+pub type RobotId = u64;
+
+/// One waypoint as sent by a client.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WaypointState {
+    /// Identifier, unique in the snapshot.
+    pub id: WaypointId,
+    /// Position in metres.
+    pub position: [f64; 2],
+    /// Still needs a visit.
+    pub interest: bool,
+    /// Borders unexplored space (exploration); always false in coverage.
+    pub frontier: bool,
+}
+
+/// One robot as sent by a client.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RobotState {
+    /// Identifier, unique in the snapshot.
+    pub id: RobotId,
+    /// The waypoint it is on.
+    pub waypoint: WaypointId,
+}
+
+/// A validated mission graph snapshot. Waypoints are held in ascending id order, so dense index order is
+/// id order and "lowest id" tie-breaks are "lowest index".
+#[derive(Debug, Clone, PartialEq)]
+pub struct Snapshot {
+    ids: Vec<WaypointId>,
+    graph: Arc<WaypointGraph>,
+    interest: Vec<bool>,
+    frontier: Vec<bool>,
+    robot_ids: Vec<RobotId>,
+    robot_at: Vec<u32>,
+}
+
+impl Snapshot {
+    /// Validates client input and builds the snapshot. Waypoints may come in any order.
+    pub fn new(
+        waypoints: &[WaypointState],
+        edges: &[(WaypointId, WaypointId)],
+        robots: &[RobotState],
+    ) -> Result<Self> {
+        if waypoints.is_empty() {
+            return Err(CoreError::invalid("waypoints", "at least one waypoint is needed"));
+        }
+        let mut order: Vec<usize> = (0..waypoints.len()).collect();
+        order.sort_by_key(|&i| waypoints[i].id);
+        for pair in order.windows(2) {
+            if waypoints[pair[0]].id == waypoints[pair[1]].id {
+                let second = pair[0].max(pair[1]);
+                return Err(CoreError::invalid(
+                    format!("waypoints[{second}].id"),
+                    format!("id {} is used twice", waypoints[second].id),
+                ));
+            }
+        }
+        for (i, w) in waypoints.iter().enumerate() {
+            if !(w.position[0].is_finite() && w.position[1].is_finite()) {
+                return Err(CoreError::invalid(
+                    format!("waypoints[{i}].position"),
+                    format!("coordinates must be finite, got [{}, {}]", w.position[0], w.position[1]),
+                ));
+            }
+        }
+        let ids: Vec<WaypointId> = order.iter().map(|&i| waypoints[i].id).collect();
+        let lookup = |id: WaypointId| ids.binary_search(&id).ok().map(|v| v as u32);
+        let mut dense_edges = Vec::with_capacity(edges.len());
+        for (i, &(a, b)) in edges.iter().enumerate() {
+            let (Some(da), Some(db)) = (lookup(a), lookup(b)) else {
+                let missing = if lookup(a).is_none() { a } else { b };
+                return Err(CoreError::invalid(
+                    format!("edges[{i}]"),
+                    format!("waypoint {missing} is not in the snapshot"),
+                ));
+            };
+            if da == db {
+                return Err(CoreError::invalid(format!("edges[{i}]"), format!("self-loop on waypoint {a}")));
+            }
+            dense_edges.push((da, db));
+        }
+        let positions = order.iter().map(|&i| waypoints[i].position).collect();
+        let graph = WaypointGraph::new(positions, &dense_edges)?;
+        let interest = order.iter().map(|&i| waypoints[i].interest).collect();
+        let frontier = order.iter().map(|&i| waypoints[i].frontier).collect();
+        let mut robot_ids = Vec::with_capacity(robots.len());
+        let mut robot_at = Vec::with_capacity(robots.len());
+        for (i, r) in robots.iter().enumerate() {
+            let Some(at) = lookup(r.waypoint) else {
+                return Err(CoreError::invalid(
+                    format!("robots[{i}].waypoint"),
+                    format!("waypoint {} is not in the snapshot", r.waypoint),
+                ));
+            };
+            robot_ids.push(r.id);
+            robot_at.push(at);
+        }
+        Self::from_parts(ids, Arc::new(graph), interest, frontier, robot_ids, robot_at)
+    }
+
+    /// Builds a snapshot from dense parts (the simulator's fast path). `ids` must be strictly increasing.
+    pub fn from_parts(
+        ids: Vec<WaypointId>,
+        graph: Arc<WaypointGraph>,
+        interest: Vec<bool>,
+        frontier: Vec<bool>,
+        robot_ids: Vec<RobotId>,
+        robot_at: Vec<u32>,
+    ) -> Result<Self> {
+        let n = graph.len();
+        if n == 0 {
+            return Err(CoreError::invalid("waypoints", "at least one waypoint is needed"));
+        }
+        if ids.len() != n || interest.len() != n || frontier.len() != n {
+            return Err(CoreError::invalid("waypoints", "ids, flags and graph disagree in length"));
+        }
+        if ids.windows(2).any(|p| p[0] >= p[1]) {
+            return Err(CoreError::invalid("waypoints", "ids must be strictly increasing"));
+        }
+        if robot_ids.is_empty() {
+            return Err(CoreError::invalid("robots", "at least one robot is needed"));
+        }
+        if robot_ids.len() != robot_at.len() {
+            return Err(CoreError::invalid("robots", "ids and waypoints disagree in length"));
+        }
+        let mut seen_ids = robot_ids.clone();
+        seen_ids.sort_unstable();
+        if let Some(p) = seen_ids.windows(2).find(|p| p[0] == p[1]) {
+            let i = robot_ids.iter().rposition(|&r| r == p[0]).unwrap_or(0);
+            return Err(CoreError::invalid(
+                format!("robots[{i}].id"),
+                format!("robot id {} is used twice", p[0]),
+            ));
+        }
+        let mut holder = vec![usize::MAX; n];
+        for (i, &at) in robot_at.iter().enumerate() {
+            if at as usize >= n {
+                return Err(CoreError::invalid(
+                    format!("robots[{i}].waypoint"),
+                    "waypoint index out of range",
+                ));
+            }
+            if holder[at as usize] != usize::MAX {
+                return Err(CoreError::invalid(
+                    format!("robots[{i}].waypoint"),
+                    format!(
+                        "waypoint {} already holds robot {}",
+                        ids[at as usize], robot_ids[holder[at as usize]]
+                    ),
+                ));
+            }
+            holder[at as usize] = i;
+        }
+        Ok(Self { ids, graph, interest, frontier, robot_ids, robot_at })
+    }
+
+    /// The graph over dense waypoint indices.
+    pub fn graph(&self) -> &WaypointGraph {
+        &self.graph
+    }
+
+    /// The shared graph handle.
+    pub fn graph_arc(&self) -> &Arc<WaypointGraph> {
+        &self.graph
+    }
+
+    /// Number of waypoints.
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    /// Always false: a snapshot has at least one waypoint.
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+
+    /// Id of dense waypoint `v`.
+    pub fn id(&self, v: u32) -> WaypointId {
+        self.ids[v as usize]
+    }
+
+    /// Ids of all waypoints, ascending.
+    pub fn ids(&self) -> &[WaypointId] {
+        &self.ids
+    }
+
+    /// Dense index of waypoint `id`, if present.
+    pub fn index_of(&self, id: WaypointId) -> Option<u32> {
+        self.ids.binary_search(&id).ok().map(|v| v as u32)
+    }
+
+    /// True when dense waypoint `v` still needs a visit.
+    pub fn is_interest(&self, v: u32) -> bool {
+        self.interest[v as usize]
+    }
+
+    /// True when dense waypoint `v` is a frontier waypoint.
+    pub fn is_frontier(&self, v: u32) -> bool {
+        self.frontier[v as usize]
+    }
+
+    /// Interest flags by dense index.
+    pub fn interest_flags(&self) -> &[bool] {
+        &self.interest
+    }
+
+    /// Frontier flags by dense index.
+    pub fn frontier_flags(&self) -> &[bool] {
+        &self.frontier
+    }
+
+    /// Number of robots.
+    pub fn num_robots(&self) -> usize {
+        self.robot_ids.len()
+    }
+
+    /// Robot ids in snapshot order.
+    pub fn robot_ids(&self) -> &[RobotId] {
+        &self.robot_ids
+    }
+
+    /// Dense waypoint of every robot, in snapshot order.
+    pub fn robot_waypoints(&self) -> &[u32] {
+        &self.robot_at
+    }
+
+    /// The waypoints as client-facing records, ascending by id.
+    pub fn waypoint_states(&self) -> impl Iterator<Item = WaypointState> + '_ {
+        (0..self.len() as u32).map(|v| WaypointState {
+            id: self.id(v),
+            position: self.graph.position(v),
+            interest: self.is_interest(v),
+            frontier: self.is_frontier(v),
+        })
+    }
+
+    /// Candidate next waypoints of robot `robot` (dense): its own waypoint first, then its neighbours.
+    pub fn candidates(&self, robot: usize) -> impl Iterator<Item = u32> + '_ {
+        let at = self.robot_at[robot];
+        std::iter::once(at).chain(self.graph.neighbours(at).iter().copied())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn wp(id: u64, x: f64) -> WaypointState {
+        WaypointState { id, position: [x, 0.0], interest: id == 10, frontier: false }
+    }
+
+    #[test]
+    fn sorts_by_id_and_validates() {
+        let s = Snapshot::new(
+            &[wp(30, 10.0), wp(10, 0.0), wp(20, 5.0)],
+            &[(10, 20), (30, 20)],
+            &[RobotState { id: 7, waypoint: 20 }],
+        )
+        .unwrap();
+        assert_eq!(s.ids(), &[10, 20, 30]);
+        assert_eq!(s.robot_waypoints(), &[1]);
+        assert_eq!(s.candidates(0).collect::<Vec<_>>(), vec![1, 0, 2]);
+        assert!(s.is_interest(0) && !s.is_interest(1));
+
+        let e = |w: &[WaypointState], ed: &[(u64, u64)], r: &[RobotState]| {
+            Snapshot::new(w, ed, r).unwrap_err().to_string()
+        };
+        let r = [RobotState { id: 1, waypoint: 10 }];
+        assert!(e(&[], &[], &r).contains("waypoints"));
+        assert!(e(&[wp(10, 0.0), wp(10, 1.0)], &[], &r).contains("waypoints[1].id"));
+        assert!(e(&[wp(10, f64::NAN)], &[], &r).contains("waypoints[0].position"));
+        assert!(e(&[wp(10, 0.0)], &[(10, 11)], &r).contains("edges[0]: waypoint 11"));
+        assert!(e(&[wp(10, 0.0)], &[], &[RobotState { id: 1, waypoint: 99 }]).contains("robots[0].waypoint"));
+        assert!(e(&[wp(10, 0.0)], &[], &[]).contains("robots"));
+        let two = [RobotState { id: 1, waypoint: 10 }, RobotState { id: 2, waypoint: 10 }];
+        assert!(
+            e(&[wp(10, 0.0)], &[], &two).contains("robots[1].waypoint: waypoint 10 already holds robot 1")
+        );
+        let dup = [RobotState { id: 1, waypoint: 10 }, RobotState { id: 1, waypoint: 20 }];
+        assert!(e(&[wp(10, 0.0), wp(20, 5.0)], &[], &dup).contains("robots[1].id"));
+    }
+}

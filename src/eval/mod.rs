@@ -1,0 +1,11 @@
+//! Evaluation: running controllers on scenarios, the independent checker, summary statistics.
+
+pub mod checker;
+pub mod controllers;
+pub mod runner;
+pub mod stats;
+
+pub use checker::{CheckError, CheckedEpisode, check_episode};
+pub use controllers::{CONTROLLER_NAMES, build_controller};
+pub use runner::{EpisodeResult, EpisodeTrace, EvalError, EvalReport, evaluate, run_episode};
+pub use stats::Summary;

@@ -1,0 +1,28 @@
+//! covplan: multi-robot coverage and exploration planning on waypoint graphs.
+//!
+//! The crate is layered; each module depends only on the ones above it in this list:
+//! - [`core`]: waypoint graphs, map sources, scenarios, snapshots, the task simulator. Pure, no I/O.
+//! - [`control`]: the [`control::Controller`] trait and the simple controllers (greedy, random).
+//! - [`eval`]: runs controllers on scenarios and checks every episode independently.
+//! - `cli` (in the binary): argument parsing, file I/O, progress bars.
+//!
+//! ```
+//! use std::sync::Arc;
+//! use covplan::control::{Controller, Greedy};
+//! use covplan::core::{Scenario, Simulator, Task, WaypointGraph};
+//!
+//! // Three waypoints in a row; one robot at the left end, one interest waypoint at the right end.
+//! let graph = WaypointGraph::new(vec![[0.0, 0.0], [5.0, 0.0], [10.0, 0.0]], &[(0, 1), (1, 2)]).unwrap();
+//! let scenario = Scenario::new("demo".into(), "doc".into(), Arc::new(graph), vec![0], vec![2], 2).unwrap();
+//! let mut sim = Simulator::new(&scenario, Task::Coverage).unwrap();
+//! let mut greedy = Greedy::new(None);
+//! while !sim.done() {
+//!     let targets = greedy.next_waypoints(&sim.snapshot()).unwrap();
+//!     sim.step(&targets).unwrap();
+//! }
+//! assert_eq!(sim.total_reward(), 1);
+//! ```
+
+pub mod control;
+pub mod core;
+pub mod eval;
