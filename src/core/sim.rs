@@ -120,6 +120,41 @@ pub struct Simulator {
     total_reward: u32,
     /// The graph over discovered waypoints and their ids, rebuilt only when discovery grows.
     visible: Option<(usize, Arc<WaypointGraph>, Vec<WaypointId>)>,
+    /// Exploration: waypoints bucketed by position, so sensing looks only near each robot.
+    buckets: Option<Buckets>,
+}
+
+/// Waypoints in square buckets of side `size` (at least the sensing radius).
+#[derive(Debug, Clone)]
+struct Buckets {
+    size: f64,
+    cells: HashMap<(i64, i64), Vec<u32>>,
+}
+
+impl Buckets {
+    fn new(graph: &WaypointGraph, radius: f64) -> Self {
+        // A bucket no smaller than the radius keeps every sensed waypoint within the 3 x 3 block.
+        let size = radius.max(graph.median_edge_length().unwrap_or(1.0)).max(1e-6);
+        let mut cells: HashMap<(i64, i64), Vec<u32>> = HashMap::new();
+        for v in 0..graph.len() as u32 {
+            cells.entry(Self::key(size, graph.position(v))).or_default().push(v);
+        }
+        Self { size, cells }
+    }
+
+    fn key(size: f64, p: [f64; 2]) -> (i64, i64) {
+        ((p[0] / size).floor() as i64, (p[1] / size).floor() as i64)
+    }
+
+    /// Waypoints in the 3 x 3 buckets around `p`.
+    fn near(&self, p: [f64; 2]) -> impl Iterator<Item = u32> + '_ {
+        let (bx, by) = Self::key(self.size, p);
+        (-1..=1)
+            .flat_map(move |dx| (-1..=1).map(move |dy| (bx + dx, by + dy)))
+            .filter_map(|k| self.cells.get(&k))
+            .flatten()
+            .copied()
+    }
 }
 
 impl Simulator {
@@ -156,13 +191,17 @@ impl Simulator {
             step: 0,
             total_reward: 0,
             visible: None,
+            buckets: match task {
+                Task::Coverage => None,
+                Task::Exploration { sensing_radius } => Some(Buckets::new(&scenario.graph, sensing_radius)),
+            },
         };
         sim.sense();
         Ok(sim)
     }
 
     fn sense(&mut self) {
-        let Task::Exploration { sensing_radius } = self.task else {
+        let (Task::Exploration { sensing_radius }, Some(buckets)) = (self.task, &self.buckets) else {
             return;
         };
         for &r in &self.positions {
@@ -171,9 +210,9 @@ impl Simulator {
                 self.discovered[r as usize] = true;
                 self.n_discovered += 1;
             }
-            for v in 0..self.graph.len() {
-                if !self.discovered[v] && distance(p, self.graph.position(v as u32)) <= sensing_radius {
-                    self.discovered[v] = true;
+            for v in buckets.near(p) {
+                if !self.discovered[v as usize] && distance(p, self.graph.position(v)) <= sensing_radius {
+                    self.discovered[v as usize] = true;
                     self.n_discovered += 1;
                 }
             }

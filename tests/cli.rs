@@ -1,0 +1,306 @@
+//! The `covplan` binary end to end: map figures on the real maps, evaluation figures on the benchmark
+//! scenarios, and a clear error (never a panic) for every kind of malformed map and scenario file.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use covplan::core::map::npy::write_npy_grid;
+use covplan::core::map::{GridFrame, OccupancyGrid};
+use serde_json::Value;
+
+fn shared() -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared");
+    assert!(
+        dir.join("maps").is_dir(),
+        "these tests read ../shared (maps and bench scenarios) beside the checkout"
+    );
+    dir
+}
+
+fn covplan(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_covplan")).args(args).output().expect("run covplan")
+}
+
+fn json_of(args: &[&str]) -> Value {
+    let out = covplan(args);
+    assert!(out.status.success(), "covplan {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("one JSON object on stdout")
+}
+
+/// Runs covplan expecting a clean failure, and returns its stderr.
+fn failure(args: &[&str]) -> String {
+    let out = covplan(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "expected a clean error exit for {args:?}, got {:?}: {stderr}",
+        out.status
+    );
+    assert!(!stderr.contains("panicked"), "covplan panicked: {stderr}");
+    stderr
+}
+
+fn path_str(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+#[test]
+fn arl_map_reproduces_the_papers_graphs() {
+    let npy = shared().join("maps/arl/grid_slice10.npy");
+    let d2 = json_of(&["map", "--source", path_str(&npy), "--perimeter", "2", "--json"]);
+    assert_eq!((d2["waypoints"].as_u64(), d2["diameter"].as_u64()), (Some(1266), Some(140)));
+    assert_eq!(d2["edges"].as_u64(), Some(1776));
+    assert_eq!(d2["components"].as_u64(), Some(1));
+    let d12 = json_of(&["map", "--source", path_str(&npy), "--perimeter", "12", "--json"]);
+    assert_eq!((d12["waypoints"].as_u64(), d12["diameter"].as_u64()), (Some(5659), Some(205)));
+}
+
+#[test]
+fn arl_map_positions_match_the_benchmark_scenarios_exactly() {
+    use covplan::core::map::GridOptions;
+    use covplan::core::map::npy::parse_npy_grid;
+    use covplan::core::scenario::parse_scenarios;
+    let bytes = std::fs::read(shared().join("maps/arl/grid_slice10.npy")).unwrap();
+    let grid = parse_npy_grid(&bytes, "grid_slice10.npy", GridFrame::gym_flock(5.0)).unwrap();
+    for (perimeter, set) in [(2.0, "arl-full-10r"), (12.0, "arl-explorefull-100r")] {
+        let text = std::fs::read_to_string(shared().join(format!("bench/scenarios/{set}.jsonl"))).unwrap();
+        let first = text.lines().next().unwrap();
+        let scenario = parse_scenarios(first, set).unwrap().remove(0);
+        let built =
+            grid.to_graph(&GridOptions { perimeter: Some(perimeter), largest_component: true }).unwrap();
+        assert_eq!(built.graph.len(), scenario.graph.len());
+        for (a, b) in built.graph.positions().iter().zip(scenario.graph.positions()) {
+            assert!((a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6, "{a:?} vs {b:?}");
+        }
+        assert!(built.graph.edges().eq(scenario.graph.edges()), "edge lists differ for {set}");
+    }
+}
+
+#[test]
+fn other_sources_build_connected_graphs() {
+    let paris = shared().join("maps/movingai/Paris_1_256.map");
+    let err = failure(&["map", "--source", path_str(&paris), "--json"]);
+    assert!(err.contains("Paris_1_256.map: line 5: row 0 has 256 cells, header says width 257"), "{err}");
+    let d = json_of(&[
+        "map",
+        "--source",
+        path_str(&paris),
+        "--width-from-rows",
+        "--downsample",
+        "2",
+        "--perimeter",
+        "2",
+        "--json",
+    ]);
+    assert!(d["waypoints"].as_u64().unwrap() > 1000, "{d}");
+    assert_eq!(d["components"].as_u64(), Some(1));
+    let city = json_of(&["map", "--json"]);
+    assert_eq!(city["source"].as_str(), Some("city(seed=0)"));
+    assert!((900..=1800).contains(&city["waypoints"].as_u64().unwrap()), "{city}");
+    assert!(city["diameter"].as_u64().unwrap() > 60, "{city}");
+    let scenario_map = shared().join("bench/scenarios/arl-sub-4r.jsonl");
+    let s = json_of(&["map", "--source", path_str(&scenario_map), "--scenario-index", "3", "--json"]);
+    assert!(s["waypoints"].as_u64().unwrap() >= 200, "{s}");
+}
+
+#[test]
+fn ros_map_server_maps_load() {
+    let dir = tempfile::tempdir().unwrap();
+    // A 20x10 map: a wall of black pixels in the middle, white elsewhere.
+    let (w, h) = (20usize, 10usize);
+    let mut pgm = format!("P5\n{w} {h}\n255\n").into_bytes();
+    for r in 0..h {
+        for c in 0..w {
+            pgm.push(if (8..12).contains(&c) && (2..8).contains(&r) { 0 } else { 254 });
+        }
+    }
+    std::fs::write(dir.path().join("site.pgm"), &pgm).unwrap();
+    let yaml = "image: site.pgm\nresolution: 0.5\norigin: [-5.0, -2.5, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n";
+    std::fs::write(dir.path().join("site.yaml"), yaml).unwrap();
+    let yaml_path = dir.path().join("site.yaml");
+    let d = json_of(&["map", "--source", path_str(&yaml_path), "--perimeter", "2", "--json"]);
+    assert_eq!(d["components"].as_u64(), Some(1));
+    assert!(d["waypoints"].as_u64().unwrap() > 20, "{d}");
+    assert_eq!(d["median_edge_length"].as_f64(), Some(0.5));
+    let bbox = &d["bounding_box"];
+    assert!(bbox[0][0].as_f64().unwrap() >= -5.0 && bbox[1][1].as_f64().unwrap() <= 2.5, "{d}");
+}
+
+#[test]
+fn greedy_figures_on_the_benchmark_set() {
+    let set = shared().join("bench/scenarios/arl-sub-4r.jsonl");
+    let greedy =
+        json_of(&["eval", "--controller", "greedy", "--scenarios", path_str(&set), "--json", "--quiet"]);
+    assert_eq!(greedy["episodes"].as_u64(), Some(100));
+    assert_eq!(greedy["per_episode"].as_array().map(Vec::len), Some(100));
+    let mean = greedy["mean"].as_f64().unwrap();
+    // Reference figure 70.72 under gym-flock's collision rule.
+    assert!((mean - 70.72).abs() <= 3.0, "greedy mean {mean}");
+    let claim = json_of(&[
+        "eval",
+        "--controller",
+        "greedy-claim",
+        "--scenarios",
+        path_str(&set),
+        "--json",
+        "--quiet",
+    ]);
+    let mean = claim["mean"].as_f64().unwrap();
+    assert!((mean - 74.6).abs() <= 3.0, "greedy-claim mean {mean}");
+    for key in ["controller", "task", "std", "sem"] {
+        assert!(claim.get(key).is_some(), "missing {key}");
+    }
+}
+
+#[test]
+fn eval_generates_episodes_writes_csv_and_is_deterministic() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("out.csv");
+    let args = [
+        "eval",
+        "--controller",
+        "random",
+        "--task",
+        "exploration",
+        "--episodes",
+        "5",
+        "--seed",
+        "3",
+        "--json",
+        "--quiet",
+    ];
+    let a = json_of(&args);
+    let b = json_of(&args);
+    assert_eq!(a, b);
+    let mut with_csv = args.to_vec();
+    with_csv.extend(["--out", path_str(&csv)]);
+    json_of(&with_csv);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count(), 6, "{text}");
+    assert!(text.starts_with("name,reward,steps"), "{text}");
+    assert_eq!(a["task"].as_str(), Some("exploration"));
+}
+
+#[test]
+fn scenarios_round_trip_through_the_file_format() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("gen.jsonl");
+    let out =
+        covplan(&["scenarios", "--episodes", "4", "--robots", "6", "--seed", "11", "--out", path_str(&file)]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let from_file = json_of(&["eval", "--scenarios", path_str(&file), "--json", "--quiet"]);
+    let generated =
+        json_of(&["eval", "--episodes", "4", "--robots", "6", "--seed", "11", "--json", "--quiet"]);
+    assert_eq!(from_file["per_episode"], generated["per_episode"]);
+}
+
+/// Writes `content` to `name` in `dir` and returns its path as a string.
+fn write(dir: &Path, name: &str, content: &[u8]) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, content).unwrap();
+    p.to_str().unwrap().to_string()
+}
+
+#[test]
+fn malformed_map_files_give_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let map = |path: &str| failure(&["map", "--source", path, "--json"]);
+
+    let bad_magic = write(d, "bad.npy", b"not numpy at all");
+    assert!(map(&bad_magic).contains("bad.npy: header"));
+
+    let grid = OccupancyGrid::new(3, 4, vec![false; 12], GridFrame::gym_flock(5.0)).unwrap();
+    let mut truncated = write_npy_grid(&grid);
+    truncated.truncate(truncated.len() - 3);
+    let p = write(d, "short.npy", &truncated);
+    let e = map(&p);
+    assert!(e.contains("short.npy: data") && e.contains("truncated"), "{e}");
+
+    let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), }";
+    let mut f8 = b"\x93NUMPY\x01\x00".to_vec();
+    f8.extend_from_slice(&(header.len() as u16 + 1).to_le_bytes());
+    f8.extend_from_slice(header.as_bytes());
+    f8.push(b'\n');
+    f8.extend(std::iter::repeat_n(0u8, 32));
+    let p = write(d, "float.npy", &f8);
+    let e = map(&p);
+    assert!(e.contains("float.npy: header.descr") && e.contains("bool or uint8"), "{e}");
+
+    let header = "{'descr': '|b1', 'fortran_order': False, 'shape': (2, 2, 2), }";
+    let mut three_d = b"\x93NUMPY\x01\x00".to_vec();
+    three_d.extend_from_slice(&(header.len() as u16 + 1).to_le_bytes());
+    three_d.extend_from_slice(header.as_bytes());
+    three_d.push(b'\n');
+    three_d.extend(std::iter::repeat_n(0u8, 8));
+    let p = write(d, "cube.npy", &three_d);
+    assert!(map(&p).contains("cube.npy: header.shape: expected a 2-D array"));
+
+    let all_free = write(d, "free.npy", &write_npy_grid(&grid));
+    let e = failure(&["map", "--source", &all_free, "--perimeter", "2"]);
+    assert!(e.contains("empty graph"), "{e}");
+
+    let p = write(d, "m.map", b"type octile\nheight 2\nwidth 2\nmap\n..\n.\n");
+    assert!(map(&p).contains("m.map: line 6: row 1 has 1 cells, header says width 2"));
+    let p = write(d, "h.map", b"type octile\nwidth 2\nmap\n..\n");
+    assert!(map(&p).contains("h.map: header: missing `height`"));
+
+    let p = write(
+        d,
+        "r.yaml",
+        b"image: nothing.pgm\nresolution: 0\norigin: [0, 0, 0]\noccupied_thresh: 0.65\nfree_thresh: 0.2\n",
+    );
+    assert!(map(&p).contains("r.yaml: resolution: must be positive"));
+    let p = write(
+        d,
+        "r2.yaml",
+        b"image: missing.pgm\nresolution: 1\norigin: [0, 0, 0]\noccupied_thresh: 0.65\nfree_thresh: 0.2\n",
+    );
+    assert!(map(&p).contains("cannot read") && map(&p).contains("missing.pgm"));
+
+    let e = map(&write(d, "x.tiff", b""));
+    assert!(e.contains("unknown map format"), "{e}");
+    assert!(map(d.join("absent.npy").to_str().unwrap()).contains("cannot read"));
+}
+
+#[test]
+fn malformed_scenario_files_give_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let good = r#"{"name":"a","source":"t","positions":[[0,0],[5,0],[10,0]],"edges":[[0,1],[1,2]],"robots":[0,2],"interest":[1],"horizon":4}"#;
+    let eval = |content: &str| {
+        let p = write(d, "s.jsonl", format!("{good}\n{content}\n").as_bytes());
+        failure(&["eval", "--scenarios", &p, "--quiet"])
+    };
+    let cases: &[(&str, &str)] = &[
+        ("{\"name\": ", "line 2: name: EOF while parsing a value"),
+        (&good.replace("[1,2]]", "[1,9]]"), "line 2: edges[1]: waypoint 9 is out of range"),
+        (&good.replace("[5,0]", "[5,1e400]"), "line 2: positions[1][1]"),
+        (&good.replace("[5,0]", "[5,null]"), "line 2: positions[1][1]: invalid type: null"),
+        (
+            &good.replace("\"robots\":[0,2]", "\"robots\":[0,7]"),
+            "line 2: robots[1]: waypoint 7 does not exist",
+        ),
+        (
+            &good.replace("\"robots\":[0,2]", "\"robots\":[2,2]"),
+            "line 2: robots[1]: waypoint 2 already holds robot 0",
+        ),
+        (
+            &good.replace("\"interest\":[1]", "\"interest\":[1,1]"),
+            "line 2: interest: waypoint 1 is listed twice",
+        ),
+        (
+            &good.replace("[[0,0],[5,0],[10,0]]", "[]").replace("[[0,1],[1,2]]", "[]"),
+            "line 2: positions: the graph has no waypoints",
+        ),
+        (&good.replace("\"horizon\":4", "\"horizon\":-1"), "line 2: horizon: invalid value"),
+        (&good.replace("\"name\":\"a\",", ""), "line 2: missing field `name`"),
+        (&good.replace("\"name\"", "\"nmae\""), "line 2: nmae: unknown field `nmae`"),
+        (&good.replace("[1,2]]", "[2,2]]"), "line 2: edges[1]: self-loop"),
+    ];
+    for (content, expected) in cases {
+        let e = eval(content);
+        assert!(e.contains("s.jsonl: ") && e.contains(expected), "expected `{expected}` in: {e}");
+    }
+}

@@ -1,0 +1,199 @@
+//! Property tests of the simulator and controllers on random graphs and episodes.
+
+use std::collections::HashSet;
+use std::sync::Arc;
+
+use covplan::control::{Controller, Greedy, RandomController};
+use covplan::core::graph::{UNREACHABLE, WaypointGraph, distance};
+use covplan::core::sim::{EpisodeOptions, Simulator, Task, generate_scenario, resolve_moves};
+use covplan::core::{Scenario, Snapshot};
+use covplan::eval::{check_episode, run_episode};
+use proptest::prelude::*;
+
+/// A random planar-ish graph: points on a jittered lattice, edges between close lattice neighbours,
+/// some removed at random.
+fn arb_graph() -> impl Strategy<Value = WaypointGraph> {
+    (3usize..12, 3usize..12, any::<u64>()).prop_map(|(w, h, seed)| {
+        let mut state = seed | 1;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let mut positions = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let jitter = (next() % 100) as f64 / 100.0;
+                positions.push([x as f64 * 5.0 + jitter, y as f64 * 5.0 - jitter]);
+            }
+        }
+        let mut edges = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let v = (y * w + x) as u32;
+                if x + 1 < w && next() % 5 != 0 {
+                    edges.push((v, v + 1));
+                }
+                if y + 1 < h && next() % 5 != 0 {
+                    edges.push((v, v + w as u32));
+                }
+            }
+        }
+        WaypointGraph::new(positions, &edges).expect("lattice graph is valid")
+    })
+}
+
+fn arb_episode() -> impl Strategy<Value = (Scenario, u64)> {
+    (arb_graph(), 1usize..8, any::<u64>(), 1u32..30, any::<bool>()).prop_filter_map(
+        "graph too small for the team",
+        |(graph, robots, seed, horizon, nearby)| {
+            let options =
+                EpisodeOptions { robots, horizon, nearby_starts: nearby, ..EpisodeOptions::default() };
+            generate_scenario(&graph, &options, seed, "p".into(), "prop".into()).ok().map(|s| (s, seed))
+        },
+    )
+}
+
+fn controllers(seed: u64) -> Vec<Box<dyn Controller>> {
+    vec![
+        Box::new(Greedy::new(None)),
+        Box::new(Greedy::new(Some(3))),
+        Box::new(Greedy::with_claims(None)),
+        Box::new(RandomController::new(seed)),
+    ]
+}
+
+fn tasks() -> [Task; 2] {
+    [Task::Coverage, Task::Exploration { sensing_radius: 7.5 }]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+
+    /// Robots stay on waypoints, never share one, never swap; the step reward is the number of newly
+    /// visited interest waypoints.
+    #[test]
+    fn invariants_hold_every_step((scenario, seed) in arb_episode()) {
+        for task in tasks() {
+            for mut controller in controllers(seed) {
+                let mut sim = Simulator::new(&scenario, task).unwrap();
+                controller.reset(seed);
+                let interest: HashSet<u32> = scenario.interest.iter().copied().collect();
+                let mut visited: HashSet<u32> = scenario.robots.iter().copied().collect();
+                while !sim.done() {
+                    let before = sim.positions().to_vec();
+                    let targets = controller.next_waypoints(&sim.snapshot()).unwrap();
+                    let outcome = sim.step(&targets).unwrap();
+                    let after = sim.positions().to_vec();
+                    let n = scenario.graph.len() as u32;
+                    for (&a, &b) in before.iter().zip(&after) {
+                        prop_assert!(b < n);
+                        prop_assert!(a == b || scenario.graph.has_edge(a, b));
+                    }
+                    let distinct: HashSet<u32> = after.iter().copied().collect();
+                    prop_assert_eq!(distinct.len(), after.len(), "shared waypoint");
+                    for i in 0..after.len() {
+                        for j in 0..after.len() {
+                            prop_assert!(i == j || before[i] == after[i] || !(before[i] == after[j] && before[j] == after[i]), "swap");
+                        }
+                    }
+                    let newly = after.iter().filter(|w| interest.contains(w) && !visited.contains(w)).count() as u32;
+                    prop_assert_eq!(outcome.reward, newly);
+                    visited.extend(after.iter().copied());
+                }
+            }
+        }
+    }
+
+    /// Equal seeds give equal episodes, and the independent checker agrees with the simulator.
+    #[test]
+    fn episodes_are_deterministic_and_checked((scenario, seed) in arb_episode()) {
+        for task in tasks() {
+            for (mut a, mut b) in controllers(seed).into_iter().zip(controllers(seed)) {
+                let ta = run_episode(&scenario, task, a.as_mut(), seed).unwrap();
+                let tb = run_episode(&scenario, task, b.as_mut(), seed).unwrap();
+                prop_assert_eq!(&ta.trajectory, &tb.trajectory);
+                prop_assert_eq!((ta.simulated_reward, ta.held_back), (tb.simulated_reward, tb.held_back));
+                let checked = check_episode(&scenario, task, &ta.trajectory).unwrap();
+                prop_assert_eq!(checked.reward, ta.simulated_reward);
+            }
+        }
+        let graph = scenario.graph.as_ref();
+        let options = EpisodeOptions { robots: scenario.robots.len(), ..EpisodeOptions::default() };
+        let again = generate_scenario(graph, &options, seed, "p".into(), "prop".into());
+        let twice = generate_scenario(graph, &options, seed, "p".into(), "prop".into());
+        prop_assert_eq!(again, twice);
+    }
+
+    /// Exploration never reveals a waypoint outside every robot's sensing radius, and controllers only see
+    /// discovered waypoints.
+    #[test]
+    fn exploration_reveals_only_sensed_waypoints((scenario, seed) in arb_episode(), radius in 0.0f64..15.0) {
+        let task = Task::Exploration { sensing_radius: radius };
+        let mut sim = Simulator::new(&scenario, task).unwrap();
+        let mut controller = Greedy::with_claims(None);
+        let mut seen_positions: Vec<u32> = sim.positions().to_vec();
+        loop {
+            let snapshot: Snapshot = sim.snapshot();
+            for &id in snapshot.ids() {
+                let p = scenario.graph.position(id as u32);
+                let sensed = seen_positions.iter().any(|&r| r as u64 == id || distance(scenario.graph.position(r), p) <= radius);
+                prop_assert!(sensed, "waypoint {} revealed without being sensed", id);
+            }
+            for v in 0..scenario.graph.len() as u32 {
+                prop_assert_eq!(sim.is_discovered(v), snapshot.index_of(u64::from(v)).is_some());
+            }
+            if sim.done() {
+                break;
+            }
+            let targets = controller.next_waypoints(&snapshot).unwrap();
+            sim.step(&targets).unwrap();
+            seen_positions.extend(sim.positions().iter().copied());
+        }
+        let _ = seed;
+    }
+
+    /// The move rule's output is conflict-free for arbitrary requests, and a robot that is not held back
+    /// gets exactly what it asked for.
+    #[test]
+    fn move_rule_is_conflict_free(n in 1usize..12, picks in proptest::collection::vec(0u32..16, 12)) {
+        let current: Vec<u32> = (0..n as u32).map(|i| i * 2).collect();
+        let requested: Vec<u32> = (0..n).map(|i| picks[i]).collect();
+        let mut targets = requested.clone();
+        let held = resolve_moves(&current, &mut targets);
+        let distinct: HashSet<u32> = targets.iter().copied().collect();
+        prop_assert_eq!(distinct.len(), n);
+        for i in 0..n {
+            let expected = if held[i] { current[i] } else { requested[i] };
+            prop_assert_eq!(targets[i], expected);
+            for j in 0..n {
+                let swapped = i != j && targets[i] == current[j] && targets[j] == current[i] && targets[i] != current[i];
+                prop_assert!(!swapped);
+            }
+        }
+    }
+
+    /// Bounded breadth-first search agrees with the unbounded one within the bound.
+    #[test]
+    fn bounded_bfs_is_a_prefix(graph in arb_graph(), k in 0u32..10) {
+        let full = graph.hop_distances(0, None);
+        let bounded = graph.hop_distances(0, Some(k));
+        for (&f, &b) in full.iter().zip(&bounded) {
+            prop_assert_eq!(b, if f <= k { f } else { UNREACHABLE });
+        }
+        let apsp = graph.all_pairs_hops();
+        for (v, &f) in full.iter().enumerate() {
+            let f = if f == UNREACHABLE { u16::MAX } else { f as u16 };
+            prop_assert_eq!(apsp.get(0, v as u32), f);
+        }
+    }
+}
+
+#[test]
+fn shared_graphs_are_not_copied_per_snapshot() {
+    let graph = Arc::new(WaypointGraph::new(vec![[0.0, 0.0], [5.0, 0.0]], &[(0, 1)]).unwrap());
+    let scenario = Scenario::new("s".into(), "t".into(), graph.clone(), vec![0], vec![1], 1).unwrap();
+    let mut sim = Simulator::new(&scenario, Task::Coverage).unwrap();
+    assert!(Arc::ptr_eq(sim.snapshot().graph_arc(), &graph));
+}
