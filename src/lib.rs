@@ -3,7 +3,9 @@
 //! The crate is layered; each module depends only on the ones above it in this list:
 //! - [`core`]: waypoint graphs, map sources, scenarios, snapshots, the task simulator. Pure, no I/O.
 //! - [`control`]: the [`control::Controller`] trait and the simple controllers (greedy, random).
-//! - [`eval`]: runs controllers on scenarios and checks every episode independently.
+//! - [`routing`]: the expert planner (team routing plans) and the expert controllers.
+//! - [`clock`]: wall-clock deadlines for the planner.
+//! - [`eval`]: runs controllers on scenarios and checks every episode and plan independently.
 //! - `cli` (in the binary): argument parsing, file I/O, progress bars.
 //!
 //! ```
@@ -23,6 +25,8 @@
 //! assert_eq!(sim.total_reward(), 1);
 //! ```
 
+pub mod clock;
 pub mod control;
 pub mod core;
 pub mod eval;
+pub mod routing;

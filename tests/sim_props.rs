@@ -78,7 +78,7 @@ proptest! {
         for task in tasks() {
             for mut controller in controllers(seed) {
                 let mut sim = Simulator::new(&scenario, task).unwrap();
-                controller.reset(seed);
+                controller.reset(seed, scenario.horizon);
                 let interest: HashSet<u32> = scenario.interest.iter().copied().collect();
                 let mut visited: HashSet<u32> = scenario.robots.iter().copied().collect();
                 while !sim.done() {

@@ -8,12 +8,13 @@ use std::path::{Path, PathBuf};
 const LAYERS: &[(&str, u32)] = &[
     ("core", 0),
     ("control", 1),
-    ("routing", 1),
-    ("gnn", 1),
-    ("train", 2),
-    ("eval", 2),
-    ("service", 2),
-    ("cli", 3),
+    ("routing", 2),
+    ("gnn", 2),
+    ("clock", 3),
+    ("train", 4),
+    ("eval", 4),
+    ("service", 4),
+    ("cli", 5),
 ];
 
 /// Pairs that the ranks allow but the architecture forbids: `service` never depends on `train` or `eval`.

@@ -1,11 +1,13 @@
 //! `covplan eval`: run a controller on scenarios and report rewards recomputed by the checker.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use covplan::core::sim::{DEFAULT_SENSING_RADIUS, Task};
 use covplan::eval::{CONTROLLER_NAMES, build_controller, evaluate};
+use covplan::routing::SolverOptions;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::episodes::EpisodeArgs;
@@ -23,7 +25,8 @@ pub(crate) struct EvalCmd {
     /// Controller to run.
     #[arg(long, default_value = "greedy", value_parser = clap::builder::PossibleValuesParser::new(CONTROLLER_NAMES))]
     controller: String,
-    /// Receptive field in hops (greedy: search radius). Unlimited when absent.
+    /// Receptive field in hops: greedy's search radius (unlimited when absent), the expert's lookahead H
+    /// (19 when absent).
     #[arg(long)]
     k: Option<u32>,
     /// Task to run.
@@ -42,6 +45,15 @@ pub(crate) struct EvalCmd {
     /// Seed for controllers that use randomness (derived per episode).
     #[arg(long, default_value_t = 0)]
     controller_seed: u64,
+    /// Expert: ruin-and-recreate iterations per solve (default: scaled to the instance).
+    #[arg(long)]
+    expert_iterations: Option<u64>,
+    /// Expert: time limit per solve in milliseconds (the best plan found by then is used).
+    #[arg(long)]
+    time_limit_ms: Option<u64>,
+    /// Expert: parallel searches per solve.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -62,8 +74,19 @@ pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
         TaskArg::Coverage => Task::Coverage,
         TaskArg::Exploration => Task::Exploration { sensing_radius: cmd.sensing_radius },
     };
-    let mut controller =
-        build_controller(&cmd.controller, cmd.k, cmd.controller_seed).map_err(anyhow::Error::msg)?;
+    let solver = SolverOptions {
+        threads: cmd.threads,
+        max_iterations: cmd.expert_iterations,
+        ..SolverOptions::default()
+    };
+    let mut controller = build_controller(
+        &cmd.controller,
+        cmd.k,
+        cmd.controller_seed,
+        solver,
+        cmd.time_limit_ms.map(Duration::from_millis),
+    )
+    .map_err(anyhow::Error::msg)?;
     let bar = if cmd.quiet { ProgressBar::hidden() } else { ProgressBar::new(scenarios.len() as u64) };
     bar.set_style(
         ProgressStyle::with_template(

@@ -4,6 +4,7 @@ mod episodes;
 mod eval;
 mod map;
 mod map_source;
+mod plan;
 mod scenarios;
 
 use clap::{Parser, Subcommand};
@@ -22,6 +23,8 @@ enum Command {
     Map(map::MapCmd),
     /// Run a controller on scenarios (from a file or generated) and report checked rewards.
     Eval(eval::EvalCmd),
+    /// Solve the expert routing problem on each scenario and report checked coverage and solve time.
+    Plan(plan::PlanCmd),
     /// Generate scenarios on a map and write them as JSON Lines.
     Scenarios(scenarios::ScenariosCmd),
 }
@@ -31,6 +34,7 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Map(cmd) => map::run(cmd),
         Command::Eval(cmd) => eval::run(cmd),
+        Command::Plan(cmd) => plan::run(cmd),
         Command::Scenarios(cmd) => scenarios::run(cmd),
     }
 }

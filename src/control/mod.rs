@@ -44,6 +44,7 @@ pub trait Controller: Send {
     /// one of its neighbours. Conflicts between robots are resolved by the caller's move rule.
     fn next_waypoints(&mut self, snapshot: &Snapshot) -> Result<Vec<WaypointId>>;
 
-    /// Called at the start of every episode with the episode's seed; stateless controllers ignore it.
-    fn reset(&mut self, _seed: u64) {}
+    /// Called at the start of every episode with its seed and its horizon (moves per robot); stateless
+    /// controllers ignore it.
+    fn reset(&mut self, _seed: u64, _horizon: u32) {}
 }

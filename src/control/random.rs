@@ -34,7 +34,7 @@ impl Controller for RandomController {
             .collect())
     }
 
-    fn reset(&mut self, seed: u64) {
+    fn reset(&mut self, seed: u64, _horizon: u32) {
         self.rng = seeded(seed);
     }
 }

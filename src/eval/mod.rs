@@ -2,10 +2,12 @@
 
 pub mod checker;
 pub mod controllers;
+pub mod plan_checker;
 pub mod runner;
 pub mod stats;
 
 pub use checker::{CheckError, CheckedEpisode, check_episode};
 pub use controllers::{CONTROLLER_NAMES, build_controller};
+pub use plan_checker::{PlanError, check_plan};
 pub use runner::{EpisodeResult, EpisodeTrace, EvalError, EvalReport, evaluate, run_episode};
 pub use stats::Summary;

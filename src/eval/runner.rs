@@ -62,7 +62,7 @@ pub fn run_episode(
 ) -> Result<EpisodeTrace, EvalError> {
     let sim_err = |source| EvalError::Sim { episode: scenario.name.clone(), source };
     let mut sim = Simulator::new(scenario, task).map_err(sim_err)?;
-    controller.reset(seed);
+    controller.reset(seed, scenario.horizon);
     let mut trajectory = vec![sim.positions().to_vec()];
     let mut held_back = 0;
     let mut decision_time = Duration::ZERO;

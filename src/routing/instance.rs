@@ -1,0 +1,116 @@
+//! The routing instance: key waypoints (robot starts, interest), their hop distances and neighbour lists.
+
+use super::Quota;
+use crate::core::snapshot::Snapshot;
+
+/// Longest horizon a plan may have (hop distances are stored in 16 bits).
+pub(crate) const MAX_HORIZON: u16 = 10_000;
+
+/// Marks a pair further apart than the horizon (or disconnected).
+pub(crate) const FAR: u16 = u16::MAX;
+
+/// Keys are dense: `0..robots` are the robots' start waypoints, the rest the interest waypoints that no
+/// robot stands on.
+#[derive(Debug)]
+pub(crate) struct Instance {
+    pub(crate) robots: usize,
+    pub(crate) horizon: u16,
+    /// Snapshot waypoint (dense index) of each key.
+    pub(crate) keys: Vec<u32>,
+    /// Hop distance from each key to every snapshot waypoint, `FAR` beyond the horizon.
+    rows: Vec<u16>,
+    /// Hop distance between keys, `FAR` beyond the horizon.
+    dist: Vec<u16>,
+    /// Per key, the nearest interest keys (and robot starts) within the horizon, nearest first.
+    pub(crate) near: Vec<Vec<u32>>,
+    n_waypoints: usize,
+}
+
+/// How many nearest keys each key remembers: the granularity of insertion and removal.
+const NEAR: usize = 40;
+
+impl Instance {
+    /// Builds the instance; `None` when the quota stopped the distance computation.
+    pub(crate) fn build(snapshot: &Snapshot, horizon: u16, quota: &dyn Quota) -> Option<Self> {
+        let graph = snapshot.graph();
+        let robots = snapshot.num_robots();
+        let mut keys: Vec<u32> = snapshot.robot_waypoints().to_vec();
+        let mut is_start = vec![false; graph.len()];
+        for &w in &keys {
+            is_start[w as usize] = true;
+        }
+        keys.extend((0..graph.len() as u32).filter(|&v| snapshot.is_interest(v) && !is_start[v as usize]));
+        let n = graph.len();
+        let k = keys.len();
+        // Rows are appended one at a time to reserved (untouched) memory, with a quota check between rows,
+        // so stopping is quick even on large instances. A zeroed allocation would not do: once the allocator
+        // reuses heap memory for it, it clears the whole table up front.
+        let mut rows: Vec<u16> = Vec::with_capacity(k * n);
+        let mut dist: Vec<u16> = Vec::with_capacity(k * k);
+        let mut queue = Vec::with_capacity(n);
+        for (ki, &src) in keys.iter().enumerate() {
+            if quota.stop_reason().is_some() {
+                return None;
+            }
+            rows.extend(std::iter::repeat_n(FAR, n));
+            let row = &mut rows[ki * n..(ki + 1) * n];
+            row[src as usize] = 0;
+            queue.clear();
+            queue.push(src);
+            let mut head = 0;
+            while head < queue.len() {
+                let u = queue[head];
+                head += 1;
+                let du = row[u as usize];
+                if du >= horizon {
+                    continue;
+                }
+                for &w in graph.neighbours(u) {
+                    if row[w as usize] == FAR {
+                        row[w as usize] = du + 1;
+                        queue.push(w);
+                    }
+                }
+            }
+            dist.extend(keys.iter().map(|&key| row[key as usize]));
+        }
+        let mut near = Vec::with_capacity(k);
+        let mut order: Vec<u32> = Vec::with_capacity(k);
+        for a in 0..k {
+            if a % 64 == 0 && quota.stop_reason().is_some() {
+                return None;
+            }
+            order.clear();
+            order.extend((0..k as u32).filter(|&b| b as usize != a && dist[a * k + b as usize] != FAR));
+            let take = order.len().min(NEAR);
+            if take < order.len() {
+                order.select_nth_unstable_by_key(take, |&b| (dist[a * k + b as usize], b));
+                order.truncate(take);
+            }
+            order.sort_unstable_by_key(|&b| (dist[a * k + b as usize], b));
+            near.push(order.clone());
+        }
+        Some(Self { robots, horizon, keys, rows, dist, near, n_waypoints: n })
+    }
+
+    /// Number of keys (starts plus interest).
+    pub(crate) fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    /// Number of interest keys.
+    pub(crate) fn num_interest(&self) -> usize {
+        self.keys.len() - self.robots
+    }
+
+    /// Hop distance between keys `a` and `b`, [`FAR`] beyond the horizon.
+    #[inline]
+    pub(crate) fn d(&self, a: u32, b: u32) -> u16 {
+        self.dist[a as usize * self.keys.len() + b as usize]
+    }
+
+    /// Hop distances from key `a` to every snapshot waypoint.
+    pub(crate) fn row(&self, a: u32) -> &[u16] {
+        &self.rows[a as usize * self.n_waypoints..(a as usize + 1) * self.n_waypoints]
+    }
+}

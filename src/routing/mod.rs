@@ -1,0 +1,238 @@
+//! The expert planner: team routing plans that maximise the interest waypoints the walks pass through.
+//!
+//! # Model
+//! Each robot gets a walk of at most `horizon` moves. The solver works on *stops*: every interest waypoint is
+//! a stop of at most one route, and a route's length is the sum of hop distances between its consecutive
+//! stops, starting at the robot's waypoint. An interest waypoint that a walk merely passes through costs
+//! nothing to add as a stop (it lies on a shortest path), so the search finds those itself. Routes are
+//! expanded into walks by choosing, among the shortest paths between stops, the one that passes the most
+//! still-uncovered interest waypoints; leftover moves are spent walking to the nearest uncovered ones.
+//!
+//! # Search
+//! Cheapest-insertion construction, then ruin and recreate: remove strings of stops from routes near a random
+//! waypoint, reinsert the removed and nearby unrouted waypoints at their cheapest feasible positions (only
+//! next to their nearest neighbours), and accept by simulated annealing on (stops, total length).
+//!
+//! # Budgets and determinism
+//! No clock is read here: a [`Quota`] says when to stop (time limit, cancellation) and is polled between
+//! small units of work, including during construction, so the best plan so far is returned quickly. With the
+//! same seed, thread count and iteration budget the plan is the same; a time limit that stops the search
+//! early makes the plan depend on how far it got.
+
+mod instance;
+mod search;
+mod walks;
+
+pub mod controllers;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+pub use controllers::{OpenLoopExpert, QuotaFactory, RecedingHorizonExpert};
+
+use crate::core::rng::derive_seed;
+use crate::core::snapshot::{Snapshot, WaypointId};
+
+/// Result alias for the planner.
+pub type Result<T> = std::result::Result<T, RoutingError>;
+
+/// Why no plan could be made.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RoutingError {
+    /// The request cannot be planned.
+    #[error("invalid {field}: {reason}")]
+    InvalidInput {
+        /// The field at fault.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Why a solve stopped before its iteration budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    /// The time limit fired.
+    TimeLimit,
+    /// The caller cancelled.
+    Cancelled,
+}
+
+/// When to stop. Implementations read clocks or flags; the planner only polls.
+pub trait Quota: Sync {
+    /// `Some` once the solve must stop.
+    fn stop_reason(&self) -> Option<StopReason>;
+}
+
+/// No limit besides the iteration budget.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Unlimited;
+
+impl Quota for Unlimited {
+    fn stop_reason(&self) -> Option<StopReason> {
+        None
+    }
+}
+
+/// A cancellation flag that can be shared with another thread or task.
+#[derive(Debug, Clone, Default)]
+pub struct CancelToken(Arc<AtomicBool>);
+
+impl CancelToken {
+    /// A token that has not fired.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Fires the token.
+    pub fn cancel(&self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+
+    /// True once fired.
+    pub fn is_cancelled(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
+impl Quota for CancelToken {
+    fn stop_reason(&self) -> Option<StopReason> {
+        self.is_cancelled().then_some(StopReason::Cancelled)
+    }
+}
+
+/// How the solver runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SolverOptions {
+    /// Seed of the search.
+    pub seed: u64,
+    /// Independent searches run in parallel (different derived seeds); the best plan wins.
+    pub threads: usize,
+    /// Ruin-and-recreate iterations per search; `None` scales with the instance.
+    pub max_iterations: Option<u64>,
+}
+
+impl Default for SolverOptions {
+    fn default() -> Self {
+        Self { seed: 0, threads: 1, max_iterations: None }
+    }
+}
+
+/// How a solve ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolveStatus {
+    /// The iteration budget was used up.
+    Completed,
+    /// The time limit fired; the plan is the best found by then.
+    TimeLimit,
+    /// The caller cancelled; the plan is the best found by then.
+    Cancelled,
+}
+
+/// Progress of a running solve, reported whenever the best plan improves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Progress {
+    /// Interest waypoints routed as stops in the best plan so far (the walks may cover more).
+    pub best_stops: usize,
+    /// Iterations done by the reporting search.
+    pub iterations: u64,
+    /// Index of the reporting search (thread).
+    pub search: usize,
+}
+
+/// A team plan.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Plan {
+    /// One walk per robot in snapshot order, as waypoint ids; `walks[i][0]` is robot i's waypoint and each
+    /// later entry is a neighbour of the one before (at most `horizon` moves).
+    pub walks: Vec<Vec<WaypointId>>,
+    /// Distinct interest waypoints the walks pass through, start waypoints included.
+    pub covered: usize,
+    /// `min(interest waypoints, robots x horizon + robots on interest waypoints)`.
+    pub upper_bound: usize,
+    /// How the solve ended.
+    pub status: SolveStatus,
+    /// Iterations summed over the searches.
+    pub iterations: u64,
+}
+
+/// Plans walks of at most `horizon` moves for every robot of `snapshot`.
+///
+/// A snapshot without interest waypoints gives walks that stay put (status completed). `progress` is called
+/// from the solver threads whenever a search improves its best plan.
+pub fn solve(
+    snapshot: &Snapshot,
+    horizon: u32,
+    options: &SolverOptions,
+    quota: &dyn Quota,
+    progress: &(dyn Fn(&Progress) + Sync),
+) -> Result<Plan> {
+    if horizon == 0 {
+        return Err(RoutingError::InvalidInput {
+            field: "horizon".into(),
+            reason: "must be at least 1 move".into(),
+        });
+    }
+    if horizon > u32::from(instance::MAX_HORIZON) {
+        return Err(RoutingError::InvalidInput {
+            field: "horizon".into(),
+            reason: format!("at most {} moves", instance::MAX_HORIZON),
+        });
+    }
+    if options.threads == 0 {
+        return Err(RoutingError::InvalidInput {
+            field: "threads".into(),
+            reason: "must be at least 1".into(),
+        });
+    }
+    let n_interest = snapshot.interest_flags().iter().filter(|&&f| f).count();
+    let on_interest = snapshot.robot_waypoints().iter().filter(|&&w| snapshot.is_interest(w)).count();
+    let upper_bound = n_interest.min(snapshot.num_robots() * horizon as usize + on_interest);
+    let Some(inst) = instance::Instance::build(snapshot, horizon as u16, quota) else {
+        // Stopped while computing distances: every robot stays.
+        let walks = snapshot.robot_waypoints().iter().map(|&w| vec![snapshot.id(w)]).collect();
+        let status = status_of(quota.stop_reason());
+        return Ok(Plan { walks, covered: on_interest, upper_bound, status, iterations: 0 });
+    };
+    let budget = options.max_iterations.unwrap_or_else(|| default_iterations(&inst));
+    let threads = options.threads.min(8);
+    let results: Vec<search::SearchResult> = if threads == 1 {
+        vec![search::run(&inst, options.seed, budget, 0, quota, progress)]
+    } else {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..threads)
+                .map(|t| {
+                    let inst = &inst;
+                    let seed = derive_seed(options.seed, t as u64);
+                    scope.spawn(move || search::run(inst, seed, budget, t, quota, progress))
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("search thread panicked")).collect()
+        })
+    };
+    let iterations = results.iter().map(|r| r.iterations).sum();
+    let stop = results.iter().find_map(|r| r.stopped);
+    // The best by (stops, shorter total), the lowest search index on ties: deterministic.
+    let best = results
+        .into_iter()
+        .enumerate()
+        .max_by_key(|(i, r)| (r.stops, std::cmp::Reverse(r.total_length), std::cmp::Reverse(*i)))
+        .map(|(_, r)| r)
+        .expect("at least one search");
+    let (walks, covered) = walks::expand(&inst, snapshot, &best.routes);
+    Ok(Plan { walks, covered, upper_bound, status: status_of(stop), iterations })
+}
+
+fn status_of(stop: Option<StopReason>) -> SolveStatus {
+    match stop {
+        None => SolveStatus::Completed,
+        Some(StopReason::TimeLimit) => SolveStatus::TimeLimit,
+        Some(StopReason::Cancelled) => SolveStatus::Cancelled,
+    }
+}
+
+/// Iterations that reach a good plan on the benchmark sizes without wasting time on small ones.
+fn default_iterations(inst: &instance::Instance) -> u64 {
+    (inst.num_interest() as u64 * 20).clamp(1_000, 1_000_000)
+}

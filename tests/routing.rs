@@ -1,0 +1,220 @@
+//! The expert planner: valid plans on random graphs, determinism, budgets, cancellation, bad input, and its
+//! quality against the baselines on the benchmark scenarios (deterministic iteration budgets, no timing).
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Duration;
+
+use covplan::clock::Deadline;
+use covplan::control::Greedy;
+use covplan::core::graph::WaypointGraph;
+use covplan::core::scenario::parse_scenarios;
+use covplan::core::sim::{EpisodeOptions, generate_scenario};
+use covplan::core::{RobotState, Scenario, Simulator, Snapshot, Task, WaypointState};
+use covplan::eval::{check_episode, check_plan, run_episode};
+use covplan::routing::{
+    CancelToken, OpenLoopExpert, RecedingHorizonExpert, SolveStatus, SolverOptions, Unlimited, solve,
+};
+use proptest::prelude::*;
+
+fn bench_scenarios(set: &str, count: usize) -> Vec<Scenario> {
+    let path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../shared/bench/scenarios/{set}.jsonl"));
+    let text =
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    let lines: Vec<&str> = text.lines().take(count).collect();
+    parse_scenarios(&lines.join("\n"), set).unwrap()
+}
+
+fn snapshot_of(scenario: &Scenario) -> Snapshot {
+    Simulator::new(scenario, Task::Coverage).unwrap().snapshot()
+}
+
+fn options(seed: u64, threads: usize, iterations: u64) -> SolverOptions {
+    SolverOptions { seed, threads, max_iterations: Some(iterations) }
+}
+
+fn grid_graph(w: u32, h: u32, cut: impl Fn(u32, u32) -> bool) -> WaypointGraph {
+    let positions = (0..w * h).map(|i| [f64::from(i % w) * 5.0, f64::from(i / w) * 5.0]).collect();
+    let mut edges = Vec::new();
+    for i in 0..w * h {
+        if i % w + 1 < w && !cut(i, i + 1) {
+            edges.push((i, i + 1));
+        }
+        if i + w < w * h && !cut(i, i + w) {
+            edges.push((i, i + w));
+        }
+    }
+    WaypointGraph::new(positions, &edges).unwrap()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    /// Every plan is valid for the checker, within the horizon, and its coverage is what the checker counts.
+    #[test]
+    fn plans_are_valid(w in 2u32..10, h in 2u32..10, robots in 1usize..6, horizon in 1u32..25, seed in any::<u64>(), cut_mod in 3u32..9) {
+        let graph = grid_graph(w, h, |a, b| (a * 7 + b * 13) % cut_mod == 0);
+        let opts = EpisodeOptions { robots, horizon, ..EpisodeOptions::default() };
+        let Ok(scenario) = generate_scenario(&graph, &opts, seed, "p".into(), "prop".into()) else { return Ok(()) };
+        let snapshot = snapshot_of(&scenario);
+        for threads in [1, 2] {
+            let plan = solve(&snapshot, horizon, &options(seed, threads, 300), &Unlimited, &|_| {}).unwrap();
+            prop_assert_eq!(plan.status, SolveStatus::Completed);
+            let covered = check_plan(&snapshot, horizon, &plan.walks).unwrap();
+            prop_assert_eq!(covered, plan.covered);
+            prop_assert!(plan.covered <= plan.upper_bound);
+        }
+    }
+}
+
+#[test]
+fn same_seed_and_threads_give_the_same_plan() {
+    for scenario in bench_scenarios("arl-sub-4r", 3).iter().chain(&bench_scenarios("arl-full-10r", 1)) {
+        let snapshot = snapshot_of(scenario);
+        for threads in [1, 2] {
+            let a =
+                solve(&snapshot, scenario.horizon, &options(7, threads, 1500), &Unlimited, &|_| {}).unwrap();
+            let b =
+                solve(&snapshot, scenario.horizon, &options(7, threads, 1500), &Unlimited, &|_| {}).unwrap();
+            assert_eq!(a, b, "{} with {threads} threads", scenario.name);
+        }
+    }
+}
+
+#[test]
+fn plans_beat_greedy_and_the_reference_on_benchmark_scenarios() {
+    // A fixed iteration budget makes this deterministic; the solve-time figures live in `covplan plan`.
+    let scenarios = bench_scenarios("arl-sub-4r", 20);
+    let mut planned = 0;
+    let mut executed = 0;
+    let mut greedy = 0;
+    for (i, scenario) in scenarios.iter().enumerate() {
+        let snapshot = snapshot_of(scenario);
+        let plan = solve(&snapshot, scenario.horizon, &options(1, 1, 1000), &Unlimited, &|_| {}).unwrap();
+        planned += check_plan(&snapshot, scenario.horizon, &plan.walks).unwrap();
+        let mut expert = OpenLoopExpert::new(options(1, 1, 1000));
+        let trace = run_episode(scenario, Task::Coverage, &mut expert, i as u64).unwrap();
+        executed += check_episode(scenario, Task::Coverage, &trace.trajectory).unwrap().reward as usize;
+        greedy += run_episode(scenario, Task::Coverage, &mut Greedy::new(None), 0).unwrap().simulated_reward
+            as usize;
+    }
+    let n = scenarios.len() as f64;
+    let (planned, executed, greedy) = (planned as f64 / n, executed as f64 / n, greedy as f64 / n);
+    // OR-Tools planned 91.02 and executed 90.97 on the whole set (shared/bench/README.md).
+    assert!(planned >= 91.0, "planned {planned}");
+    assert!(executed >= 90.0, "executed {executed}");
+    assert!(executed > greedy + 10.0, "executed {executed}, greedy {greedy}");
+}
+
+#[test]
+fn receding_horizon_expert_runs_and_is_checked() {
+    let scenario = &bench_scenarios("arl-sub-4r", 1)[0];
+    let mut expert = RecedingHorizonExpert::new(5, options(3, 1, 200));
+    for task in [Task::Coverage, Task::exploration()] {
+        let trace = run_episode(scenario, task, &mut expert, 0).unwrap();
+        let checked = check_episode(scenario, task, &trace.trajectory).unwrap();
+        assert_eq!(checked.reward, trace.simulated_reward);
+        assert!(checked.reward > 30, "{task:?}: {}", checked.reward);
+    }
+}
+
+#[test]
+fn budgets_and_cancellation_return_valid_plans() {
+    let scenario = &bench_scenarios("arl-full-10r", 1)[0];
+    let snapshot = snapshot_of(scenario);
+    let huge = options(0, 2, u64::MAX);
+
+    let token = CancelToken::new();
+    token.cancel();
+    let plan = solve(&snapshot, 49, &huge, &token, &|_| {}).unwrap();
+    assert_eq!(plan.status, SolveStatus::Cancelled);
+    check_plan(&snapshot, 49, &plan.walks).unwrap();
+
+    let deadline = Deadline::new(Some(Duration::from_millis(50)));
+    let plan = solve(&snapshot, 49, &huge, &deadline, &|_| {}).unwrap();
+    // How far the search got depends on the machine; the plan must be valid whatever it holds.
+    assert_eq!(plan.status, SolveStatus::TimeLimit);
+    assert_eq!(check_plan(&snapshot, 49, &plan.walks).unwrap(), plan.covered);
+
+    // Cancelled from another thread while the search runs.
+    let token = CancelToken::new();
+    let plan = std::thread::scope(|s| {
+        let t = token.clone();
+        s.spawn(move || {
+            std::thread::sleep(Duration::from_millis(30));
+            t.cancel();
+        });
+        solve(&snapshot, 49, &huge, &token, &|_| {}).unwrap()
+    });
+    assert_eq!(plan.status, SolveStatus::Cancelled);
+    assert_eq!(check_plan(&snapshot, 49, &plan.walks).unwrap(), plan.covered);
+}
+
+#[test]
+fn progress_reports_improvements() {
+    let scenario = &bench_scenarios("arl-sub-4r", 1)[0];
+    let snapshot = snapshot_of(scenario);
+    let seen = Mutex::new(Vec::new());
+    let plan =
+        solve(&snapshot, 49, &options(0, 1, 800), &Unlimited, &|p| seen.lock().unwrap().push(p.best_stops))
+            .unwrap();
+    let seen = seen.into_inner().unwrap();
+    assert!(!seen.is_empty());
+    assert!(seen.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+    assert!(plan.covered >= *seen.last().unwrap());
+}
+
+fn tiny_snapshot(interest: &[u64], robots: &[(u64, u64)], edges: &[(u64, u64)]) -> Snapshot {
+    let waypoints: Vec<WaypointState> = (0..6)
+        .map(|id| WaypointState {
+            id,
+            position: [id as f64 * 5.0, 0.0],
+            interest: interest.contains(&id),
+            frontier: false,
+        })
+        .collect();
+    let robots: Vec<RobotState> = robots.iter().map(|&(id, waypoint)| RobotState { id, waypoint }).collect();
+    Snapshot::new(&waypoints, edges, &robots).unwrap()
+}
+
+#[test]
+fn bad_and_degenerate_input() {
+    let line = [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5)];
+    let snap = tiny_snapshot(&[5], &[(1, 0)], &line);
+    let err = solve(&snap, 0, &SolverOptions::default(), &Unlimited, &|_| {}).unwrap_err();
+    assert!(err.to_string().contains("horizon"), "{err}");
+    let err = solve(&snap, 20_000, &SolverOptions::default(), &Unlimited, &|_| {}).unwrap_err();
+    assert!(err.to_string().contains("horizon"), "{err}");
+    let err = solve(&snap, 3, &SolverOptions { threads: 0, ..SolverOptions::default() }, &Unlimited, &|_| {})
+        .unwrap_err();
+    assert!(err.to_string().contains("threads"), "{err}");
+
+    // No interest: everyone stays, status completed.
+    let none = tiny_snapshot(&[], &[(1, 0), (2, 3)], &line);
+    let plan = solve(&none, 5, &SolverOptions::default(), &Unlimited, &|_| {}).unwrap();
+    assert_eq!(plan.walks, vec![vec![0], vec![3]]);
+    assert_eq!((plan.covered, plan.upper_bound, plan.status), (0, 0, SolveStatus::Completed));
+
+    // Disconnected graph: each robot plans within its own component; unreachable interest stays uncovered.
+    let split = tiny_snapshot(&[2, 4, 5], &[(1, 0)], &[(0, 1), (1, 2), (3, 4), (4, 5)]);
+    let plan = solve(&split, 10, &SolverOptions::default(), &Unlimited, &|_| {}).unwrap();
+    assert_eq!(plan.walks, vec![vec![0, 1, 2]]);
+    assert_eq!(plan.covered, 1);
+
+    // A robot standing on an interest waypoint covers it; a horizon too short for the rest.
+    let on = tiny_snapshot(&[0, 5], &[(9, 0)], &line);
+    let plan = solve(&on, 2, &SolverOptions::default(), &Unlimited, &|_| {}).unwrap();
+    assert_eq!(plan.covered, 1);
+    assert_eq!(check_plan(&on, 2, &plan.walks).unwrap(), 1);
+
+    // Robots on unknown or shared waypoints and empty teams are rejected when the snapshot is built.
+    let wps = [WaypointState { id: 0, position: [0.0, 0.0], interest: true, frontier: false }];
+    assert!(Snapshot::new(&wps, &[], &[RobotState { id: 0, waypoint: 7 }]).is_err());
+    assert!(Snapshot::new(&wps, &[], &[]).is_err());
+
+    // The plan checker rejects broken walks.
+    assert!(check_plan(&snap, 3, &[vec![0, 2]]).unwrap_err().to_string().contains("not an edge"));
+    assert!(check_plan(&snap, 1, &[vec![0, 1, 2]]).unwrap_err().to_string().contains("horizon"));
+    assert!(check_plan(&snap, 3, &[vec![1]]).unwrap_err().to_string().contains("starts at"));
+}
