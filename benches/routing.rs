@@ -1,0 +1,58 @@
+//! Expert planner benchmark: solve time and planned coverage of the solver variants on benchmark scenarios.
+//!
+//! Run with `cargo bench --bench routing`. The candidates are construction only (no local search) and ruin
+//! and recreate with growing iteration budgets, on one and two threads; the coverage of each candidate is
+//! printed before its timing. Reads `../shared/bench/scenarios`.
+
+use std::hint::black_box;
+use std::path::PathBuf;
+
+use covplan::core::scenario::parse_scenarios;
+use covplan::core::{Simulator, Snapshot, Task};
+use covplan::routing::{SolverOptions, Unlimited, solve};
+use criterion::{Criterion, criterion_group, criterion_main};
+
+fn snapshots(set: &str, count: usize) -> Vec<(Snapshot, u32)> {
+    let path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../shared/bench/scenarios/{set}.jsonl"));
+    let text =
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    let lines: Vec<&str> = text.lines().take(count).collect();
+    parse_scenarios(&lines.join("\n"), set)
+        .expect("benchmark scenarios parse")
+        .iter()
+        .map(|s| (Simulator::new(s, Task::Coverage).expect("scenario").snapshot(), s.horizon))
+        .collect()
+}
+
+fn bench_routing(c: &mut Criterion) {
+    for (set, count, budgets) in
+        [("arl-sub-4r", 10, &[0u64, 500, 2_000, 10_000][..]), ("arl-full-10r", 2, &[0, 2_000, 12_000][..])]
+    {
+        let cases = snapshots(set, count);
+        let mut group = c.benchmark_group(format!("plan-{set}"));
+        group.sample_size(10);
+        for &iterations in budgets {
+            for threads in [1, 2] {
+                let options = SolverOptions { seed: 0, threads, max_iterations: Some(iterations) };
+                let covered: usize = cases
+                    .iter()
+                    .map(|(snap, h)| solve(snap, *h, &options, &Unlimited, &|_| {}).expect("plan").covered)
+                    .sum();
+                let label = format!("iterations={iterations}/threads={threads}");
+                eprintln!("{set} {label}: mean planned coverage {:.2}", covered as f64 / cases.len() as f64);
+                group.bench_function(label, |b| {
+                    b.iter(|| {
+                        for (snap, h) in &cases {
+                            black_box(solve(snap, *h, &options, &Unlimited, &|_| {}).expect("plan").covered);
+                        }
+                    })
+                });
+            }
+        }
+        group.finish();
+    }
+}
+
+criterion_group!(benches, bench_routing);
+criterion_main!(benches);
