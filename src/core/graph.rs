@@ -3,8 +3,6 @@
 //! Waypoints are dense indices `0..n`. Neighbour lists are sorted ascending, so every "lowest id"
 //! tie-break in the controllers is a plain scan in order.
 
-use std::collections::VecDeque;
-
 use super::error::{CoreError, Result};
 
 /// Marks an unreachable waypoint in hop-distance arrays.
@@ -150,23 +148,41 @@ impl WaypointGraph {
     /// Waypoints further away, or unreachable, get [`UNREACHABLE`].
     pub fn hop_distances(&self, source: u32, max_hops: Option<u32>) -> Vec<u32> {
         let mut dist = vec![UNREACHABLE; self.len()];
-        let mut queue = VecDeque::new();
-        dist[source as usize] = 0;
-        queue.push_back(source);
-        let limit = max_hops.unwrap_or(UNREACHABLE - 1);
-        while let Some(u) = queue.pop_front() {
-            let du = dist[u as usize];
-            if du >= limit {
+        self.bfs_fill(source, max_hops.unwrap_or(UNREACHABLE - 1), &mut dist, &mut Vec::new());
+        dist
+    }
+
+    /// The breadth-first search every hop-distance table here is made with. `dist` must hold
+    /// [`HopCount::UNREACHED`] everywhere; on return it holds the hop count of every waypoint within
+    /// `max_hops` of `source`. `queue` is scratch space. Returns the largest hop count reached.
+    pub fn bfs_fill<D: HopCount>(
+        &self,
+        source: u32,
+        max_hops: u32,
+        dist: &mut [D],
+        queue: &mut Vec<u32>,
+    ) -> u32 {
+        dist[source as usize] = D::from_hops(0);
+        queue.clear();
+        queue.push(source);
+        let mut head = 0;
+        let mut deepest = 0;
+        while head < queue.len() {
+            let u = queue[head];
+            head += 1;
+            let du = dist[u as usize].hops();
+            deepest = deepest.max(du);
+            if du >= max_hops {
                 continue;
             }
             for &w in self.neighbours(u) {
-                if dist[w as usize] == UNREACHABLE {
-                    dist[w as usize] = du + 1;
-                    queue.push_back(w);
+                if dist[w as usize] == D::UNREACHED {
+                    dist[w as usize] = D::from_hops(du + 1);
+                    queue.push(w);
                 }
             }
         }
-        dist
+        deepest
     }
 
     /// Hop distance between every pair of waypoints, computed on demand (n breadth-first searches).
@@ -175,23 +191,7 @@ impl WaypointGraph {
         let mut data = vec![UNREACHABLE_U16; n * n];
         let mut queue = Vec::with_capacity(n);
         for s in 0..n {
-            let row = &mut data[s * n..(s + 1) * n];
-            row[s] = 0;
-            queue.clear();
-            queue.push(s as u32);
-            let mut head = 0;
-            while head < queue.len() {
-                let u = queue[head];
-                head += 1;
-                let du = row[u as usize];
-                for &w in self.neighbours(u) {
-                    if row[w as usize] == UNREACHABLE_U16 {
-                        // Hop counts above u16::MAX - 1 cannot occur below 65535 waypoints; saturate beyond.
-                        row[w as usize] = du.saturating_add(1).min(UNREACHABLE_U16 - 1);
-                        queue.push(w);
-                    }
-                }
-            }
+            self.bfs_fill(s as u32, u32::MAX, &mut data[s * n..(s + 1) * n], &mut queue);
         }
         AllPairsHops { n, data }
     }
@@ -260,29 +260,15 @@ impl WaypointGraph {
 
     /// The largest finite hop distance between two waypoints of one component (0 for an empty graph).
     pub fn diameter(&self) -> u32 {
-        let mut best = 0;
         let mut dist = vec![UNREACHABLE; self.len()];
         let mut queue = Vec::with_capacity(self.len());
-        for s in 0..self.len() as u32 {
-            dist.fill(UNREACHABLE);
-            dist[s as usize] = 0;
-            queue.clear();
-            queue.push(s);
-            let mut head = 0;
-            while head < queue.len() {
-                let u = queue[head];
-                head += 1;
-                let du = dist[u as usize];
-                best = best.max(du);
-                for &w in self.neighbours(u) {
-                    if dist[w as usize] == UNREACHABLE {
-                        dist[w as usize] = du + 1;
-                        queue.push(w);
-                    }
-                }
-            }
-        }
-        best
+        (0..self.len() as u32)
+            .map(|s| {
+                dist.fill(UNREACHABLE);
+                self.bfs_fill(s, UNREACHABLE - 1, &mut dist, &mut queue)
+            })
+            .max()
+            .unwrap_or(0)
     }
 
     /// Axis-aligned bounding box `([min_x, min_y], [max_x, max_y])`, or `None` when empty.
@@ -297,6 +283,36 @@ impl WaypointGraph {
 /// Euclidean distance between two points.
 pub fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// An integer type that hop-distance tables are stored in.
+pub trait HopCount: Copy + PartialEq {
+    /// The "not reached" marker.
+    const UNREACHED: Self;
+    /// `hops` in this type, saturating just below [`HopCount::UNREACHED`].
+    fn from_hops(hops: u32) -> Self;
+    /// The hop count held.
+    fn hops(self) -> u32;
+}
+
+impl HopCount for u32 {
+    const UNREACHED: Self = UNREACHABLE;
+    fn from_hops(hops: u32) -> Self {
+        hops.min(UNREACHABLE - 1)
+    }
+    fn hops(self) -> u32 {
+        self
+    }
+}
+
+impl HopCount for u16 {
+    const UNREACHED: Self = UNREACHABLE_U16;
+    fn from_hops(hops: u32) -> Self {
+        hops.min(u32::from(UNREACHABLE_U16 - 1)) as u16
+    }
+    fn hops(self) -> u32 {
+        u32::from(self)
+    }
 }
 
 /// All-pairs hop distances, two bytes per pair.

@@ -7,7 +7,7 @@ use crate::core::snapshot::Snapshot;
 pub(crate) const MAX_HORIZON: u16 = 10_000;
 
 /// Marks a pair further apart than the horizon (or disconnected).
-pub(crate) const FAR: u16 = u16::MAX;
+pub(crate) const FAR: u16 = crate::core::graph::UNREACHABLE_U16;
 
 /// Keys are dense: `0..robots` are the robots' start waypoints, the rest the interest waypoints that no
 /// robot stands on.
@@ -54,24 +54,7 @@ impl Instance {
             }
             rows.extend(std::iter::repeat_n(FAR, n));
             let row = &mut rows[ki * n..(ki + 1) * n];
-            row[src as usize] = 0;
-            queue.clear();
-            queue.push(src);
-            let mut head = 0;
-            while head < queue.len() {
-                let u = queue[head];
-                head += 1;
-                let du = row[u as usize];
-                if du >= horizon {
-                    continue;
-                }
-                for &w in graph.neighbours(u) {
-                    if row[w as usize] == FAR {
-                        row[w as usize] = du + 1;
-                        queue.push(w);
-                    }
-                }
-            }
+            graph.bfs_fill(src, u32::from(horizon), row, &mut queue);
             dist.extend(keys.iter().map(|&key| row[key as usize]));
         }
         let mut near = Vec::with_capacity(k);
