@@ -4,6 +4,7 @@
 //! - [`core`]: waypoint graphs, map sources, scenarios, snapshots, the task simulator. Pure, no I/O.
 //! - [`control`]: the [`control::Controller`] trait and the simple controllers (greedy, random).
 //! - [`routing`]: the expert planner (team routing plans) and the expert controllers.
+//! - [`gnn`]: the learned policy (observation graphs, the two GNN architectures, weights, controller).
 //! - [`clock`]: wall-clock deadlines for the planner.
 //! - [`eval`]: runs controllers on scenarios and checks every episode and plan independently.
 //! - `cli` (in the binary): argument parsing, file I/O, progress bars.
@@ -29,4 +30,5 @@ pub mod clock;
 pub mod control;
 pub mod core;
 pub mod eval;
+pub mod gnn;
 pub mod routing;

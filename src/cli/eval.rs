@@ -6,7 +6,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use covplan::core::sim::{DEFAULT_SENSING_RADIUS, Task};
-use covplan::eval::{CONTROLLER_NAMES, build_controller, evaluate};
+use covplan::eval::{CONTROLLER_NAMES, ControllerSpec, build_controller, evaluate};
 use covplan::routing::SolverOptions;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -48,6 +48,9 @@ pub(crate) struct EvalCmd {
     /// Expert: ruin-and-recreate iterations per solve (default: scaled to the instance).
     #[arg(long)]
     expert_iterations: Option<u64>,
+    /// GNN: model directory holding `config.json` and `model.safetensors`.
+    #[arg(long)]
+    model: Option<PathBuf>,
     /// Expert: time limit per solve in milliseconds (the best plan found by then is used).
     #[arg(long)]
     time_limit_ms: Option<u64>,
@@ -74,19 +77,19 @@ pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
         TaskArg::Coverage => Task::Coverage,
         TaskArg::Exploration => Task::Exploration { sensing_radius: cmd.sensing_radius },
     };
-    let solver = SolverOptions {
-        threads: cmd.threads,
-        max_iterations: cmd.expert_iterations,
-        ..SolverOptions::default()
+    let spec = ControllerSpec {
+        name: cmd.controller.clone(),
+        k: cmd.k,
+        seed: cmd.controller_seed,
+        solver: SolverOptions {
+            threads: cmd.threads,
+            max_iterations: cmd.expert_iterations,
+            ..SolverOptions::default()
+        },
+        time_limit: cmd.time_limit_ms.map(Duration::from_millis),
+        model: cmd.model.clone(),
     };
-    let mut controller = build_controller(
-        &cmd.controller,
-        cmd.k,
-        cmd.controller_seed,
-        solver,
-        cmd.time_limit_ms.map(Duration::from_millis),
-    )
-    .map_err(anyhow::Error::msg)?;
+    let mut controller = build_controller(&spec).map_err(anyhow::Error::msg)?;
     let bar = if cmd.quiet { ProgressBar::hidden() } else { ProgressBar::new(scenarios.len() as u64) };
     bar.set_style(
         ProgressStyle::with_template(

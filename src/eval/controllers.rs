@@ -1,30 +1,50 @@
 //! The controller registry: turns a name and options into a controller, for the CLI and the experiments.
 
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
 use crate::clock::Deadline;
 use crate::control::{Controller, Greedy, RandomController};
+use crate::gnn::{GnnController, load_model_dir};
 use crate::routing::{OpenLoopExpert, Quota, QuotaFactory, RecedingHorizonExpert, SolverOptions};
 
 /// Names accepted by [`build_controller`].
-pub const CONTROLLER_NAMES: &[&str] = &["greedy", "greedy-claim", "random", "expert", "expert-open-loop"];
+pub const CONTROLLER_NAMES: &[&str] =
+    &["greedy", "greedy-claim", "random", "expert", "expert-open-loop", "gnn"];
 
-/// Builds the controller `name` with receptive field `k` (greedy: search radius, None = unlimited;
-/// expert: lookahead H, default 19) and `seed`. `solver` sets the expert's search and `time_limit` bounds
-/// each of its solves.
-pub fn build_controller(
-    name: &str,
-    k: Option<u32>,
-    seed: u64,
-    solver: SolverOptions,
-    time_limit: Option<Duration>,
-) -> Result<Box<dyn Controller>, String> {
-    let solver = SolverOptions { seed, ..solver };
-    let quota: Option<QuotaFactory> = time_limit.map(|limit| {
+/// What to build: a controller name and its options.
+#[derive(Debug, Clone, Default)]
+pub struct ControllerSpec {
+    /// One of [`CONTROLLER_NAMES`].
+    pub name: String,
+    /// Greedy: search radius in hops (None = unlimited). Expert: lookahead H (default 19).
+    pub k: Option<u32>,
+    /// Seed of randomised controllers and of the expert's search.
+    pub seed: u64,
+    /// The expert's search options (its seed is replaced by `seed`).
+    pub solver: SolverOptions,
+    /// Bounds each expert solve.
+    pub time_limit: Option<Duration>,
+    /// GNN: the model directory (`config.json`, `model.safetensors`).
+    pub model: Option<PathBuf>,
+}
+
+/// Builds the controller `spec` names.
+pub fn build_controller(spec: &ControllerSpec) -> Result<Box<dyn Controller>, String> {
+    let (k, seed) = (spec.k, spec.seed);
+    let solver = SolverOptions { seed, ..spec.solver };
+    let quota: Option<QuotaFactory> = spec.time_limit.map(|limit| {
         Arc::new(move || Box::new(Deadline::new(Some(limit))) as Box<dyn Quota>) as QuotaFactory
     });
-    match name {
+    match spec.name.as_str() {
+        "gnn" => {
+            let Some(dir) = &spec.model else {
+                return Err("the gnn controller needs a model directory (--model DIR)".to_string());
+            };
+            let policy = load_model_dir(dir).map_err(|e| e.to_string())?;
+            Ok(Box::new(GnnController::new(format!("gnn({})", dir.display()), policy)))
+        }
         "expert" => {
             let expert =
                 RecedingHorizonExpert::new(k.unwrap_or(RecedingHorizonExpert::DEFAULT_LOOKAHEAD), solver);

@@ -7,7 +7,7 @@ pub mod runner;
 pub mod stats;
 
 pub use checker::{CheckError, CheckedEpisode, check_episode};
-pub use controllers::{CONTROLLER_NAMES, build_controller};
+pub use controllers::{CONTROLLER_NAMES, ControllerSpec, build_controller};
 pub use plan_checker::{PlanError, check_plan};
 pub use runner::{EpisodeResult, EpisodeTrace, EvalError, EvalReport, evaluate, run_episode};
 pub use stats::Summary;

@@ -1,0 +1,139 @@
+//! Model configuration (`config.json`) and the parameter layout it implies.
+
+use serde::{Deserialize, Serialize};
+
+use super::features::{EDGE_FEATURES, NODE_FEATURES};
+
+/// The two architectures of the paper (reference 5.1 and 5.2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Architecture {
+    /// Aggregation GNN: a weightless mean-of-senders core between shared decoders.
+    Linear,
+    /// Non-linear aggregation: a learned graph-network core (edge then node update), shared across steps.
+    NonLinear,
+}
+
+/// A model's shape. Weights are named after the modules (`encoder.node.0.weight`, ...).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GnnConfig {
+    /// Which architecture.
+    pub architecture: Architecture,
+    /// Receptive field: message-passing steps.
+    pub k: usize,
+    /// Latent width (16 in the paper).
+    #[serde(default = "default_latent")]
+    pub latent: usize,
+    /// Layers per MLP (3 in the paper).
+    #[serde(default = "default_mlp_layers")]
+    pub mlp_layers: usize,
+    /// Node feature width; must be 4.
+    #[serde(default = "default_node_features")]
+    pub node_features: usize,
+    /// Edge feature width; must be 1.
+    #[serde(default = "default_edge_features")]
+    pub edge_features: usize,
+}
+
+fn default_latent() -> usize {
+    16
+}
+fn default_mlp_layers() -> usize {
+    3
+}
+fn default_node_features() -> usize {
+    NODE_FEATURES
+}
+fn default_edge_features() -> usize {
+    EDGE_FEATURES
+}
+
+impl GnnConfig {
+    /// The paper's setting for `architecture` with receptive field `k`.
+    pub fn paper(architecture: Architecture, k: usize) -> Self {
+        Self {
+            architecture,
+            k,
+            latent: default_latent(),
+            mlp_layers: default_mlp_layers(),
+            node_features: NODE_FEATURES,
+            edge_features: EDGE_FEATURES,
+        }
+    }
+
+    /// Checks the values a model can be built from.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.node_features != NODE_FEATURES || self.edge_features != EDGE_FEATURES {
+            return Err(format!(
+                "node_features/edge_features must be {NODE_FEATURES}/{EDGE_FEATURES}, got {}/{}",
+                self.node_features, self.edge_features
+            ));
+        }
+        if !(1..=256).contains(&self.latent) {
+            return Err(format!("latent must be 1..=256, got {}", self.latent));
+        }
+        if !(1..=8).contains(&self.mlp_layers) {
+            return Err(format!("mlp_layers must be 1..=8, got {}", self.mlp_layers));
+        }
+        if !(1..=64).contains(&self.k) {
+            return Err(format!("k must be 1..=64, got {}", self.k));
+        }
+        Ok(())
+    }
+
+    /// Whether MLPs end with a ReLU (the linear architecture's do, reference 5.1).
+    pub fn activate_final(&self) -> bool {
+        self.architecture == Architecture::Linear
+    }
+
+    /// The MLPs of the model as `(name, input width)`; each has `mlp_layers` layers of width `latent`.
+    pub fn mlps(&self) -> Vec<(&'static str, usize)> {
+        let l = self.latent;
+        let mut out = vec![("encoder.edge", self.edge_features), ("encoder.node", self.node_features)];
+        if self.architecture == Architecture::NonLinear {
+            out.push(("core.edge", 3 * l));
+            out.push(("core.node", 2 * l));
+        }
+        out.push(("decoder.edge", l));
+        out
+    }
+
+    /// Every weight tensor with its shape, in a fixed order.
+    pub fn parameters(&self) -> Vec<(String, Vec<usize>)> {
+        let mut out = Vec::new();
+        for (name, input) in self.mlps() {
+            for layer in 0..self.mlp_layers {
+                let fan_in = if layer == 0 { input } else { self.latent };
+                out.push((format!("{name}.{layer}.weight"), vec![self.latent, fan_in]));
+                out.push((format!("{name}.{layer}.bias"), vec![self.latent]));
+            }
+        }
+        out.push(("output.weight".to_string(), vec![1, self.latent * (self.k + 1)]));
+        out.push(("output.bias".to_string(), vec![1]));
+        out
+    }
+
+    /// Total number of weights.
+    pub fn parameter_count(&self) -> usize {
+        self.parameters().iter().map(|(_, s)| s.iter().product::<usize>()).sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parameter_counts() {
+        // Encoders, decoder and core as in reference 5.4 (edge logits only: no globals, no value head).
+        let nl = GnnConfig::paper(Architecture::NonLinear, 19);
+        let enc = (16 + 16 + 272 + 272) + (4 * 16 + 16 + 272 + 272);
+        let core = (48 * 16 + 16 + 544) + (32 * 16 + 16 + 544);
+        assert_eq!(nl.parameter_count(), enc + core + 816 + 16 * 20 + 1);
+        let lin = GnnConfig::paper(Architecture::Linear, 19);
+        assert_eq!(lin.parameter_count(), enc + 816 + 16 * 20 + 1);
+        assert!(GnnConfig { k: 0, ..nl.clone() }.validate().is_err());
+        assert!(nl.validate().is_ok());
+    }
+}

@@ -1,0 +1,178 @@
+//! The GNN policy: weight files (and every way they can be wrong), batching, the receptive field, and the
+//! controller in a checked episode. Models here are tiny and generated from seeds.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+use covplan::core::scenario::parse_scenarios;
+use covplan::core::{RobotState, Simulator, Snapshot, Task, WaypointState};
+use covplan::eval::{check_episode, run_episode};
+use covplan::gnn::{
+    Architecture, GnnConfig, GnnController, GraphTensors, ObsGraph, load_model_dir, policy_from_tensors,
+    random_tensors, save_model_dir,
+};
+
+fn tiny(arch: Architecture, k: usize) -> GnnConfig {
+    GnnConfig { latent: 8, ..GnnConfig::paper(arch, k) }
+}
+
+fn line_snapshot(n: u64, interest: &[u64], robots: &[u64]) -> Snapshot {
+    let wps: Vec<WaypointState> = (0..n)
+        .map(|id| WaypointState {
+            id,
+            position: [id as f64 * 5.0, 0.0],
+            interest: interest.contains(&id),
+            frontier: false,
+        })
+        .collect();
+    let edges: Vec<(u64, u64)> = (1..n).map(|i| (i - 1, i)).collect();
+    let robots: Vec<RobotState> =
+        robots.iter().enumerate().map(|(i, &w)| RobotState { id: i as u64, waypoint: w }).collect();
+    Snapshot::new(&wps, &edges, &robots).unwrap()
+}
+
+fn logits(cfg: &GnnConfig, seed: u64, graphs: &[&ObsGraph]) -> Vec<f32> {
+    scaled_logits(cfg, seed, 1.0, graphs)
+}
+
+/// Logits with every random weight multiplied by `gain`.
+fn scaled_logits(cfg: &GnnConfig, seed: u64, gain: f64, graphs: &[&ObsGraph]) -> Vec<f32> {
+    let tensors =
+        random_tensors(cfg, seed).unwrap().into_iter().map(|(k, t)| (k, (t * gain).unwrap())).collect();
+    let policy = policy_from_tensors(cfg, tensors, "mem").unwrap();
+    policy.forward(&GraphTensors::batch(graphs, &Device::Cpu).unwrap()).unwrap().to_vec1().unwrap()
+}
+
+#[test]
+fn save_load_round_trip_and_every_load_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(Architecture::NonLinear, 3);
+    let tensors = random_tensors(&cfg, 1).unwrap();
+    let model_dir = dir.path().join("m");
+    save_model_dir(&model_dir, &cfg, &tensors).unwrap();
+    let graph = ObsGraph::from_snapshot(&line_snapshot(8, &[6], &[1, 3]));
+    let loaded = load_model_dir(&model_dir).unwrap();
+    let reloaded: Vec<f32> =
+        loaded.forward(&GraphTensors::batch(&[&graph], &Device::Cpu).unwrap()).unwrap().to_vec1().unwrap();
+    assert_eq!(reloaded, logits(&cfg, 1, &[&graph]));
+
+    let err = |d: &std::path::Path| load_model_dir(d).unwrap_err().to_string();
+    let missing = dir.path().join("absent");
+    assert!(err(&missing).contains("config.json"), "{}", err(&missing));
+
+    // Truncated weights.
+    let weights = model_dir.join("model.safetensors");
+    let bytes = std::fs::read(&weights).unwrap();
+    std::fs::write(&weights, &bytes[..bytes.len() / 2]).unwrap();
+    let e = err(&model_dir);
+    assert!(e.contains("model.safetensors") && e.contains("truncated"), "{e}");
+
+    // A config that does not match the weights (K = 5 needs a wider output layer).
+    save_model_dir(&model_dir, &cfg, &tensors).unwrap();
+    std::fs::write(
+        model_dir.join("config.json"),
+        serde_json::to_string(&GnnConfig { k: 5, ..cfg.clone() }).unwrap(),
+    )
+    .unwrap();
+    let e = err(&model_dir);
+    assert!(e.contains("tensor `output.weight`") && e.contains("does not match"), "{e}");
+
+    // A tensor of the wrong shape, a missing tensor, an extra tensor.
+    let mut wrong: HashMap<String, Tensor> = tensors.clone();
+    wrong.insert(
+        "core.edge.0.weight".into(),
+        Tensor::zeros((8, 5), candle_core::DType::F32, &Device::Cpu).unwrap(),
+    );
+    let e = policy_from_tensors(&cfg, wrong, "w.safetensors").unwrap_err().to_string();
+    assert!(e.starts_with("w.safetensors: tensor `core.edge.0.weight`: shape [8, 5]"), "{e}");
+    let mut short = tensors.clone();
+    short.remove("decoder.edge.2.bias");
+    let e = policy_from_tensors(&cfg, short, "w.safetensors").unwrap_err().to_string();
+    assert!(e.contains("`decoder.edge.2.bias`: missing"), "{e}");
+    let mut extra = tensors.clone();
+    extra.insert("value.head".into(), Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu).unwrap());
+    let e = policy_from_tensors(&cfg, extra, "w.safetensors").unwrap_err().to_string();
+    assert!(e.contains("`value.head`: not part of the configured model"), "{e}");
+    // A linear model's weights under a non-linear config: the core is missing.
+    let linear = random_tensors(&tiny(Architecture::Linear, 3), 1).unwrap();
+    let e = policy_from_tensors(&cfg, linear, "w.safetensors").unwrap_err().to_string();
+    assert!(e.contains("core.edge.0.weight") && e.contains("missing"), "{e}");
+
+    // A config that is not valid JSON for the schema.
+    std::fs::write(model_dir.join("config.json"), "{\"architecture\": \"deep\", \"k\": 3}").unwrap();
+    let e = err(&model_dir);
+    assert!(e.contains("config.json") && e.contains("unknown variant"), "{e}");
+}
+
+#[test]
+fn a_batch_gives_the_same_logits_as_its_graphs() {
+    for arch in [Architecture::Linear, Architecture::NonLinear] {
+        let cfg = tiny(arch, 4);
+        let a = ObsGraph::from_snapshot(&line_snapshot(7, &[5], &[0]));
+        let b = ObsGraph::from_snapshot(&line_snapshot(9, &[2, 8], &[4, 6]));
+        let mut separate = logits(&cfg, 3, &[&a]);
+        separate.extend(logits(&cfg, 3, &[&b]));
+        let together = logits(&cfg, 3, &[&a, &b]);
+        assert_eq!(separate.len(), together.len());
+        for (x, y) in separate.iter().zip(&together) {
+            assert!((x - y).abs() <= 1e-5 * (1.0 + x.abs()), "{arch:?}: {x} vs {y}");
+        }
+    }
+}
+
+#[test]
+fn logits_see_exactly_k_hops() {
+    // A robot at 0 on a line. After K steps its candidate edges can depend on features up to K hops from its
+    // waypoint: a flag further away must never change a logit, whatever the weights. Whether a flag K hops
+    // away visibly changes them depends on the weights: at the usual init the signal shrinks about a hundred
+    // times per hop and rounds away in f32, and a ReLU can gate a path off. So the weights are scaled up and
+    // the change must show for some of a few seeds.
+    let with_flag = |cfg: &GnnConfig, seed: u64, at: &[u64]| {
+        scaled_logits(cfg, seed, 3.0, &[&ObsGraph::from_snapshot(&line_snapshot(12, at, &[0]))])
+    };
+    for arch in [Architecture::Linear, Architecture::NonLinear] {
+        let k = 3;
+        let cfg = GnnConfig::paper(arch, k);
+        let mut reached = false;
+        for seed in 0..6 {
+            let base = with_flag(&cfg, seed, &[]);
+            for far in [k as u64 + 1, k as u64 + 2, 9] {
+                assert_eq!(
+                    base,
+                    with_flag(&cfg, seed, &[far]),
+                    "{arch:?}, seed {seed}: a flag {far} hops away counted"
+                );
+            }
+            reached |= base != with_flag(&cfg, seed, &[k as u64]);
+        }
+        assert!(reached, "{arch:?}: no seed let a flag {k} hops away change the logits");
+    }
+}
+
+#[test]
+fn gnn_controller_runs_checked_episodes_deterministically() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/bench/scenarios/arl-sub-4r.jsonl");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let scenario = parse_scenarios(text.lines().next().unwrap(), "arl-sub-4r").unwrap().remove(0);
+    let cfg = tiny(Architecture::NonLinear, 3);
+    let make = || {
+        GnnController::new(
+            "tiny".into(),
+            policy_from_tensors(&cfg, random_tensors(&cfg, 9).unwrap(), "mem").unwrap(),
+        )
+    };
+    for task in [Task::Coverage, Task::exploration()] {
+        let a = run_episode(&scenario, task, &mut make(), 0).unwrap();
+        let b = run_episode(&scenario, task, &mut make(), 0).unwrap();
+        assert_eq!(a.trajectory, b.trajectory);
+        assert_eq!(check_episode(&scenario, task, &a.trajectory).unwrap().reward, a.simulated_reward);
+    }
+    // Every chosen waypoint is one of the robot's candidates.
+    let snapshot = Simulator::new(&scenario, Task::Coverage).unwrap().snapshot();
+    let moves = covplan::control::Controller::next_waypoints(&mut make(), &snapshot).unwrap();
+    for (r, m) in moves.iter().enumerate() {
+        let dense = snapshot.index_of(*m).unwrap();
+        assert!(snapshot.candidates(r).any(|c| c == dense));
+    }
+}
