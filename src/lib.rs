@@ -7,6 +7,7 @@
 //! - [`gnn`]: the learned policy (observation graphs, the two GNN architectures, weights, controller).
 //! - [`clock`]: wall-clock deadlines for the planner.
 //! - [`eval`]: runs controllers on scenarios and checks every episode and plan independently.
+//! - [`train`]: expert demonstrations and behaviour cloning of the GNN.
 //! - `cli` (in the binary): argument parsing, file I/O, progress bars.
 //!
 //! ```
@@ -32,3 +33,4 @@ pub mod core;
 pub mod eval;
 pub mod gnn;
 pub mod routing;
+pub mod train;

@@ -11,10 +11,10 @@ const LAYERS: &[(&str, u32)] = &[
     ("routing", 2),
     ("gnn", 2),
     ("clock", 3),
-    ("train", 4),
     ("eval", 4),
     ("service", 4),
-    ("cli", 5),
+    ("train", 5),
+    ("cli", 6),
 ];
 
 /// Pairs that the ranks allow but the architecture forbids: `service` never depends on `train` or `eval`.

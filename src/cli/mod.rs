@@ -5,7 +5,9 @@ mod eval;
 mod map;
 mod map_source;
 mod plan;
+mod record;
 mod scenarios;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -25,6 +27,10 @@ enum Command {
     Eval(eval::EvalCmd),
     /// Solve the expert routing problem on each scenario and report checked coverage and solve time.
     Plan(plan::PlanCmd),
+    /// Record expert demonstrations for imitation learning (resumable).
+    Record(record::RecordCmd),
+    /// Train a GNN policy by behaviour cloning on recorded demonstrations (resumable).
+    Train(train::TrainCmd),
     /// Generate scenarios on a map and write them as JSON Lines.
     Scenarios(scenarios::ScenariosCmd),
 }
@@ -35,6 +41,8 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Map(cmd) => map::run(cmd),
         Command::Eval(cmd) => eval::run(cmd),
         Command::Plan(cmd) => plan::run(cmd),
+        Command::Record(cmd) => record::run(cmd),
+        Command::Train(cmd) => train::run(cmd),
         Command::Scenarios(cmd) => scenarios::run(cmd),
     }
 }

@@ -1,0 +1,106 @@
+//! `covplan train`: behaviour cloning of a GNN on recorded demonstrations.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use covplan::gnn::{Architecture, GnnConfig};
+use covplan::train::{TrainOptions, parse_demonstrations, train};
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ArchArg {
+    Linear,
+    NonLinear,
+}
+
+/// Options of `covplan train`.
+#[derive(Debug, Args)]
+pub(crate) struct TrainCmd {
+    /// Dataset files written by `covplan record`.
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Architecture.
+    #[arg(long, value_enum, default_value_t = ArchArg::NonLinear)]
+    arch: ArchArg,
+    /// Receptive field (message-passing steps).
+    #[arg(long, default_value_t = 19)]
+    k: usize,
+    /// Epochs.
+    #[arg(long, default_value_t = 100)]
+    epochs: usize,
+    /// Graphs per batch.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Initial learning rate (decays by 0.95 every 200 updates).
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Seed of the weights and the batch order.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Use only the first N episodes of the data.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Output directory: `checkpoint/` (resumed when present) and `best/` (the model to ship).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
+    let mut demos = Vec::new();
+    for path in &cmd.data {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        demos.extend(parse_demonstrations(&text, &path.display().to_string())?);
+    }
+    if let Some(limit) = cmd.limit {
+        demos.truncate(limit);
+    }
+    let architecture = match cmd.arch {
+        ArchArg::Linear => Architecture::Linear,
+        ArchArg::NonLinear => Architecture::NonLinear,
+    };
+    let options = TrainOptions {
+        epochs: cmd.epochs,
+        batch: cmd.batch,
+        lr: cmd.lr,
+        seed: cmd.seed,
+        ..TrainOptions::paper(GnnConfig::paper(architecture, cmd.k))
+    };
+    eprintln!("training {architecture:?} K={} on {} episodes -> {}", cmd.k, demos.len(), cmd.out.display());
+    let bar = ProgressBar::new(0);
+    bar.set_style(ProgressStyle::with_template(
+        "epoch batches [{bar:30}] {pos}/{len}, loss {msg} ({elapsed}, eta {eta})",
+    )?);
+    let history =
+        train(
+            &demos,
+            &options,
+            &cmd.out,
+            |r, best| {
+                bar.suspend(|| eprintln!(
+                "epoch {:3}: train loss {:.4}, val loss {:.4}, val reward {:.2}{}, {:.1} s, {} updates",
+                r.epoch,
+                r.train_loss,
+                r.val_loss,
+                r.val_reward,
+                if best { " (best)" } else { "" },
+                r.seconds,
+                r.steps
+            ))
+            },
+            |b, total, loss| {
+                bar.set_length(total as u64);
+                bar.set_position(b as u64);
+                bar.set_message(format!("{loss:.4}"));
+            },
+        )?;
+    bar.finish_and_clear();
+    let best = history.iter().map(|r| r.val_reward).fold(f64::NEG_INFINITY, f64::max);
+    eprintln!(
+        "done: {} epochs, best validation reward {best:.2}; model in {}",
+        history.len(),
+        cmd.out.join("best").display()
+    );
+    Ok(())
+}

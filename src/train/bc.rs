@@ -1,0 +1,244 @@
+//! Behaviour cloning: per-robot cross-entropy against the expert's choice, Adam with an exponential
+//! learning-rate decay, batches of graphs as one disjoint union, a validation split by episode, a checkpoint
+//! every epoch (resumable) and the best model by validation reward measured in the simulator.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+
+use super::dataset::{Demonstration, Sample, samples_of};
+use crate::core::rng::{derive_seed, seeded};
+use crate::eval::evaluate;
+use crate::gnn::model::grouped_log_softmax;
+use crate::gnn::{GnnConfig, GnnController, GnnPolicy, GraphTensors, random_tensors, save_model_dir};
+
+/// Training settings (defaults: the paper's, reference 6.2).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOptions {
+    /// The model to train.
+    pub config: GnnConfig,
+    /// Passes over the training samples.
+    pub epochs: usize,
+    /// Graphs per batch.
+    pub batch: usize,
+    /// Initial learning rate.
+    pub lr: f64,
+    /// The learning rate is multiplied by this every `decay_steps` updates (continuously).
+    pub decay: f64,
+    /// See `decay`.
+    pub decay_steps: usize,
+    /// Seed of the initial weights and the batch order.
+    pub seed: u64,
+    /// Fraction of episodes held out for validation.
+    pub val_fraction: f64,
+}
+
+impl TrainOptions {
+    /// The paper's schedule for `config`.
+    pub fn paper(config: GnnConfig) -> Self {
+        Self {
+            config,
+            epochs: 100,
+            batch: 32,
+            lr: 1e-3,
+            decay: 0.95,
+            decay_steps: 200,
+            seed: 0,
+            val_fraction: 0.1,
+        }
+    }
+}
+
+/// What one epoch did.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EpochReport {
+    /// Epoch number, from 1.
+    pub epoch: usize,
+    /// Mean training loss.
+    pub train_loss: f64,
+    /// Mean validation loss.
+    pub val_loss: f64,
+    /// Mean reward of the policy on the validation episodes, in the simulator.
+    pub val_reward: f64,
+    /// Wall time of the epoch.
+    pub seconds: f64,
+    /// Updates so far.
+    pub steps: usize,
+}
+
+/// The resumable state written next to each checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    options: TrainOptions,
+    epochs_done: usize,
+    steps: usize,
+    best_val_reward: f64,
+    history: Vec<EpochReport>,
+    seconds: f64,
+}
+
+/// Where training writes: `checkpoint/` (latest, for resuming) and `best/` (a model directory).
+pub fn checkpoint_dir(out: &Path) -> PathBuf {
+    out.join("checkpoint")
+}
+
+/// Trains on `demos`, writing under `out`; resumes from `out/checkpoint` when it exists. `report` is called
+/// after every epoch. Returns the epoch history.
+pub fn train(
+    demos: &[Demonstration],
+    options: &TrainOptions,
+    out: &Path,
+    mut report: impl FnMut(&EpochReport, bool),
+    mut on_batch: impl FnMut(usize, usize, f64),
+) -> anyhow::Result<Vec<EpochReport>> {
+    options.config.validate().map_err(anyhow::Error::msg)?;
+    anyhow::ensure!(options.batch > 0, "batch must be at least 1");
+    anyhow::ensure!(!demos.is_empty(), "no demonstrations to train on");
+    let dev = Device::Cpu;
+
+    // Split by episode, deterministically.
+    let mut order: Vec<usize> = (0..demos.len()).collect();
+    order.shuffle(&mut seeded(derive_seed(options.seed, 1)));
+    let n_val =
+        ((demos.len() as f64 * options.val_fraction).round() as usize).clamp(1, demos.len().max(2) - 1);
+    let (val_idx, train_idx) = order.split_at(n_val.min(demos.len() - 1));
+    let mut train_samples = Vec::new();
+    for &i in train_idx {
+        train_samples.extend(samples_of(&demos[i]).map_err(|e| anyhow::anyhow!("episode {i}: {e}"))?);
+    }
+    let mut val_samples = Vec::new();
+    for &i in val_idx {
+        val_samples.extend(samples_of(&demos[i]).map_err(|e| anyhow::anyhow!("episode {i}: {e}"))?);
+    }
+    anyhow::ensure!(!train_samples.is_empty(), "the training split holds no samples");
+    let val_scenarios: Vec<_> = val_idx.iter().map(|&i| demos[i].scenario.clone()).collect();
+    let task = demos[val_idx[0]].task;
+
+    // Weights: fresh from the seed, or the checkpoint.
+    let varmap = VarMap::new();
+    {
+        let mut data = varmap.data().lock().map_err(|_| anyhow::anyhow!("weight store poisoned"))?;
+        for (name, tensor) in random_tensors(&options.config, options.seed)? {
+            data.insert(name, Var::from_tensor(&tensor)?);
+        }
+    }
+    let ckpt = checkpoint_dir(out);
+    let state_path = ckpt.join("state.json");
+    let mut state = if state_path.exists() {
+        let text = std::fs::read_to_string(&state_path)
+            .with_context(|| format!("cannot read {}", state_path.display()))?;
+        let state: TrainState = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a training state", state_path.display()))?;
+        anyhow::ensure!(
+            state.options.config == options.config,
+            "{} was written for another model config; use a fresh --out directory",
+            state_path.display()
+        );
+        let mut varmap_mut = varmap.clone();
+        varmap_mut.load(ckpt.join("model.safetensors")).context("loading the checkpoint weights")?;
+        state
+    } else {
+        TrainState {
+            options: options.clone(),
+            epochs_done: 0,
+            steps: 0,
+            best_val_reward: f64::NEG_INFINITY,
+            history: Vec::new(),
+            seconds: 0.0,
+        }
+    };
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+    let policy = GnnPolicy::new(&options.config, vb)?;
+    let params = ParamsAdamW { lr: options.lr, weight_decay: 0.0, eps: 1e-8, ..ParamsAdamW::default() };
+    let mut optimizer = AdamW::new(varmap.all_vars(), params)?;
+
+    for epoch in state.epochs_done..options.epochs {
+        let started = Instant::now();
+        let mut batch_order: Vec<usize> = (0..train_samples.len()).collect();
+        batch_order.shuffle(&mut seeded(derive_seed(options.seed, 100 + epoch as u64)));
+        let mut loss_sum = 0.0;
+        let batches: Vec<&[usize]> = batch_order.chunks(options.batch).collect();
+        for (b, chunk) in batches.iter().enumerate() {
+            let lr = options.lr * options.decay.powf(state.steps as f64 / options.decay_steps.max(1) as f64);
+            optimizer.set_learning_rate(lr);
+            let samples: Vec<&Sample> = chunk.iter().map(|&i| &train_samples[i]).collect();
+            let loss = batch_loss(&policy, &samples, &dev)?;
+            optimizer.backward_step(&loss)?;
+            let value = f64::from(loss.to_scalar::<f32>()?);
+            loss_sum += value;
+            state.steps += 1;
+            on_batch(b + 1, batches.len(), value);
+        }
+        let mut val_loss = 0.0;
+        let val_batches: Vec<Vec<&Sample>> =
+            val_samples.chunks(options.batch).map(|c| c.iter().collect()).collect();
+        for chunk in &val_batches {
+            val_loss += f64::from(batch_loss(&policy, chunk, &dev)?.to_scalar::<f32>()?);
+        }
+        let mut controller = GnnController::new("validation".into(), policy.clone());
+        let val_reward = evaluate(&val_scenarios, task, &mut controller, options.seed, |_, _| {})?.mean;
+        state.seconds += started.elapsed().as_secs_f64();
+        let epoch_report = EpochReport {
+            epoch: epoch + 1,
+            train_loss: loss_sum / batches.len().max(1) as f64,
+            val_loss: val_loss / val_batches.len().max(1) as f64,
+            val_reward,
+            seconds: started.elapsed().as_secs_f64(),
+            steps: state.steps,
+        };
+        let improved = val_reward > state.best_val_reward;
+        if improved {
+            state.best_val_reward = val_reward;
+            save_model_dir(&out.join("best"), &options.config, &current_tensors(&varmap)?)?;
+        }
+        state.epochs_done = epoch + 1;
+        state.history.push(epoch_report.clone());
+        std::fs::create_dir_all(&ckpt).with_context(|| format!("cannot create {}", ckpt.display()))?;
+        varmap.save(ckpt.join("model.safetensors")).context("writing the checkpoint")?;
+        std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)
+            .with_context(|| format!("cannot write {}", state_path.display()))?;
+        report(&epoch_report, improved);
+    }
+    Ok(state.history)
+}
+
+/// Total training time recorded in the checkpoint under `out`, if any.
+pub fn recorded_seconds(out: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(checkpoint_dir(out).join("state.json")).ok()?;
+    serde_json::from_str::<TrainState>(&text).ok().map(|s| s.seconds)
+}
+
+fn current_tensors(varmap: &VarMap) -> anyhow::Result<std::collections::HashMap<String, Tensor>> {
+    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("weight store poisoned"))?;
+    Ok(data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect())
+}
+
+/// Mean per-robot cross-entropy of a batch.
+pub fn batch_loss(policy: &GnnPolicy, samples: &[&Sample], dev: &Device) -> candle_core::Result<Tensor> {
+    let graphs: Vec<_> = samples.iter().map(|s| &s.graph).collect();
+    let tensors = GraphTensors::batch(&graphs, dev)?;
+    let logits = policy.forward(&tensors)?;
+    let (mut group, mut picked) = (Vec::new(), Vec::new());
+    let (mut robot_base, mut cand_base) = (0u32, 0u32);
+    for s in samples {
+        let offsets = &s.graph.candidate_offsets;
+        for r in 0..s.graph.n_robots {
+            for _ in offsets[r]..offsets[r + 1] {
+                group.push(robot_base + r as u32);
+            }
+            picked.push(cand_base + offsets[r] + s.labels[r]);
+        }
+        robot_base += s.graph.n_robots as u32;
+        cand_base += *offsets.last().unwrap_or(&0);
+    }
+    let n_groups = robot_base as usize;
+    let group = Tensor::from_vec(group.clone(), group.len(), dev)?;
+    let picked = Tensor::from_vec(picked.clone(), picked.len(), dev)?;
+    let log_probs = grouped_log_softmax(&logits, &group, n_groups)?;
+    log_probs.index_select(&picked, 0)?.mean_all()?.neg()
+}

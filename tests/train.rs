@@ -1,0 +1,100 @@
+//! Imitation learning end to end on small data: recording, the dataset format, behaviour cloning,
+//! checkpoints and resuming, and the best model as a loadable model directory.
+
+use covplan::core::graph::WaypointGraph;
+use covplan::core::sim::{EpisodeOptions, generate_scenario};
+use covplan::core::{Scenario, Task};
+use covplan::gnn::{Architecture, GnnConfig, load_model_dir};
+use covplan::routing::{OpenLoopExpert, SolverOptions};
+use covplan::train::{
+    TrainOptions, demonstration_to_json_line, parse_demonstrations, record_episode, samples_of, train,
+};
+
+fn grid_scenarios(count: u64) -> Vec<Scenario> {
+    let (w, h) = (6u32, 5u32);
+    let positions = (0..w * h).map(|i| [f64::from(i % w) * 5.0, f64::from(i / w) * 5.0]).collect();
+    let mut edges = Vec::new();
+    for i in 0..w * h {
+        if i % w + 1 < w {
+            edges.push((i, i + 1));
+        }
+        if i + w < w * h {
+            edges.push((i, i + w));
+        }
+    }
+    let graph = WaypointGraph::new(positions, &edges).unwrap();
+    let options = EpisodeOptions { robots: 2, horizon: 8, ..EpisodeOptions::default() };
+    (0..count)
+        .map(|s| generate_scenario(&graph, &options, s, format!("g{s}"), "grid".into()).unwrap())
+        .collect()
+}
+
+fn demos(count: u64) -> Vec<covplan::train::Demonstration> {
+    let mut expert =
+        OpenLoopExpert::new(SolverOptions { max_iterations: Some(200), ..SolverOptions::default() });
+    grid_scenarios(count).iter().map(|s| record_episode(s, Task::Coverage, &mut expert, 1).unwrap()).collect()
+}
+
+#[test]
+fn demonstrations_round_trip_and_replay() {
+    let recorded = demos(3);
+    let text: String = recorded.iter().map(|d| demonstration_to_json_line(d) + "\n").collect();
+    let parsed = parse_demonstrations(&text, "d.jsonl").unwrap();
+    assert_eq!(parsed, recorded);
+    for demo in &parsed {
+        let samples = samples_of(demo).unwrap();
+        assert_eq!(samples.len(), demo.targets.len());
+        for s in &samples {
+            for (r, &label) in s.labels.iter().enumerate() {
+                assert!(label < s.graph.candidate_offsets[r + 1] - s.graph.candidate_offsets[r]);
+            }
+        }
+        assert!(demo.reward > 0);
+    }
+    let err =
+        parse_demonstrations(&format!("{text}{{\"scenario\": 1}}\n"), "d.jsonl").unwrap_err().to_string();
+    assert!(err.starts_with("d.jsonl: line 4"), "{err}");
+}
+
+#[test]
+fn behaviour_cloning_learns_checkpoints_and_resumes() {
+    let data = demos(12);
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let options = TrainOptions {
+        epochs: 4,
+        batch: 8,
+        lr: 1e-2,
+        val_fraction: 0.25,
+        ..TrainOptions::paper(cfg.clone())
+    };
+    let history = train(&data, &options, dir.path(), |_, _| {}, |_, _, _| {}).unwrap();
+    assert_eq!(history.len(), 4);
+    assert!(history[3].train_loss < history[0].train_loss, "{history:?}");
+    let best = load_model_dir(&dir.path().join("best")).unwrap();
+    assert_eq!(best.config(), &cfg);
+
+    // Asking for more epochs resumes after the fourth.
+    let more = TrainOptions { epochs: 5, ..options.clone() };
+    let resumed = train(&data, &more, dir.path(), |_, _| {}, |_, _, _| {}).unwrap();
+    assert_eq!(resumed.len(), 5);
+    assert_eq!(resumed[..4].iter().map(|r| r.epoch).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
+    assert_eq!(resumed[0].train_loss, history[0].train_loss);
+
+    // The same seed from scratch gives the same first epoch.
+    let again_dir = tempfile::tempdir().unwrap();
+    let again = train(
+        &data,
+        &TrainOptions { epochs: 1, ..options.clone() },
+        again_dir.path(),
+        |_, _| {},
+        |_, _, _| {},
+    )
+    .unwrap();
+    assert_eq!(again[0].train_loss, history[0].train_loss);
+
+    // A checkpoint of another model is refused.
+    let other = TrainOptions { config: GnnConfig { k: 3, ..cfg }, ..options };
+    let err = train(&data, &other, dir.path(), |_, _| {}, |_, _, _| {}).unwrap_err().to_string();
+    assert!(err.contains("another model config"), "{err}");
+}
