@@ -156,12 +156,8 @@ fn gnn_controller_runs_checked_episodes_deterministically() {
     let text = std::fs::read_to_string(&path).unwrap();
     let scenario = parse_scenarios(text.lines().next().unwrap(), "arl-sub-4r").unwrap().remove(0);
     let cfg = tiny(Architecture::NonLinear, 3);
-    let make = || {
-        GnnController::new(
-            "tiny".into(),
-            policy_from_tensors(&cfg, random_tensors(&cfg, 9).unwrap(), "mem").unwrap(),
-        )
-    };
+    let make =
+        || GnnController::from_tensors("tiny".into(), &cfg, &random_tensors(&cfg, 9).unwrap()).unwrap();
     for task in [Task::Coverage, Task::exploration()] {
         let a = run_episode(&scenario, task, &mut make(), 0).unwrap();
         let b = run_episode(&scenario, task, &mut make(), 0).unwrap();
@@ -174,5 +170,50 @@ fn gnn_controller_runs_checked_episodes_deterministically() {
     for (r, m) in moves.iter().enumerate() {
         let dense = snapshot.index_of(*m).unwrap();
         assert!(snapshot.candidates(r).any(|c| c == dense));
+    }
+}
+
+#[test]
+fn the_kernel_matches_the_candle_model() {
+    use covplan::core::graph::WaypointGraph;
+    use covplan::core::sim::{EpisodeOptions, generate_scenario};
+    use covplan::gnn::{Kernel, Workspace};
+    let mut ws = Workspace::default();
+    for (arch, k, latent) in
+        [(Architecture::NonLinear, 19, 16), (Architecture::Linear, 19, 16), (Architecture::NonLinear, 4, 8)]
+    {
+        let cfg = GnnConfig { latent, ..GnnConfig::paper(arch, k) };
+        for seed in 0..4u64 {
+            // A jittered grid with missing edges, several robots, random interest and frontier flags.
+            let (w, h) = (9 + seed as u32, 7u32);
+            let positions = (0..w * h)
+                .map(|i| [f64::from(i % w) * 5.0 + f64::from(i % 3) * 0.3, f64::from(i / w) * 4.0])
+                .collect();
+            let mut edges = Vec::new();
+            for i in 0..w * h {
+                if i % w + 1 < w && !(i * 7 + seed as u32).is_multiple_of(5) {
+                    edges.push((i, i + 1));
+                }
+                if i + w < w * h && !(i * 3 + seed as u32).is_multiple_of(7) {
+                    edges.push((i, i + w));
+                }
+            }
+            let graph = WaypointGraph::new(positions, &edges).unwrap();
+            let options = EpisodeOptions { robots: 3, ..EpisodeOptions::default() };
+            let scenario = generate_scenario(&graph, &options, seed, "k".into(), "kernel".into()).unwrap();
+            for task in [Task::Coverage, Task::Exploration { sensing_radius: 12.0 }] {
+                let snapshot = Simulator::new(&scenario, task).unwrap().snapshot();
+                let obs = ObsGraph::from_snapshot(&snapshot);
+                let tensors = random_tensors(&cfg, seed).unwrap();
+                let kernel = Kernel::from_tensors(&cfg, &tensors).unwrap();
+                let reference = logits(&cfg, seed, &[&obs]);
+                let fast = kernel.logits(&obs, &mut ws).to_vec();
+                assert_eq!(fast.len(), reference.len());
+                for (a, b) in fast.iter().zip(&reference) {
+                    let rel = (a - b).abs() / b.abs().max(1e-3);
+                    assert!(rel <= 1e-4, "{arch:?} K={k} seed {seed}: kernel {a} vs candle {b}");
+                }
+            }
+        }
     }
 }

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use crate::clock::Deadline;
 use crate::control::{Controller, Greedy, RandomController};
-use crate::gnn::{GnnController, load_model_dir};
+use crate::gnn::{GnnController, load_kernel_dir};
 use crate::routing::{OpenLoopExpert, Quota, QuotaFactory, RecedingHorizonExpert, SolverOptions};
 
 /// Names accepted by [`build_controller`].
@@ -42,8 +42,8 @@ pub fn build_controller(spec: &ControllerSpec) -> Result<Box<dyn Controller>, St
             let Some(dir) = &spec.model else {
                 return Err("the gnn controller needs a model directory (--model DIR)".to_string());
             };
-            let policy = load_model_dir(dir).map_err(|e| e.to_string())?;
-            Ok(Box::new(GnnController::new(format!("gnn({})", dir.display()), policy)))
+            let kernel = load_kernel_dir(dir).map_err(|e| e.to_string())?;
+            Ok(Box::new(GnnController::new(format!("gnn({})", dir.display()), kernel)))
         }
         "expert" => {
             let expert =

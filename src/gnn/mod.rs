@@ -6,6 +6,7 @@
 
 pub mod config;
 pub mod features;
+pub mod kernel;
 pub mod model;
 
 use std::collections::HashMap;
@@ -17,9 +18,10 @@ use rand::Rng;
 
 pub use config::{Architecture, GnnConfig};
 pub use features::ObsGraph;
+pub use kernel::{Kernel, Workspace};
 pub use model::{GnnPolicy, GraphTensors};
 
-use crate::control::{ControlError, Controller};
+use crate::control::Controller;
 use crate::core::rng::seeded;
 use crate::core::snapshot::{Snapshot, WaypointId};
 
@@ -102,8 +104,21 @@ pub fn policy_from_tensors(
     Ok(GnnPolicy::new(cfg, vb)?)
 }
 
-/// Loads `config.json` and `model.safetensors` from `dir`.
+/// Loads `config.json` and `model.safetensors` from `dir` as the candle model.
 pub fn load_model_dir(dir: &Path) -> Result<GnnPolicy, GnnError> {
+    let (cfg, tensors, file) = load_model_tensors(dir)?;
+    policy_from_tensors(&cfg, tensors, &file)
+}
+
+/// Loads a model directory as the inference kernel (the weights are checked as for the candle model).
+pub fn load_kernel_dir(dir: &Path) -> Result<Kernel, GnnError> {
+    let (cfg, tensors, file) = load_model_tensors(dir)?;
+    policy_from_tensors(&cfg, tensors.clone(), &file)?;
+    Kernel::from_tensors(&cfg, &tensors)
+}
+
+/// Reads a model directory: its config, its weight tensors and the weight file's name.
+fn load_model_tensors(dir: &Path) -> Result<(GnnConfig, HashMap<String, Tensor>, String), GnnError> {
     let config_path = dir.join("config.json");
     let weights_path = dir.join("model.safetensors");
     let config_file = config_path.display().to_string();
@@ -112,6 +127,7 @@ pub fn load_model_dir(dir: &Path) -> Result<GnnPolicy, GnnError> {
         .map_err(|e| GnnError::Io { file: config_file.clone(), reason: e.to_string() })?;
     let cfg: GnnConfig = serde_json::from_str(&text)
         .map_err(|e| GnnError::Config { file: config_file.clone(), reason: e.to_string() })?;
+    cfg.validate().map_err(|reason| GnnError::Config { file: config_file, reason })?;
     let bytes = std::fs::read(&weights_path)
         .map_err(|e| GnnError::Io { file: weights_file.clone(), reason: e.to_string() })?;
     let tensors =
@@ -120,7 +136,7 @@ pub fn load_model_dir(dir: &Path) -> Result<GnnPolicy, GnnError> {
             tensor: "*".to_string(),
             reason: format!("not a readable safetensors file (truncated?): {e}"),
         })?;
-    policy_from_tensors(&cfg, tensors, &weights_file)
+    Ok((cfg, tensors, weights_file))
 }
 
 /// Seeded random weights for `cfg` (uniform in +-1/sqrt(fan_in), biases too): tests and fresh training.
@@ -156,23 +172,27 @@ pub fn save_model_dir(
     Ok(())
 }
 
-/// A controller that moves each robot to its highest-scoring candidate.
+/// A controller that moves each robot to its highest-scoring candidate (scored by the inference kernel).
 #[derive(Debug, Clone)]
 pub struct GnnController {
     name: String,
-    policy: GnnPolicy,
+    kernel: Kernel,
+    workspace: Workspace,
 }
 
 impl GnnController {
-    /// Wraps `policy` under `name`.
-    pub fn new(name: String, policy: GnnPolicy) -> Self {
-        Self { name, policy }
+    /// Wraps `kernel` under `name`.
+    pub fn new(name: String, kernel: Kernel) -> Self {
+        Self { name, kernel, workspace: Workspace::default() }
     }
 
-    /// Candidate logits of every robot (grouped by `ObsGraph::candidate_offsets`).
-    pub fn scores(&self, graph: &ObsGraph) -> Result<Vec<f32>, GnnError> {
-        let tensors = GraphTensors::batch(&[graph], &Device::Cpu)?;
-        Ok(self.policy.forward(&tensors)?.to_vec1::<f32>()?)
+    /// A controller over candle model weights (used during training).
+    pub fn from_tensors(
+        name: String,
+        cfg: &GnnConfig,
+        tensors: &HashMap<String, Tensor>,
+    ) -> Result<Self, GnnError> {
+        Ok(Self::new(name, Kernel::from_tensors(cfg, tensors)?))
     }
 }
 
@@ -183,9 +203,7 @@ impl Controller for GnnController {
 
     fn next_waypoints(&mut self, snapshot: &Snapshot) -> crate::control::Result<Vec<WaypointId>> {
         let graph = ObsGraph::from_snapshot(snapshot);
-        let scores = self
-            .scores(&graph)
-            .map_err(|e| ControlError::Internal { controller: self.name.clone(), reason: e.to_string() })?;
+        let scores = self.kernel.logits(&graph, &mut self.workspace);
         Ok((0..snapshot.num_robots())
             .map(|r| {
                 let (lo, hi) = (graph.candidate_offsets[r] as usize, graph.candidate_offsets[r + 1] as usize);

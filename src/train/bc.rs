@@ -180,7 +180,8 @@ pub fn train(
         for chunk in &val_batches {
             val_loss += f64::from(batch_loss(&policy, chunk, &dev)?.to_scalar::<f32>()?);
         }
-        let mut controller = GnnController::new("validation".into(), policy.clone());
+        let mut controller =
+            GnnController::from_tensors("validation".into(), &options.config, &current_tensors(&varmap)?)?;
         let val_reward = evaluate(&val_scenarios, task, &mut controller, options.seed, |_, _| {})?.mean;
         state.seconds += started.elapsed().as_secs_f64();
         let epoch_report = EpochReport {
