@@ -217,3 +217,40 @@ fn the_kernel_matches_the_candle_model() {
         }
     }
 }
+
+#[test]
+fn the_kernel_gives_the_same_logits_on_two_threads() {
+    use covplan::core::graph::WaypointGraph;
+    use covplan::core::sim::{EpisodeOptions, generate_scenario};
+    use covplan::gnn::{Kernel, Workspace};
+    // Large enough that the steps are split across threads.
+    let (w, h) = (40u32, 40u32);
+    let positions = (0..w * h).map(|i| [f64::from(i % w) * 5.0, f64::from(i / w) * 5.0]).collect();
+    let mut edges = Vec::new();
+    for i in 0..w * h {
+        if i % w + 1 < w {
+            edges.push((i, i + 1));
+        }
+        if i + w < w * h {
+            edges.push((i, i + w));
+        }
+    }
+    let graph = WaypointGraph::new(positions, &edges).unwrap();
+    let options = EpisodeOptions { robots: 20, nearby_starts: false, ..EpisodeOptions::default() };
+    let scenario = generate_scenario(&graph, &options, 4, "t".into(), "threads".into()).unwrap();
+    let obs = ObsGraph::from_snapshot(&Simulator::new(&scenario, Task::Coverage).unwrap().snapshot());
+    for arch in [Architecture::NonLinear, Architecture::Linear] {
+        let cfg = GnnConfig::paper(arch, 6);
+        let tensors = random_tensors(&cfg, 2).unwrap();
+        let one = Kernel::from_tensors(&cfg, &tensors).unwrap();
+        let two = one.clone().with_threads(2);
+        let mut ws = Workspace::default();
+        let a = one.logits(&obs, &mut ws).to_vec();
+        let b = two.logits(&obs, &mut ws).to_vec();
+        assert_eq!(a, b, "{arch:?}");
+        let reference = logits(&cfg, 2, &[&obs]);
+        for (x, y) in a.iter().zip(&reference) {
+            assert!((x - y).abs() / y.abs().max(1e-3) <= 1e-4, "{arch:?}: {x} vs {y}");
+        }
+    }
+}

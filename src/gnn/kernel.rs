@@ -2,24 +2,31 @@
 //! the logits depend on.
 //!
 //! After step j the candidate edges can only depend on nodes within K - j hops of a robot, so step j updates
-//! only the edges whose receiver is that close and only those nodes (the cone shrinks each step); the
-//! decoder runs only on the candidate edges, and each tap is folded straight into the logits. Weights are
-//! stored input-major so the inner loops run over the latent width. Buffers live in a [`Workspace`] that is
-//! reused across calls, so steady-state inference allocates nothing.
+//! only the edges whose receiver is that close and only those nodes. Nodes and edges are renumbered by that
+//! distance, so each step's work is a prefix of the arrays, split across threads without copying. The first
+//! layer of the edge MLP is split by input block: the receiver and sender parts are computed once per node,
+//! not once per edge. The decoder runs only on the candidate edges, each tap folded straight into the
+//! logits. Buffers live in a [`Workspace`] reused across calls, so steady-state inference allocates only
+//! the thread handles.
 
 use std::collections::HashMap;
 
 use candle_core::Tensor;
+use rayon::prelude::*;
 
 use super::GnnError;
 use super::config::{Architecture, GnnConfig};
-use super::features::ObsGraph;
+use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
+
+/// Latent widths the kernel is compiled for.
+pub const KERNEL_LATENTS: &[usize] = &[4, 8, 16, 32, 64];
+
+/// Rows of work below which a step runs on one thread (spawning costs more than it saves).
+const PARALLEL_ROWS: usize = 1500;
 
 /// One dense layer, weights input-major: `w[i * out + o]`.
 #[derive(Debug, Clone)]
 struct Dense {
-    input: usize,
-    out: usize,
     w: Vec<f32>,
     b: Vec<f32>,
 }
@@ -31,50 +38,73 @@ struct Stack {
     activate_final: bool,
 }
 
-impl Stack {
-    /// Applies the stack to the concatenation of `parts` (no copy of the input), writing `out`.
-    #[inline]
-    fn apply(&self, parts: &[&[f32]], out: &mut [f32], scratch: &mut [f32]) {
-        let n = self.layers.len();
-        let width = self.layers[0].out;
-        // Layer 0 reads the concatenated parts.
-        let first = &self.layers[0];
-        let (a, rest) = scratch.split_at_mut(width);
-        a.copy_from_slice(&first.b);
-        let mut row = 0;
-        for part in parts {
-            for &x in part.iter() {
-                if x != 0.0 {
-                    let w = &first.w[row * width..(row + 1) * width];
-                    for (acc, &wv) in a.iter_mut().zip(w) {
-                        *acc += wv * x;
-                    }
-                }
-                row += 1;
-            }
+#[inline(always)]
+fn axpy<const L: usize>(acc: &mut [f32; L], w: &[f32], x: f32) {
+    let w: &[f32; L] = w.try_into().expect("weight row of the latent width");
+    for o in 0..L {
+        acc[o] = w[o].mul_add(x, acc[o]);
+    }
+}
+
+/// `acc += W^T x` for input-major `w` (`x.len()` rows of `L`). Four independent partial sums keep the FMA
+/// units busy instead of waiting on one accumulator chain.
+#[inline(always)]
+fn matvec_add<const L: usize>(acc: &mut [f32; L], w: &[f32], x: &[f32]) {
+    let mut parts = [[0f32; L]; 4];
+    let quads = x.len() / 4;
+    for c in 0..quads {
+        for (j, part) in parts.iter_mut().enumerate() {
+            let i = c * 4 + j;
+            axpy(part, &w[i * L..(i + 1) * L], x[i]);
         }
-        let b = &mut rest[..width];
-        let (mut src, mut dst) = (a, b);
+    }
+    for i in quads * 4..x.len() {
+        axpy(acc, &w[i * L..(i + 1) * L], x[i]);
+    }
+    for part in &parts {
+        for o in 0..L {
+            acc[o] += part[o];
+        }
+    }
+}
+
+impl Stack {
+    /// Layer 0's contribution of input block `[from, from + x.len())`, added to `acc`.
+    #[inline(always)]
+    fn first_block<const L: usize>(&self, acc: &mut [f32; L], from: usize, x: &[f32]) {
+        matvec_add(acc, &self.layers[0].w[from * L..(from + x.len()) * L], x);
+    }
+
+    /// The rest of the stack after layer 0's pre-activation `acc` (which already holds its bias).
+    #[inline(always)]
+    fn finish<const L: usize>(&self, mut acc: [f32; L]) -> [f32; L] {
+        let n = self.layers.len();
         for (li, layer) in self.layers.iter().enumerate() {
             if li > 0 {
-                dst.copy_from_slice(&layer.b);
-                for (i, &x) in src.iter().enumerate() {
-                    if x != 0.0 {
-                        let w = &layer.w[i * width..(i + 1) * width];
-                        for (acc, &wv) in dst.iter_mut().zip(w) {
-                            *acc += wv * x;
-                        }
-                    }
-                }
-                std::mem::swap(&mut src, &mut dst);
+                let mut next: [f32; L] = layer.b[..].try_into().expect("bias of the latent width");
+                matvec_add(&mut next, &layer.w, &acc);
+                acc = next;
             }
             if li + 1 < n || self.activate_final {
-                for v in src.iter_mut() {
+                for v in acc.iter_mut() {
                     *v = v.max(0.0);
                 }
             }
         }
-        out.copy_from_slice(src);
+        acc
+    }
+
+    #[inline(always)]
+    fn bias<const L: usize>(&self) -> [f32; L] {
+        self.layers[0].b[..].try_into().expect("bias of the latent width")
+    }
+
+    /// The whole stack on one input row.
+    #[inline(always)]
+    fn apply<const L: usize>(&self, x: &[f32]) -> [f32; L] {
+        let mut acc = self.bias::<L>();
+        self.first_block(&mut acc, 0, x);
+        self.finish(acc)
     }
 }
 
@@ -89,28 +119,49 @@ pub struct Kernel {
     /// `[K + 1][latent]` output weights per tap.
     output_w: Vec<f32>,
     output_b: f32,
+    threads: usize,
 }
 
-/// Reusable buffers of one inference.
+/// Reusable buffers of one inference, in the kernel's renumbered order.
 #[derive(Debug, Default, Clone)]
 pub struct Workspace {
-    h: Vec<f32>,
-    e: Vec<f32>,
-    agg: Vec<f32>,
     dist: Vec<u32>,
     queue: Vec<u32>,
     in_offsets: Vec<u32>,
     in_edges: Vec<u32>,
     fill: Vec<u32>,
-    nodes_by_dist: Vec<u32>,
-    edges_by_dist: Vec<u32>,
-    tmp: Vec<f32>,
+    /// Per new node: its original node, in distance order.
+    node_of: Vec<u32>,
+    new_node: Vec<u32>,
+    /// Per new edge (grouped by receiver in node order): original edge, new sender, new receiver.
+    edge_of: Vec<u32>,
+    snd: Vec<u32>,
+    rcv: Vec<u32>,
+    /// Per new node, the start of its in-edges in the new edge order.
+    in_start: Vec<u32>,
+    /// Prefix lengths: nodes and edges (by receiver) within `d` hops, for d = 0..=K.
+    nodes_within: Vec<usize>,
+    edges_within: Vec<usize>,
+    candidates: Vec<u32>,
+    h: Vec<f32>,
+    e: Vec<f32>,
+    /// Per node, the receiver block then the sender block of the edge MLP's first layer.
+    proj: Vec<f32>,
     logits: Vec<f32>,
 }
 
 impl Kernel {
     /// Builds the kernel from weight tensors already checked against `cfg` (see `policy_from_tensors`).
     pub fn from_tensors(cfg: &GnnConfig, tensors: &HashMap<String, Tensor>) -> Result<Self, GnnError> {
+        if !KERNEL_LATENTS.contains(&cfg.latent) {
+            return Err(GnnError::Config {
+                file: "config.json".into(),
+                reason: format!(
+                    "the inference kernel supports latent sizes {KERNEL_LATENTS:?}, got {}",
+                    cfg.latent
+                ),
+            });
+        }
         let get = |name: &str| -> Result<Vec<f32>, GnnError> {
             let t = tensors.get(name).ok_or_else(|| GnnError::Weights {
                 file: "kernel".into(),
@@ -130,12 +181,7 @@ impl Kernel {
                         wt[i * cfg.latent + o] = w[o * fan_in + i];
                     }
                 }
-                layers.push(Dense {
-                    input: fan_in,
-                    out: cfg.latent,
-                    w: wt,
-                    b: get(&format!("{name}.{l}.bias"))?,
-                });
+                layers.push(Dense { w: wt, b: get(&format!("{name}.{l}.bias"))? });
             }
             Ok(Stack { layers, activate_final: cfg.activate_final() })
         };
@@ -151,7 +197,14 @@ impl Kernel {
             decoder_edge: stack("decoder.edge", l)?,
             output_w: get("output.weight")?,
             output_b: get("output.bias")?[0],
+            threads: 1,
         })
+    }
+
+    /// Uses up to `threads` threads on large graphs (results do not depend on it).
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
     }
 
     /// The configuration.
@@ -161,118 +214,129 @@ impl Kernel {
 
     /// Candidate logits of `g` (grouped by `g.candidate_offsets`), valid until the next call on `ws`.
     pub fn logits<'w>(&self, g: &ObsGraph, ws: &'w mut Workspace) -> &'w [f32] {
-        let l = self.cfg.latent;
-        let k = self.cfg.k as u32;
-        let (v, e) = (g.n_nodes, g.n_edges());
-        debug_assert!(self.encoder_edge.layers[0].input == 1 && self.encoder_node.layers[0].input == 4);
+        match self.cfg.latent {
+            4 => self.run::<4>(g, ws),
+            8 => self.run::<8>(g, ws),
+            16 => self.run::<16>(g, ws),
+            32 => self.run::<32>(g, ws),
+            _ => self.run::<64>(g, ws),
+        }
+        &ws.logits
+    }
+
+    fn run<const L: usize>(&self, g: &ObsGraph, ws: &mut Workspace) {
+        let k = self.cfg.k;
         self.prepare(g, ws);
-        ws.h.resize(v * l, 0.0);
-        ws.e.resize(e * l, 0.0);
-        ws.agg.resize(l, 0.0);
-        ws.tmp.resize(2 * l, 0.0);
-        let n_cand = g.candidate_edges.len();
+        let (nv, ne) = (ws.node_of.len(), ws.edge_of.len());
+        ws.h.clear();
+        ws.h.resize(nv * L, 0.0);
+        ws.e.clear();
+        ws.e.resize(ne * L, 0.0);
+        ws.proj.clear();
+        ws.proj.resize(nv * 2 * L, 0.0);
         ws.logits.clear();
-        ws.logits.resize(n_cand, self.output_b);
-        let Workspace {
-            h,
-            e: ee,
-            agg,
-            dist,
-            in_offsets,
-            in_edges,
-            nodes_by_dist,
-            edges_by_dist,
-            tmp,
-            logits,
-            ..
-        } = ws;
-        let edge_dist = |x: u32| dist[g.receivers[x as usize] as usize];
-        // Prefix lengths of the distance-sorted lists: everything within `d` hops.
-        let node_prefix = |d: u32| nodes_by_dist.partition_point(|&x| dist[x as usize] <= d);
-        let edge_prefix = |d: u32| edges_by_dist.partition_point(|&x| edge_dist(x) <= d);
+        ws.logits.resize(ws.candidates.len(), self.output_b);
+        let threads = self.threads;
 
         // Encoders on the whole cone.
-        for &n in &nodes_by_dist[..node_prefix(k)] {
-            let n = n as usize;
-            self.encoder_node.apply(&[&g.node_features[n * 4..n * 4 + 4]], &mut h[n * l..(n + 1) * l], tmp);
+        {
+            let node_of = &ws.node_of;
+            par_rows::<L>(&mut ws.h[..], threads, |p, row| {
+                let n = node_of[p] as usize;
+                *row = self
+                    .encoder_node
+                    .apply::<L>(&g.node_features[n * NODE_FEATURES..(n + 1) * NODE_FEATURES]);
+            });
+            let edge_of = &ws.edge_of;
+            par_rows::<L>(&mut ws.e[..], threads, |q, row| {
+                let x = edge_of[q] as usize;
+                *row = self
+                    .encoder_edge
+                    .apply::<L>(&g.edge_features[x * EDGE_FEATURES..(x + 1) * EDGE_FEATURES]);
+            });
         }
-        for &x in &edges_by_dist[..edge_prefix(k)] {
-            let x = x as usize;
-            self.encoder_edge.apply(&[&g.edge_features[x..x + 1]], &mut ee[x * l..(x + 1) * l], tmp);
-        }
-        self.tap(0, g, ee, logits, tmp);
+        self.tap::<L>(0, ws);
         for step in 1..=k {
             let reach = k - step;
+            let n_edges = ws.edges_within[reach];
+            let n_nodes = ws.nodes_within[reach];
             match &self.core {
                 Some((core_edge, core_node)) => {
-                    // Edges first (they read the previous node states), then nodes.
-                    for &x in &edges_by_dist[..edge_prefix(reach)] {
-                        let x = x as usize;
-                        let (s, r) = (g.senders[x] as usize, g.receivers[x] as usize);
-                        let mut out = [0f32; 256];
-                        core_edge.apply(
-                            &[&ee[x * l..(x + 1) * l], &h[r * l..(r + 1) * l], &h[s * l..(s + 1) * l]],
-                            &mut out[..l],
-                            tmp,
-                        );
-                        ee[x * l..(x + 1) * l].copy_from_slice(&out[..l]);
+                    // Receiver and sender blocks of the edge MLP's first layer, once per node that feeds an
+                    // active edge (senders may be one hop further out than receivers).
+                    let n_feeding = ws.nodes_within[(reach + 1).min(k)];
+                    {
+                        let h = &ws.h;
+                        proj_rows::<L>(&mut ws.proj[..n_feeding * 2 * L], threads, |p, r_part, s_part| {
+                            let x = &h[p * L..(p + 1) * L];
+                            let (mut r_acc, mut s_acc) = ([0.0; L], [0.0; L]);
+                            core_edge.first_block(&mut r_acc, L, x);
+                            core_edge.first_block(&mut s_acc, 2 * L, x);
+                            *r_part = r_acc;
+                            *s_part = s_acc;
+                        });
+                    }
+                    {
+                        let (snd, rcv, proj) = (&ws.snd, &ws.rcv, &ws.proj);
+                        par_rows::<L>(&mut ws.e[..n_edges * L], threads, |q, row| {
+                            let (s, r) = (snd[q] as usize, rcv[q] as usize);
+                            let mut acc = core_edge.bias::<L>();
+                            let (pr, ps) =
+                                (&proj[r * 2 * L..r * 2 * L + L], &proj[s * 2 * L + L..(s + 1) * 2 * L]);
+                            for o in 0..L {
+                                acc[o] += pr[o] + ps[o];
+                            }
+                            let own = *row;
+                            core_edge.first_block(&mut acc, 0, &own);
+                            *row = core_edge.finish(acc);
+                        });
                     }
                     if step < k {
-                        for &n in &nodes_by_dist[..node_prefix(reach)] {
-                            let n = n as usize;
-                            mean_into(
-                                agg,
-                                ee,
-                                &in_edges[in_offsets[n] as usize..in_offsets[n + 1] as usize],
-                                l,
-                            );
-                            let mut out = [0f32; 256];
-                            core_node.apply(&[agg, &h[n * l..(n + 1) * l]], &mut out[..l], tmp);
-                            h[n * l..(n + 1) * l].copy_from_slice(&out[..l]);
-                        }
+                        let (e, in_start) = (&ws.e, &ws.in_start);
+                        par_rows::<L>(&mut ws.h[..n_nodes * L], threads, |p, row| {
+                            let agg = mean_rows::<L>(e, in_start[p] as usize, in_start[p + 1] as usize);
+                            let mut acc = core_node.bias::<L>();
+                            core_node.first_block(&mut acc, 0, &agg);
+                            core_node.first_block(&mut acc, L, &row[..]);
+                            *row = core_node.finish(acc);
+                        });
                     }
                 }
                 None => {
                     // Each edge takes its sender's state; each node the mean of what it receives.
-                    for &x in &edges_by_dist[..edge_prefix(reach)] {
-                        let x = x as usize;
-                        let s = g.senders[x] as usize;
-                        ee[x * l..(x + 1) * l].copy_from_slice(&h[s * l..(s + 1) * l]);
+                    {
+                        let (snd, h) = (&ws.snd, &ws.h);
+                        par_rows::<L>(&mut ws.e[..n_edges * L], threads, |q, row| {
+                            let s = snd[q] as usize;
+                            row.copy_from_slice(&h[s * L..(s + 1) * L]);
+                        });
                     }
                     if step < k {
-                        for &n in &nodes_by_dist[..node_prefix(reach)] {
-                            let n = n as usize;
-                            mean_into(
-                                agg,
-                                ee,
-                                &in_edges[in_offsets[n] as usize..in_offsets[n + 1] as usize],
-                                l,
-                            );
-                            h[n * l..(n + 1) * l].copy_from_slice(agg);
-                        }
+                        let (e, in_start) = (&ws.e, &ws.in_start);
+                        par_rows::<L>(&mut ws.h[..n_nodes * L], threads, |p, row| {
+                            *row = mean_rows::<L>(e, in_start[p] as usize, in_start[p + 1] as usize);
+                        });
                     }
                 }
             }
-            self.tap(step as usize, g, ee, logits, tmp);
+            self.tap::<L>(step, ws);
         }
-        logits
     }
 
     /// Folds tap `step` (the decoder on the candidate edges) into the logits.
-    fn tap(&self, step: usize, g: &ObsGraph, e: &[f32], logits: &mut [f32], tmp: &mut [f32]) {
-        let l = self.cfg.latent;
-        let w = &self.output_w[step * l..(step + 1) * l];
-        let mut out = [0f32; 256];
-        for (c, &x) in g.candidate_edges.iter().enumerate() {
-            let x = x as usize;
-            self.decoder_edge.apply(&[&e[x * l..(x + 1) * l]], &mut out[..l], tmp);
-            logits[c] += out[..l].iter().zip(w).map(|(a, b)| a * b).sum::<f32>();
+    fn tap<const L: usize>(&self, step: usize, ws: &mut Workspace) {
+        let w = &self.output_w[step * L..(step + 1) * L];
+        for (c, &q) in ws.candidates.iter().enumerate() {
+            let q = q as usize;
+            let out = self.decoder_edge.apply::<L>(&ws.e[q * L..(q + 1) * L]);
+            ws.logits[c] += out.iter().zip(w).map(|(a, b)| a * b).sum::<f32>();
         }
     }
 
-    /// Hop distances from the robots, in-edge lists and the distance-sorted node and edge lists.
+    /// Distances from the robots, the renumbering by distance, in-edge ranges and prefix lengths.
     fn prepare(&self, g: &ObsGraph, ws: &mut Workspace) {
         let (v, e) = (g.n_nodes, g.n_edges());
+        let k = self.cfg.k;
         ws.in_offsets.clear();
         ws.in_offsets.resize(v + 1, 0);
         for &r in &g.receivers {
@@ -289,7 +353,7 @@ impl Kernel {
             ws.in_edges[ws.fill[r as usize] as usize] = x as u32;
             ws.fill[r as usize] += 1;
         }
-        // Breadth-first from the robots over the edges backwards (sender of an in-edge is one hop out).
+        // Breadth-first from the robots against the edge direction: the sender of an in-edge is one hop out.
         ws.dist.clear();
         ws.dist.resize(v, u32::MAX);
         ws.queue.clear();
@@ -297,13 +361,12 @@ impl Kernel {
             ws.dist[r as usize] = 0;
             ws.queue.push(r);
         }
-        let limit = self.cfg.k as u32;
         let mut head = 0;
         while head < ws.queue.len() {
             let u = ws.queue[head] as usize;
             head += 1;
             let du = ws.dist[u];
-            if du >= limit {
+            if du as usize >= k {
                 continue;
             }
             for &x in &ws.in_edges[ws.in_offsets[u] as usize..ws.in_offsets[u + 1] as usize] {
@@ -314,32 +377,111 @@ impl Kernel {
                 }
             }
         }
-        // The queue is already in distance order.
-        ws.nodes_by_dist.clear();
-        ws.nodes_by_dist.extend_from_slice(&ws.queue);
-        ws.edges_by_dist.clear();
-        for &n in &ws.queue {
-            let n = n as usize;
-            ws.edges_by_dist
-                .extend_from_slice(&ws.in_edges[ws.in_offsets[n] as usize..ws.in_offsets[n + 1] as usize]);
+        // New node order: the queue (distance order). New edges: in-edges of the nodes within K - 1 hops, by
+        // receiver in node order (so each node's in-edges are one range); their senders are within K hops.
+        ws.node_of.clear();
+        ws.node_of.extend_from_slice(&ws.queue);
+        ws.new_node.clear();
+        ws.new_node.resize(v, u32::MAX);
+        for (p, &n) in ws.node_of.iter().enumerate() {
+            ws.new_node[n as usize] = p as u32;
         }
+        ws.edge_of.clear();
+        ws.snd.clear();
+        ws.rcv.clear();
+        ws.in_start.clear();
+        for (p, &n) in ws.node_of.iter().enumerate() {
+            ws.in_start.push(ws.edge_of.len() as u32);
+            if (ws.dist[n as usize] as usize) < k {
+                for &x in
+                    &ws.in_edges[ws.in_offsets[n as usize] as usize..ws.in_offsets[n as usize + 1] as usize]
+                {
+                    ws.edge_of.push(x);
+                    ws.snd.push(ws.new_node[g.senders[x as usize] as usize]);
+                    ws.rcv.push(p as u32);
+                }
+            }
+        }
+        ws.in_start.push(ws.edge_of.len() as u32);
+        ws.nodes_within.clear();
+        ws.edges_within.clear();
+        for d in 0..=k as u32 {
+            let n = ws.node_of.partition_point(|&x| ws.dist[x as usize] <= d);
+            ws.nodes_within.push(n);
+            ws.edges_within.push(ws.in_start[n] as usize);
+        }
+        // Candidate edges (receiver: a robot, distance 0) in the new numbering.
+        ws.candidates.clear();
+        ws.fill.clear();
+        ws.fill.resize(e, u32::MAX);
+        for (q, &x) in ws.edge_of.iter().enumerate() {
+            ws.fill[x as usize] = q as u32;
+        }
+        ws.candidates.extend(g.candidate_edges.iter().map(|&x| ws.fill[x as usize]));
     }
 }
 
-/// The mean of the `edges` rows of `e` into `out` (0 for no edges).
-#[inline]
-fn mean_into(out: &mut [f32], e: &[f32], edges: &[u32], l: usize) {
-    out.fill(0.0);
-    for &x in edges {
-        let row = &e[x as usize * l..(x as usize + 1) * l];
-        for (o, &v) in out.iter_mut().zip(row) {
-            *o += v;
+/// Runs `f(row_index, row)` over the `W`-wide rows of `data`, on rayon's pool for large inputs. Every row
+/// is computed by the same code whichever thread runs it, so the result does not depend on the split.
+fn par_rows<const W: usize>(
+    data: &mut [f32],
+    threads: usize,
+    f: impl Fn(usize, &mut [f32; W]) + Sync + Send,
+) {
+    let rows = data.len() / W;
+    if threads <= 1 || rows < PARALLEL_ROWS {
+        for (i, row) in data.chunks_exact_mut(W).enumerate() {
+            f(i, row.try_into().expect("row of the block width"));
+        }
+        return;
+    }
+    let per = rows.div_ceil(threads * 4).max(64);
+    data.par_chunks_mut(per * W).enumerate().for_each(|(c, chunk)| {
+        for (i, row) in chunk.chunks_exact_mut(W).enumerate() {
+            f(c * per + i, row.try_into().expect("row of the block width"));
+        }
+    });
+}
+
+/// Like [`par_rows`] over rows of two `L`-wide halves, handed to `f` separately.
+fn proj_rows<const L: usize>(
+    data: &mut [f32],
+    threads: usize,
+    f: impl Fn(usize, &mut [f32; L], &mut [f32; L]) + Sync + Send,
+) {
+    let body = |p: usize, row: &mut [f32]| {
+        let (a, b) = row.split_at_mut(L);
+        f(p, a.try_into().expect("half row"), b.try_into().expect("half row"));
+    };
+    let rows = data.len() / (2 * L);
+    if threads <= 1 || rows < PARALLEL_ROWS {
+        for (i, row) in data.chunks_exact_mut(2 * L).enumerate() {
+            body(i, row);
+        }
+        return;
+    }
+    let per = rows.div_ceil(threads * 4).max(64);
+    data.par_chunks_mut(per * 2 * L).enumerate().for_each(|(c, chunk)| {
+        for (i, row) in chunk.chunks_exact_mut(2 * L).enumerate() {
+            body(c * per + i, row);
+        }
+    });
+}
+
+/// Mean of the rows `from..to` of `e` (zero for none).
+#[inline(always)]
+fn mean_rows<const L: usize>(e: &[f32], from: usize, to: usize) -> [f32; L] {
+    let mut out = [0.0; L];
+    for q in from..to {
+        for o in 0..L {
+            out[o] += e[q * L + o];
         }
     }
-    if !edges.is_empty() {
-        let inv = 1.0 / edges.len() as f32;
+    if to > from {
+        let inv = 1.0 / (to - from) as f32;
         for o in out.iter_mut() {
             *o *= inv;
         }
     }
+    out
 }
