@@ -14,13 +14,21 @@ use covplan::gnn::{
     Architecture, GnnConfig, GraphTensors, Kernel, ObsGraph, Workspace, policy_from_tensors, random_tensors,
 };
 
-fn graph(set: &str) -> ObsGraph {
+fn graphs(set: &str, count: usize) -> Vec<ObsGraph> {
     let path =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../shared/bench/scenarios/{set}.jsonl"));
     let text =
         std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-    let scenario = parse_scenarios(text.lines().next().expect("a scenario"), set).expect("parses").remove(0);
-    ObsGraph::from_snapshot(&Simulator::new(&scenario, Task::Coverage).expect("scenario").snapshot())
+    let lines: Vec<&str> = text.lines().take(count).collect();
+    parse_scenarios(&lines.join("\n"), set)
+        .expect("parses")
+        .iter()
+        .map(|s| ObsGraph::from_snapshot(&Simulator::new(s, Task::Coverage).expect("scenario").snapshot()))
+        .collect()
+}
+
+fn graph(set: &str) -> ObsGraph {
+    graphs(set, 1).remove(0)
 }
 
 fn median(mut f: impl FnMut(), runs: usize) -> Duration {
@@ -70,4 +78,42 @@ fn main() {
             slow.as_secs_f64() / fast.as_secs_f64().min(fast2.as_secs_f64())
         );
     }
+
+    // Training step: loss and gradients for a batch of 32 arl-sub-4r graphs (labels: the own waypoint).
+    let batch = graphs("arl-sub-4r", 32);
+    let labels: Vec<Vec<u32>> = batch.iter().map(|g| vec![0; g.n_robots]).collect();
+    let pairs: Vec<(&ObsGraph, &[u32])> = batch.iter().zip(&labels).map(|(g, l)| (g, l.as_slice())).collect();
+    let flat: covplan::gnn::grad::FlatParams = random_tensors(&cfg, 0)
+        .expect("weights")
+        .into_iter()
+        .map(|(k, t)| (k, t.flatten_all().expect("flat").to_vec1().expect("values")))
+        .collect();
+    let hand = median(
+        || {
+            black_box(covplan::gnn::grad::loss_and_grads(&cfg, &flat, &pairs).0);
+        },
+        10,
+    );
+    let refs: Vec<&ObsGraph> = batch.iter().collect();
+    let tensors = GraphTensors::batch(&refs, &Device::Cpu).expect("tensors");
+    let candle = median(
+        || {
+            black_box(
+                policy
+                    .forward(&tensors)
+                    .expect("forward")
+                    .sum_all()
+                    .expect("sum")
+                    .backward()
+                    .expect("backward"),
+            );
+        },
+        3,
+    );
+    println!(
+        "training step, 32 arl-sub-4r graphs, K=19: hand-written backward {:.1} ms; candle autograd (forward + backward, no optimiser) {:.1} ms; ratio {:.1}x",
+        hand.as_secs_f64() * 1e3,
+        candle.as_secs_f64() * 1e3,
+        candle.as_secs_f64() / hand.as_secs_f64()
+    );
 }

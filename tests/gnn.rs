@@ -254,3 +254,69 @@ fn the_kernel_gives_the_same_logits_on_two_threads() {
         }
     }
 }
+
+#[test]
+fn hand_written_gradients_match_candle_autograd() {
+    use candle_core::Var;
+    use candle_nn::{VarBuilder, VarMap};
+    use covplan::gnn::GnnPolicy;
+    use covplan::gnn::grad::loss_and_grads;
+    use covplan::train::Sample;
+    use covplan::train::bc::batch_loss;
+    let snaps = [line_snapshot(9, &[3, 7], &[1, 5]), line_snapshot(6, &[0, 4], &[2])];
+    let samples: Vec<Sample> = snaps
+        .iter()
+        .map(|s| {
+            let graph = ObsGraph::from_snapshot(s);
+            let labels = (0..graph.n_robots)
+                .map(|r| ((r + 1) as u32) % (graph.candidate_offsets[r + 1] - graph.candidate_offsets[r]))
+                .collect();
+            Sample { graph, labels }
+        })
+        .collect();
+    for arch in [Architecture::NonLinear, Architecture::Linear] {
+        let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(arch, 3) };
+        let tensors = random_tensors(&cfg, 11).unwrap();
+        let varmap = VarMap::new();
+        let mut vars = HashMap::new();
+        for (name, t) in &tensors {
+            let var = Var::from_tensor(t).unwrap();
+            vars.insert(name.clone(), var.clone());
+            varmap.data().lock().unwrap().insert(name.clone(), var);
+        }
+        let policy =
+            GnnPolicy::new(&cfg, VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu))
+                .unwrap();
+        let refs: Vec<&Sample> = samples.iter().collect();
+        let loss = batch_loss(&policy, &refs, &Device::Cpu).unwrap();
+        let candle_grads = loss.backward().unwrap();
+        let flat: HashMap<String, Vec<f32>> =
+            tensors.iter().map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap())).collect();
+        let batch: Vec<(&ObsGraph, &[u32])> =
+            samples.iter().map(|s| (&s.graph, s.labels.as_slice())).collect();
+        let (my_loss, my_grads) = loss_and_grads(&cfg, &flat, &batch);
+        let candle_loss = loss.to_scalar::<f32>().unwrap();
+        assert!(
+            (my_loss - candle_loss).abs() <= 1e-5 * (1.0 + candle_loss.abs()),
+            "{arch:?}: loss {my_loss} vs {candle_loss}"
+        );
+        let mut scale = 0f32;
+        for (name, var) in &vars {
+            let reference: Vec<f32> =
+                candle_grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            scale = scale.max(reference.iter().fold(0f32, |m, v| m.max(v.abs())));
+            let mine = &my_grads[name];
+            assert_eq!(mine.len(), reference.len(), "{name}");
+        }
+        for (name, var) in &vars {
+            let reference: Vec<f32> =
+                candle_grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            for (i, (a, b)) in my_grads[name].iter().zip(&reference).enumerate() {
+                // Relative 1e-3, with a floor of 1e-4 of the largest gradient for entries near zero (the
+                // output bias's true gradient is exactly 0: probabilities sum to one per robot).
+                let tol = 1e-3 * b.abs() + 1e-4 * scale;
+                assert!((a - b).abs() <= tol, "{arch:?} {name}[{i}]: hand {a} vs candle {b}");
+            }
+        }
+    }
+}

@@ -38,6 +38,9 @@ pub(crate) struct TrainCmd {
     /// Seed of the weights and the batch order.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Use the hand-written backward pass instead of candle's autograd (same gradients; see the docs).
+    #[arg(long)]
+    hand_gradients: bool,
     /// Use only the first N episodes of the data.
     #[arg(long)]
     limit: Option<usize>,
@@ -65,6 +68,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         batch: cmd.batch,
         lr: cmd.lr,
         seed: cmd.seed,
+        hand_gradients: cmd.hand_gradients,
         ..TrainOptions::paper(GnnConfig::paper(architecture, cmd.k))
     };
     eprintln!("training {architecture:?} K={} on {} episodes -> {}", cmd.k, demos.len(), cmd.out.display());

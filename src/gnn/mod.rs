@@ -6,6 +6,7 @@
 
 pub mod config;
 pub mod features;
+pub mod grad;
 pub mod kernel;
 pub mod model;
 

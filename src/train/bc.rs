@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::seq::SliceRandom;
@@ -14,8 +15,11 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{Demonstration, Sample, samples_of};
 use crate::core::rng::{derive_seed, seeded};
 use crate::eval::evaluate;
+use crate::gnn::grad::{FlatParams, loss_and_grads};
 use crate::gnn::model::grouped_log_softmax;
-use crate::gnn::{GnnConfig, GnnController, GnnPolicy, GraphTensors, random_tensors, save_model_dir};
+use crate::gnn::{
+    GnnConfig, GnnController, GnnPolicy, GraphTensors, ObsGraph, random_tensors, save_model_dir,
+};
 
 /// Training settings (defaults: the paper's, reference 6.2).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -36,6 +40,10 @@ pub struct TrainOptions {
     pub seed: u64,
     /// Fraction of episodes held out for validation.
     pub val_fraction: f64,
+    /// Compute gradients with the hand-written backward pass (`gnn::grad`) instead of candle's autograd.
+    /// Both give the same gradients (tested); the hand-written one is not yet the faster, so it is opt-in.
+    #[serde(default)]
+    pub hand_gradients: bool,
 }
 
 impl TrainOptions {
@@ -50,6 +58,7 @@ impl TrainOptions {
             decay_steps: 200,
             seed: 0,
             val_fraction: 0.1,
+            hand_gradients: false,
         }
     }
 }
@@ -167,9 +176,13 @@ pub fn train(
             let lr = options.lr * options.decay.powf(state.steps as f64 / options.decay_steps.max(1) as f64);
             optimizer.set_learning_rate(lr);
             let samples: Vec<&Sample> = chunk.iter().map(|&i| &train_samples[i]).collect();
-            let loss = batch_loss(&policy, &samples, &dev)?;
-            optimizer.backward_step(&loss)?;
-            let value = f64::from(loss.to_scalar::<f32>()?);
+            let value = if options.hand_gradients {
+                hand_step(&options.config, &varmap, &samples, &mut optimizer)?
+            } else {
+                let loss = batch_loss(&policy, &samples, &dev)?;
+                optimizer.backward_step(&loss)?;
+                f64::from(loss.to_scalar::<f32>()?)
+            };
             loss_sum += value;
             state.steps += 1;
             on_batch(b + 1, batches.len(), value);
@@ -212,6 +225,30 @@ pub fn train(
 pub fn recorded_seconds(out: &Path) -> Option<f64> {
     let text = std::fs::read_to_string(checkpoint_dir(out).join("state.json")).ok()?;
     serde_json::from_str::<TrainState>(&text).ok().map(|s| s.seconds)
+}
+
+/// One update with the hand-written gradients; returns the batch loss.
+fn hand_step(
+    cfg: &GnnConfig,
+    varmap: &VarMap,
+    samples: &[&Sample],
+    optimizer: &mut AdamW,
+) -> anyhow::Result<f64> {
+    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("weight store poisoned"))?;
+    let mut params = FlatParams::new();
+    for (name, var) in data.iter() {
+        params.insert(name.clone(), var.as_tensor().flatten_all()?.to_vec1::<f32>()?);
+    }
+    let batch: Vec<(&ObsGraph, &[u32])> = samples.iter().map(|s| (&s.graph, s.labels.as_slice())).collect();
+    let (loss, grads) = loss_and_grads(cfg, &params, &batch);
+    let mut store = GradStore::default();
+    for (name, var) in data.iter() {
+        let g = grads.get(name).ok_or_else(|| anyhow::anyhow!("no gradient for {name}"))?;
+        store.insert(var.as_tensor(), Tensor::from_vec(g.clone(), var.shape(), var.device())?);
+    }
+    drop(data);
+    optimizer.step(&store)?;
+    Ok(f64::from(loss))
 }
 
 fn current_tensors(varmap: &VarMap) -> anyhow::Result<std::collections::HashMap<String, Tensor>> {
