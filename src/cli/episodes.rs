@@ -1,12 +1,15 @@
-//! Episode generation options shared by `covplan eval` and `covplan scenarios`.
+//! Episode options shared by the subcommands that run episodes: where scenarios come from and which task.
 
-use clap::Args;
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
 use covplan::core::Scenario;
 use covplan::core::map::WindowOptions;
 use covplan::core::rng::derive_seed;
+use covplan::core::sim::{DEFAULT_SENSING_RADIUS, Task};
 use covplan::core::sim::{EpisodeOptions, generate_scenario};
 
-use super::map_source::LoadedMap;
+use super::map_source::{LoadedMap, MapArgs, load_scenarios};
 
 /// How generated episodes are laid out (defaults: the paper's).
 #[derive(Debug, Clone, Args)]
@@ -60,5 +63,54 @@ impl EpisodeArgs {
                 Ok(generate_scenario(&map.graph, &options, derive_seed(self.seed, i as u64), name, source)?)
             })
             .collect()
+    }
+}
+
+/// Scenarios from a file, or generated on a map.
+#[derive(Debug, Clone, Args)]
+pub(crate) struct ScenarioSource {
+    /// Scenario file (JSON Lines). Without it, episodes are generated on the map given by --source.
+    #[arg(long)]
+    pub(crate) scenarios: Option<PathBuf>,
+    #[command(flatten)]
+    pub(crate) map: MapArgs,
+    #[command(flatten)]
+    pub(crate) episodes: EpisodeArgs,
+}
+
+impl ScenarioSource {
+    /// Reads or generates the scenarios.
+    pub(crate) fn load(&self) -> anyhow::Result<Vec<Scenario>> {
+        match &self.scenarios {
+            Some(path) => load_scenarios(path),
+            None => self.episodes.generate(&self.map.load()?),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub(crate) enum TaskName {
+    Coverage,
+    Exploration,
+}
+
+/// The task and its parameters.
+#[derive(Debug, Clone, Args)]
+pub(crate) struct TaskArgs {
+    /// Task to run.
+    #[arg(long, value_enum, default_value_t = TaskName::Coverage)]
+    pub(crate) task: TaskName,
+    /// Exploration sensing radius in metres.
+    #[arg(long, default_value_t = DEFAULT_SENSING_RADIUS)]
+    pub(crate) sensing_radius: f64,
+}
+
+impl TaskArgs {
+    /// The task the flags describe.
+    pub(crate) fn task(&self) -> Task {
+        match self.task {
+            TaskName::Coverage => Task::Coverage,
+            TaskName::Exploration => Task::Exploration { sensing_radius: self.sensing_radius },
+        }
     }
 }

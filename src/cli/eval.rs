@@ -4,20 +4,12 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
-use covplan::core::sim::{DEFAULT_SENSING_RADIUS, Task};
+use clap::Args;
 use covplan::eval::{CONTROLLER_NAMES, ControllerSpec, build_controller, evaluate};
 use covplan::routing::SolverOptions;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::episodes::EpisodeArgs;
-use super::map_source::{MapArgs, load_scenarios};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum TaskArg {
-    Coverage,
-    Exploration,
-}
+use super::episodes::{ScenarioSource, TaskArgs};
 
 /// Options of `covplan eval`.
 #[derive(Debug, Args)]
@@ -29,19 +21,10 @@ pub(crate) struct EvalCmd {
     /// (19 when absent).
     #[arg(long)]
     k: Option<u32>,
-    /// Task to run.
-    #[arg(long, value_enum, default_value_t = TaskArg::Coverage)]
-    task: TaskArg,
-    /// Exploration sensing radius in metres.
-    #[arg(long, default_value_t = DEFAULT_SENSING_RADIUS)]
-    sensing_radius: f64,
-    /// Scenario file (JSON Lines). Without it, episodes are generated on the map given by --source.
-    #[arg(long)]
-    scenarios: Option<PathBuf>,
     #[command(flatten)]
-    map: MapArgs,
+    task: TaskArgs,
     #[command(flatten)]
-    episodes: EpisodeArgs,
+    source: ScenarioSource,
     /// Seed for controllers that use randomness (derived per episode).
     #[arg(long, default_value_t = 0)]
     controller_seed: u64,
@@ -69,14 +52,8 @@ pub(crate) struct EvalCmd {
 }
 
 pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
-    let scenarios = match &cmd.scenarios {
-        Some(path) => load_scenarios(path)?,
-        None => cmd.episodes.generate(&cmd.map.load()?)?,
-    };
-    let task = match cmd.task {
-        TaskArg::Coverage => Task::Coverage,
-        TaskArg::Exploration => Task::Exploration { sensing_radius: cmd.sensing_radius },
-    };
+    let scenarios = cmd.source.load()?;
+    let task = cmd.task.task();
     let spec = ControllerSpec {
         name: cmd.controller.clone(),
         k: cmd.k,

@@ -4,29 +4,21 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use covplan::core::rng::derive_seed;
-use covplan::core::sim::{DEFAULT_SENSING_RADIUS, Task};
+use covplan::core::sim::Task;
 use covplan::eval::{ControllerSpec, build_controller};
 use covplan::routing::SolverOptions;
 use covplan::train::{demonstration_to_json_line, record_episode};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::episodes::EpisodeArgs;
-use super::map_source::{MapArgs, load_scenarios};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum TaskArg {
-    Coverage,
-    Exploration,
-}
+use super::episodes::{ScenarioSource, TaskArgs};
 
 /// Options of `covplan record`.
 #[derive(Debug, Args)]
 pub(crate) struct RecordCmd {
-    /// Task to record.
-    #[arg(long, value_enum, default_value_t = TaskArg::Coverage)]
-    task: TaskArg,
+    #[command(flatten)]
+    task: TaskArgs,
     /// The expert: `expert-open-loop` (default for coverage) or `expert` (default for exploration).
     #[arg(long)]
     expert: Option<String>,
@@ -36,35 +28,24 @@ pub(crate) struct RecordCmd {
     /// Ruin-and-recreate iterations per solve (default: scaled to the instance).
     #[arg(long)]
     expert_iterations: Option<u64>,
-    /// Scenario file to record on; without it episodes are generated on --source.
-    #[arg(long)]
-    scenarios: Option<PathBuf>,
     #[command(flatten)]
-    map: MapArgs,
-    #[command(flatten)]
-    episodes: EpisodeArgs,
+    source: ScenarioSource,
     /// Dataset file (JSON Lines). Episodes already in it are kept and not recorded again.
     #[arg(long)]
     out: PathBuf,
 }
 
 pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {
-    let scenarios = match &cmd.scenarios {
-        Some(path) => load_scenarios(path)?,
-        None => cmd.episodes.generate(&cmd.map.load()?)?,
-    };
-    let task = match cmd.task {
-        TaskArg::Coverage => Task::Coverage,
-        TaskArg::Exploration => Task::Exploration { sensing_radius: DEFAULT_SENSING_RADIUS },
-    };
-    let expert = cmd.expert.clone().unwrap_or_else(|| match cmd.task {
-        TaskArg::Coverage => "expert-open-loop".to_string(),
-        TaskArg::Exploration => "expert".to_string(),
+    let scenarios = cmd.source.load()?;
+    let task = cmd.task.task();
+    let expert = cmd.expert.clone().unwrap_or_else(|| match task {
+        Task::Coverage => "expert-open-loop".to_string(),
+        Task::Exploration { .. } => "expert".to_string(),
     });
     let spec = ControllerSpec {
         name: expert,
         k: Some(cmd.lookahead),
-        seed: cmd.episodes.seed,
+        seed: cmd.source.episodes.seed,
         solver: SolverOptions {
             threads: 1,
             max_iterations: cmd.expert_iterations,
@@ -96,9 +77,13 @@ pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {
     bar.set_position(done as u64);
     let mut reward_sum = 0u64;
     for (i, scenario) in scenarios.iter().enumerate().skip(done) {
-        let demo =
-            record_episode(scenario, task, controller.as_mut(), derive_seed(cmd.episodes.seed, i as u64))
-                .map_err(|e| anyhow::anyhow!("episode {}: {e}", scenario.name))?;
+        let demo = record_episode(
+            scenario,
+            task,
+            controller.as_mut(),
+            derive_seed(cmd.source.episodes.seed, i as u64),
+        )
+        .map_err(|e| anyhow::anyhow!("episode {}: {e}", scenario.name))?;
         reward_sum += u64::from(demo.reward);
         writeln!(file, "{}", demonstration_to_json_line(&demo))?;
         bar.set_message(format!("expert mean {:.2}", reward_sum as f64 / (i + 1 - done) as f64));
