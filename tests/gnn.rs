@@ -2,16 +2,16 @@
 //! controller in a checked episode. Models here are tiny and generated from seeds.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
-use covplan::core::scenario::parse_scenarios;
 use covplan::core::{RobotState, Simulator, Snapshot, Task, WaypointState};
 use covplan::eval::{check_episode, run_episode};
 use covplan::gnn::{
     Architecture, GnnConfig, GnnController, GraphTensors, ObsGraph, load_model_dir, policy_from_tensors,
     random_tensors, save_model_dir,
 };
+
+mod common;
 
 fn tiny(arch: Architecture, k: usize) -> GnnConfig {
     GnnConfig { latent: 8, ..GnnConfig::paper(arch, k) }
@@ -152,9 +152,7 @@ fn logits_see_exactly_k_hops() {
 
 #[test]
 fn gnn_controller_runs_checked_episodes_deterministically() {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/bench/scenarios/arl-sub-4r.jsonl");
-    let text = std::fs::read_to_string(&path).unwrap();
-    let scenario = parse_scenarios(text.lines().next().unwrap(), "arl-sub-4r").unwrap().remove(0);
+    let scenario = common::bench_scenarios("arl-sub-4r", 1).remove(0);
     let cfg = tiny(Architecture::NonLinear, 3);
     let make =
         || GnnController::from_tensors("tiny".into(), &cfg, &random_tensors(&cfg, 9).unwrap()).unwrap();
@@ -220,22 +218,10 @@ fn the_kernel_matches_the_candle_model() {
 
 #[test]
 fn the_kernel_gives_the_same_logits_on_two_threads() {
-    use covplan::core::graph::WaypointGraph;
     use covplan::core::sim::{EpisodeOptions, generate_scenario};
     use covplan::gnn::{Kernel, Workspace};
     // Large enough that the steps are split across threads.
-    let (w, h) = (40u32, 40u32);
-    let positions = (0..w * h).map(|i| [f64::from(i % w) * 5.0, f64::from(i / w) * 5.0]).collect();
-    let mut edges = Vec::new();
-    for i in 0..w * h {
-        if i % w + 1 < w {
-            edges.push((i, i + 1));
-        }
-        if i + w < w * h {
-            edges.push((i, i + w));
-        }
-    }
-    let graph = WaypointGraph::new(positions, &edges).unwrap();
+    let graph = common::grid_graph(40, 40, |_, _| false);
     let options = EpisodeOptions { robots: 20, nearby_starts: false, ..EpisodeOptions::default() };
     let scenario = generate_scenario(&graph, &options, 4, "t".into(), "threads".into()).unwrap();
     let obs = ObsGraph::from_snapshot(&Simulator::new(&scenario, Task::Coverage).unwrap().snapshot());

@@ -1,14 +1,11 @@
 //! The expert planner: valid plans on random graphs, determinism, budgets, cancellation, bad input, and its
 //! quality against the baselines on the benchmark scenarios (deterministic iteration budgets, no timing).
 
-use std::path::PathBuf;
 use std::sync::Mutex;
 use std::time::Duration;
 
 use covplan::clock::Deadline;
 use covplan::control::Greedy;
-use covplan::core::graph::WaypointGraph;
-use covplan::core::scenario::parse_scenarios;
 use covplan::core::sim::{EpisodeOptions, generate_scenario};
 use covplan::core::{RobotState, Scenario, Simulator, Snapshot, Task, WaypointState};
 use covplan::eval::{check_episode, check_plan, run_episode};
@@ -17,14 +14,8 @@ use covplan::routing::{
 };
 use proptest::prelude::*;
 
-fn bench_scenarios(set: &str, count: usize) -> Vec<Scenario> {
-    let path =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../shared/bench/scenarios/{set}.jsonl"));
-    let text =
-        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-    let lines: Vec<&str> = text.lines().take(count).collect();
-    parse_scenarios(&lines.join("\n"), set).unwrap()
-}
+mod common;
+use common::{bench_scenarios, grid_graph};
 
 fn snapshot_of(scenario: &Scenario) -> Snapshot {
     Simulator::new(scenario, Task::Coverage).unwrap().snapshot()
@@ -32,20 +23,6 @@ fn snapshot_of(scenario: &Scenario) -> Snapshot {
 
 fn options(seed: u64, threads: usize, iterations: u64) -> SolverOptions {
     SolverOptions { seed, threads, max_iterations: Some(iterations) }
-}
-
-fn grid_graph(w: u32, h: u32, cut: impl Fn(u32, u32) -> bool) -> WaypointGraph {
-    let positions = (0..w * h).map(|i| [f64::from(i % w) * 5.0, f64::from(i / w) * 5.0]).collect();
-    let mut edges = Vec::new();
-    for i in 0..w * h {
-        if i % w + 1 < w && !cut(i, i + 1) {
-            edges.push((i, i + 1));
-        }
-        if i + w < w * h && !cut(i, i + w) {
-            edges.push((i, i + w));
-        }
-    }
-    WaypointGraph::new(positions, &edges).unwrap()
 }
 
 proptest! {

@@ -1,28 +1,18 @@
 //! Imitation learning end to end on small data: recording, the dataset format, behaviour cloning,
 //! checkpoints and resuming, and the best model as a loadable model directory.
 
-use covplan::core::graph::WaypointGraph;
 use covplan::core::sim::{EpisodeOptions, generate_scenario};
 use covplan::core::{Scenario, Task};
 use covplan::gnn::{Architecture, GnnConfig, load_model_dir};
 use covplan::routing::{OpenLoopExpert, SolverOptions};
+mod common;
+use common::grid_graph;
 use covplan::train::{
     TrainOptions, demonstration_to_json_line, parse_demonstrations, record_episode, samples_of, train,
 };
 
 fn grid_scenarios(count: u64) -> Vec<Scenario> {
-    let (w, h) = (6u32, 5u32);
-    let positions = (0..w * h).map(|i| [f64::from(i % w) * 5.0, f64::from(i / w) * 5.0]).collect();
-    let mut edges = Vec::new();
-    for i in 0..w * h {
-        if i % w + 1 < w {
-            edges.push((i, i + 1));
-        }
-        if i + w < w * h {
-            edges.push((i, i + w));
-        }
-    }
-    let graph = WaypointGraph::new(positions, &edges).unwrap();
+    let graph = grid_graph(6, 5, |_, _| false);
     let options = EpisodeOptions { robots: 2, horizon: 8, ..EpisodeOptions::default() };
     (0..count)
         .map(|s| generate_scenario(&graph, &options, s, format!("g{s}"), "grid".into()).unwrap())

@@ -1,0 +1,35 @@
+//! Helpers shared by the integration tests: benchmark scenarios from `../shared` and lattice graphs.
+
+// Each test crate uses a subset of these helpers.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use covplan::core::Scenario;
+use covplan::core::graph::WaypointGraph;
+use covplan::core::scenario::parse_scenarios;
+
+/// The first `count` scenarios of a benchmark set in `../shared/bench/scenarios`.
+pub(crate) fn bench_scenarios(set: &str, count: usize) -> Vec<Scenario> {
+    let path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../shared/bench/scenarios/{set}.jsonl"));
+    let text =
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    let lines: Vec<&str> = text.lines().take(count).collect();
+    parse_scenarios(&lines.join("\n"), set).unwrap()
+}
+
+/// A `w x h` lattice with 5 m spacing and 4-neighbour edges, minus those `cut(a, b)` removes.
+pub(crate) fn grid_graph(w: u32, h: u32, cut: impl Fn(u32, u32) -> bool) -> WaypointGraph {
+    let positions = (0..w * h).map(|i| [f64::from(i % w) * 5.0, f64::from(i / w) * 5.0]).collect();
+    let mut edges = Vec::new();
+    for i in 0..w * h {
+        if i % w + 1 < w && !cut(i, i + 1) {
+            edges.push((i, i + 1));
+        }
+        if i + w < w * h && !cut(i, i + w) {
+            edges.push((i, i + w));
+        }
+    }
+    WaypointGraph::new(positions, &edges).unwrap()
+}
