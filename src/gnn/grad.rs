@@ -10,6 +10,9 @@ use rayon::prelude::*;
 use super::config::{Architecture, GnnConfig};
 use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
 
+/// Rows handled by one parallel task; fixed, so sums are grouped the same way on any number of threads.
+const ROWS_PER_TASK: usize = 256;
+
 /// Weights or gradients by name, each row-major as candle stores it (`[out][in]` for a weight).
 pub type FlatParams = HashMap<String, Vec<f32>>;
 
@@ -48,20 +51,32 @@ impl<'a> Mlp<'a> {
         let mut acts = vec![x];
         for l in 0..self.w.len() {
             let (input, out) = (self.inputs[l], self.latent);
-            let prev = acts.last().expect("input");
-            let mut y = vec![0f32; rows * out];
-            y.par_chunks_mut(out).enumerate().for_each(|(r, yr)| {
-                let xr = &prev[r * input..(r + 1) * input];
-                for (o, v) in yr.iter_mut().enumerate() {
-                    let wr = &self.w[l][o * input..(o + 1) * input];
-                    *v = self.b[l][o] + wr.iter().zip(xr).map(|(a, b)| a * b).sum::<f32>();
-                }
-            });
-            if self.relu_after(l) {
-                for v in &mut y {
-                    *v = v.max(0.0);
+            // Input-major weights: the inner loop runs over the outputs and vectorises.
+            let mut wt = vec![0f32; input * out];
+            for o in 0..out {
+                for i in 0..input {
+                    wt[i * out + o] = self.w[l][o * input + i];
                 }
             }
+            let prev = acts.last().expect("input");
+            let mut y = vec![0f32; rows * out];
+            let relu = self.relu_after(l);
+            y.par_chunks_mut(out * ROWS_PER_TASK).enumerate().for_each(|(c, block)| {
+                for (k, yr) in block.chunks_exact_mut(out).enumerate() {
+                    let r = c * ROWS_PER_TASK + k;
+                    yr.copy_from_slice(self.b[l]);
+                    for (i, &xv) in prev[r * input..(r + 1) * input].iter().enumerate() {
+                        for (acc, &wv) in yr.iter_mut().zip(&wt[i * out..(i + 1) * out]) {
+                            *acc = wv.mul_add(xv, *acc);
+                        }
+                    }
+                    if relu {
+                        for v in yr.iter_mut() {
+                            *v = v.max(0.0);
+                        }
+                    }
+                }
+            });
             acts.push(y);
         }
         Cache { acts }
@@ -88,25 +103,37 @@ impl<'a> Mlp<'a> {
                 }
             }
             let x = &cache.acts[l];
-            // Weight and bias gradients: sums over rows, split by output unit.
-            let gw: Vec<f32> = (0..out)
-                .into_par_iter()
-                .flat_map_iter(|o| {
-                    let mut row = vec![0f32; input];
-                    for r in 0..rows {
-                        let g = d[r * out + o];
-                        if g != 0.0 {
-                            for (acc, &xv) in row.iter_mut().zip(&x[r * input..(r + 1) * input]) {
-                                *acc += g * xv;
+            // Weight and bias gradients: one pass of per-row outer products per block of rows; the block
+            // sums are added in block order, so the result does not depend on the thread count.
+            let partials: Vec<Vec<f32>> = d
+                .par_chunks(out * ROWS_PER_TASK)
+                .enumerate()
+                .map(|(c, dblock)| {
+                    let mut acc = vec![0f32; out * input + out];
+                    for (k, dr) in dblock.chunks_exact(out).enumerate() {
+                        let r = c * ROWS_PER_TASK + k;
+                        let xr = &x[r * input..(r + 1) * input];
+                        for (o, &g) in dr.iter().enumerate() {
+                            if g != 0.0 {
+                                for (a, &xv) in acc[o * input..(o + 1) * input].iter_mut().zip(xr) {
+                                    *a = g.mul_add(xv, *a);
+                                }
+                                acc[out * input + o] += g;
                             }
                         }
                     }
-                    row
+                    acc
                 })
                 .collect();
-            let gb: Vec<f32> = (0..out).map(|o| (0..rows).map(|r| d[r * out + o]).sum()).collect();
-            add_into(grads, &format!("{name}.{l}.weight"), &gw);
-            add_into(grads, &format!("{name}.{l}.bias"), &gb);
+            let mut total = vec![0f32; out * input + out];
+            for part in &partials {
+                for (t, &p) in total.iter_mut().zip(part) {
+                    *t += p;
+                }
+            }
+            let (gw, gb) = total.split_at(out * input);
+            add_into(grads, &format!("{name}.{l}.weight"), gw);
+            add_into(grads, &format!("{name}.{l}.bias"), gb);
             let mut dx = vec![0f32; rows * input];
             dx.par_chunks_mut(input).enumerate().for_each(|(r, dxr)| {
                 for o in 0..out {
