@@ -77,6 +77,8 @@ fn save_load_round_trip_and_every_load_error() {
     .unwrap();
     let e = err(&model_dir);
     assert!(e.contains("tensor `output.weight`") && e.contains("does not match"), "{e}");
+    let e = covplan::gnn::load_kernel_dir(&model_dir).unwrap_err().to_string();
+    assert!(e.contains("tensor `output.weight`") && e.contains("does not match"), "kernel loader: {e}");
 
     // A tensor of the wrong shape, a missing tensor, an extra tensor.
     let mut wrong: HashMap<String, Tensor> = tensors.clone();

@@ -60,13 +60,9 @@ pub enum GnnError {
     Candle(#[from] candle_core::Error),
 }
 
-/// Checks `tensors` against the parameters `cfg` implies (every one present, of its shape, f32, and nothing
-/// else), then builds the model.
-pub fn policy_from_tensors(
-    cfg: &GnnConfig,
-    tensors: HashMap<String, Tensor>,
-    file: &str,
-) -> Result<GnnPolicy, GnnError> {
+/// Checks `tensors` against the parameters `cfg` implies: every one present, of its shape, f32, and
+/// nothing else. Errors name `file` and the tensor.
+pub fn check_tensors(cfg: &GnnConfig, tensors: &HashMap<String, Tensor>, file: &str) -> Result<(), GnnError> {
     cfg.validate().map_err(|reason| GnnError::Config { file: file.to_string(), reason })?;
     let expected = cfg.parameters();
     for (name, shape) in &expected {
@@ -101,6 +97,16 @@ pub fn policy_from_tensors(
             reason: "not part of the configured model (does config.json match the weights?)".to_string(),
         });
     }
+    Ok(())
+}
+
+/// Checks `tensors` (see [`check_tensors`]), then builds the candle model.
+pub fn policy_from_tensors(
+    cfg: &GnnConfig,
+    tensors: HashMap<String, Tensor>,
+    file: &str,
+) -> Result<GnnPolicy, GnnError> {
+    check_tensors(cfg, &tensors, file)?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
     Ok(GnnPolicy::new(cfg, vb)?)
 }
@@ -114,7 +120,7 @@ pub fn load_model_dir(dir: &Path) -> Result<GnnPolicy, GnnError> {
 /// Loads a model directory as the inference kernel (the weights are checked as for the candle model).
 pub fn load_kernel_dir(dir: &Path) -> Result<Kernel, GnnError> {
     let (cfg, tensors, file) = load_model_tensors(dir)?;
-    policy_from_tensors(&cfg, tensors.clone(), &file)?;
+    check_tensors(&cfg, &tensors, &file)?;
     Kernel::from_tensors(&cfg, &tensors)
 }
 

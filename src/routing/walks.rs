@@ -119,9 +119,15 @@ impl Scratch {
             }
             std::mem::swap(&mut self.layer, &mut self.next);
         }
+        self.append_path(walk, src, dst, taken);
+    }
+
+    /// Appends the path from `from` (exclusive) to `to` along the parent pointers of the last search, and
+    /// marks its waypoints taken.
+    fn append_path(&self, walk: &mut Vec<u32>, from: u32, to: u32, taken: &mut [bool]) {
         let start = walk.len();
-        let mut v = dst;
-        while v != src {
+        let mut v = to;
+        while v != from {
             walk.push(v);
             v = self.parent[v as usize];
         }
@@ -169,16 +175,7 @@ impl Scratch {
             std::mem::swap(&mut self.layer, &mut self.next);
         }
         let Some(target) = found else { return false };
-        let start = walk.len();
-        let mut v = target;
-        while v != end {
-            walk.push(v);
-            v = self.parent[v as usize];
-        }
-        walk[start..].reverse();
-        for &v in &walk[start..] {
-            taken[v as usize] = true;
-        }
+        self.append_path(walk, end, target, taken);
         true
     }
 }
