@@ -1,18 +1,24 @@
 //! GNN inference benchmark: the fused kernel against the op-by-op candle model, non-linear K = 19, on one
 //! `arl-sub-4r` graph (4 robots) and one `arl-explorefull-100r` graph (100 robots), random weights.
 //!
-//! Run with `cargo bench --bench gnn`; the ratio of medians is printed after the timings.
+//! Then a behaviour-cloning training step (loss, gradients, AdamW) on 32 `arl-sub-4r` graphs: the
+//! hand-written backward pass against candle's autograd. Run with `cargo bench --bench gnn`; ratios of
+//! medians are printed after the timings. `GNN_BENCH_TRAINING_ONLY=1` times only the hand-written step.
 
 use std::hint::black_box;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use candle_core::Device;
+use candle_core::{DType, Device, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use covplan::core::scenario::parse_scenarios;
 use covplan::core::{Simulator, Task};
 use covplan::gnn::{
-    Architecture, GnnConfig, GraphTensors, Kernel, ObsGraph, Workspace, policy_from_tensors, random_tensors,
+    Architecture, GnnConfig, GnnPolicy, GraphTensors, Kernel, ObsGraph, Workspace, policy_from_tensors,
+    random_tensors,
 };
+use covplan::train::Sample;
+use covplan::train::bc::{batch_loss, training_step};
 
 fn graphs(set: &str, count: usize) -> Vec<ObsGraph> {
     let path =
@@ -51,7 +57,11 @@ fn main() {
     let policy = policy_from_tensors(&cfg, tensors, "bench").expect("model");
     let two = kernel.clone().with_threads(2);
     let mut ws = Workspace::default();
+    let only_training = std::env::var_os("GNN_BENCH_TRAINING_ONLY").is_some();
     for (set, runs) in [("arl-sub-4r", 200), ("arl-explorefull-100r", 20)] {
+        if only_training {
+            break;
+        }
         let g = graph(set);
         let fast = median(
             || {
@@ -79,39 +89,44 @@ fn main() {
         );
     }
 
-    // Training step: loss and gradients for a batch of 32 arl-sub-4r graphs (labels: the own waypoint).
+    // Training step: loss, gradients and one AdamW update for a batch of 32 arl-sub-4r graphs (labels: the
+    // own waypoint), the hand-written backward pass against candle's autograd, from the same weights.
     let batch = graphs("arl-sub-4r", 32);
-    let labels: Vec<Vec<u32>> = batch.iter().map(|g| vec![0; g.n_robots]).collect();
-    let pairs: Vec<(&ObsGraph, &[u32])> = batch.iter().zip(&labels).map(|(g, l)| (g, l.as_slice())).collect();
-    let flat: covplan::gnn::grad::FlatParams = random_tensors(&cfg, 0)
-        .expect("weights")
-        .into_iter()
-        .map(|(k, t)| (k, t.flatten_all().expect("flat").to_vec1().expect("values")))
-        .collect();
+    let samples: Vec<Sample> =
+        batch.into_iter().map(|g| Sample { labels: vec![0; g.n_robots], graph: g }).collect();
+    let refs: Vec<&Sample> = samples.iter().collect();
+    let fresh = || {
+        let varmap = VarMap::new();
+        for (name, t) in random_tensors(&cfg, 0).expect("weights") {
+            varmap.data().lock().expect("lock").insert(name, Var::from_tensor(&t).expect("var"));
+        }
+        let opt =
+            AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 1e-3, ..ParamsAdamW::default() }).expect("adam");
+        (varmap, opt)
+    };
+    let (varmap, mut opt) = fresh();
     let hand = median(
         || {
-            black_box(covplan::gnn::grad::loss_and_grads(&cfg, &flat, &pairs).0);
+            black_box(training_step(&cfg, &varmap, &refs, &mut opt).expect("step"));
         },
         10,
     );
-    let refs: Vec<&ObsGraph> = batch.iter().collect();
-    let tensors = GraphTensors::batch(&refs, &Device::Cpu).expect("tensors");
+    if only_training {
+        println!("training step, 32 arl-sub-4r graphs, K=19: {:.1} ms", hand.as_secs_f64() * 1e3);
+        return;
+    }
+    let (varmap, mut opt) = fresh();
+    let model =
+        GnnPolicy::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).expect("model");
     let candle = median(
         || {
-            black_box(
-                policy
-                    .forward(&tensors)
-                    .expect("forward")
-                    .sum_all()
-                    .expect("sum")
-                    .backward()
-                    .expect("backward"),
-            );
+            let loss = batch_loss(&model, &refs, &Device::Cpu).expect("loss");
+            opt.backward_step(&loss).expect("step");
         },
         3,
     );
     println!(
-        "training step, 32 arl-sub-4r graphs, K=19: hand-written backward {:.1} ms; candle autograd (forward + backward, no optimiser) {:.1} ms; ratio {:.1}x",
+        "training step (loss, gradients, AdamW), 32 arl-sub-4r graphs, K=19: hand-written backward {:.1} ms; candle autograd {:.1} ms; ratio {:.1}x",
         hand.as_secs_f64() * 1e3,
         candle.as_secs_f64() * 1e3,
         candle.as_secs_f64() / hand.as_secs_f64()

@@ -251,7 +251,11 @@ fn hand_written_gradients_match_candle_autograd() {
     use covplan::gnn::grad::loss_and_grads;
     use covplan::train::Sample;
     use covplan::train::bc::batch_loss;
-    let snaps = [line_snapshot(9, &[3, 7], &[1, 5]), line_snapshot(6, &[0, 4], &[2])];
+    // Two line graphs and two real ARL sub-maps (K-hop cones cut at K = 3, whole at K = 19).
+    let mut snaps = vec![line_snapshot(9, &[3, 7], &[1, 5]), line_snapshot(6, &[0, 4], &[2])];
+    for scenario in common::bench_scenarios("arl-sub-4r", 2) {
+        snaps.push(Simulator::new(&scenario, Task::Coverage).unwrap().snapshot());
+    }
     let samples: Vec<Sample> = snaps
         .iter()
         .map(|s| {
@@ -262,8 +266,13 @@ fn hand_written_gradients_match_candle_autograd() {
             Sample { graph, labels }
         })
         .collect();
-    for arch in [Architecture::NonLinear, Architecture::Linear] {
-        let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(arch, 3) };
+    for (arch, latent, k) in [
+        (Architecture::NonLinear, 8, 3),
+        (Architecture::Linear, 8, 3),
+        (Architecture::NonLinear, 16, 19),
+        (Architecture::Linear, 16, 19),
+    ] {
+        let cfg = GnnConfig { latent, ..GnnConfig::paper(arch, k) };
         let tensors = random_tensors(&cfg, 11).unwrap();
         let varmap = VarMap::new();
         let mut vars = HashMap::new();
@@ -282,7 +291,7 @@ fn hand_written_gradients_match_candle_autograd() {
             tensors.iter().map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap())).collect();
         let batch: Vec<(&ObsGraph, &[u32])> =
             samples.iter().map(|s| (&s.graph, s.labels.as_slice())).collect();
-        let (my_loss, my_grads) = loss_and_grads(&cfg, &flat, &batch);
+        let (my_loss, my_grads) = loss_and_grads(&cfg, &flat, &batch).unwrap();
         let candle_loss = loss.to_scalar::<f32>().unwrap();
         assert!(
             (my_loss - candle_loss).abs() <= 1e-5 * (1.0 + candle_loss.abs()),
@@ -303,7 +312,7 @@ fn hand_written_gradients_match_candle_autograd() {
                 // Relative 1e-3, with a floor of 1e-4 of the largest gradient for entries near zero (the
                 // output bias's true gradient is exactly 0: probabilities sum to one per robot).
                 let tol = 1e-3 * b.abs() + 1e-4 * scale;
-                assert!((a - b).abs() <= tol, "{arch:?} {name}[{i}]: hand {a} vs candle {b}");
+                assert!((a - b).abs() <= tol, "{arch:?} K={k} {name}[{i}]: hand {a} vs candle {b}");
             }
         }
     }

@@ -83,9 +83,9 @@ fn behaviour_cloning_learns_checkpoints_and_resumes() {
     .unwrap();
     assert_eq!(again[0].train_loss, history[0].train_loss);
 
-    // The hand-written gradients train too, from the same start.
+    // Candle's autograd trains the same way from the same start.
     let hand_dir = tempfile::tempdir().unwrap();
-    let hand = TrainOptions { epochs: 2, hand_gradients: true, ..options.clone() };
+    let hand = TrainOptions { epochs: 2, autograd: true, ..options.clone() };
     let hand_history = train(&data, &hand, hand_dir.path(), |_, _| {}, |_, _, _| {}).unwrap();
     assert!(hand_history[1].train_loss < hand_history[0].train_loss, "{hand_history:?}");
     assert!((hand_history[0].train_loss - history[0].train_loss).abs() < 1e-3 * history[0].train_loss);

@@ -38,9 +38,10 @@ pub(crate) struct TrainCmd {
     /// Seed of the weights and the batch order.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Use the hand-written backward pass instead of candle's autograd (same gradients; see the docs).
+    /// Use candle's autograd instead of the hand-written backward pass (same gradients, several times
+    /// slower; kept as the reference).
     #[arg(long)]
-    hand_gradients: bool,
+    autograd: bool,
     /// Use only the first N episodes of the data.
     #[arg(long)]
     limit: Option<usize>,
@@ -68,7 +69,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         batch: cmd.batch,
         lr: cmd.lr,
         seed: cmd.seed,
-        hand_gradients: cmd.hand_gradients,
+        autograd: cmd.autograd,
         ..TrainOptions::paper(GnnConfig::paper(architecture, cmd.k))
     };
     eprintln!("training {architecture:?} K={} on {} episodes -> {}", cmd.k, demos.len(), cmd.out.display());

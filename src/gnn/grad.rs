@@ -1,440 +1,730 @@
 //! Hand-written backward pass of the GNN policy for behaviour cloning: the loss and the gradient of every
-//! weight for a batch, without building candle's autograd graph (about a dozen tensor ops per step and
-//! layer). The result feeds candle's optimiser through a `GradStore`; tests check it against candle's
-//! autograd on the op-by-op model.
-
-use std::collections::HashMap;
+//! weight for a batch, without candle's autograd graph.
+//!
+//! Each graph runs on its own (graphs of a batch are disjoint, so the batch gradient is the sum of the
+//! per-graph ones): the forward pass is the inference kernel's, over the same K-hop cone and with the same
+//! split first layer, keeping every layer's output; the backward pass walks the steps in reverse. Graphs
+//! run in parallel and their gradients are added in batch order, so the result does not depend on the
+//! number of threads. Tests check loss and gradients against candle's autograd on the op-by-op model.
+//!
+//! Why not candle ops: the op-by-op model spends about 90 % of a training step in backward, in a few
+//! dozen small gather, scatter and matmul ops per message-passing step (measured: 215 ms forward plus
+//! backward for 32 `arl-sub-4r` graphs at K = 19, `cargo bench --bench gnn`); this pass does the same work
+//! in fused loops over 16-wide rows.
 
 use rayon::prelude::*;
 
-use super::config::{Architecture, GnnConfig};
 use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
+use super::kernel::{Cone, KERNEL_LATENTS, Kernel, Stack, axpy, matvec_add};
+use super::{GnnConfig, GnnError};
 
-/// Rows handled by one parallel task; fixed, so sums are grouped the same way on any number of threads.
-const ROWS_PER_TASK: usize = 256;
+pub use super::FlatParams;
 
-/// Weights or gradients by name, each row-major as candle stores it (`[out][in]` for a weight).
-pub type FlatParams = HashMap<String, Vec<f32>>;
-
-/// One MLP's weights.
-struct Mlp<'a> {
-    w: Vec<&'a [f32]>,
-    b: Vec<&'a [f32]>,
-    inputs: Vec<usize>,
-    latent: usize,
-    activate_final: bool,
+/// A kernel stack with its weights also out-major (`[out][in]`, as candle stores them), which the input
+/// gradients need.
+struct Layered<'a> {
+    stack: &'a Stack,
+    out_major: Vec<&'a [f32]>,
+    name: &'static str,
 }
 
-/// Inputs and post-activation outputs of every layer, for the rows one MLP ran on.
-struct Cache {
-    acts: Vec<Vec<f32>>,
-}
-
-impl<'a> Mlp<'a> {
-    fn new(cfg: &GnnConfig, params: &'a FlatParams, name: &str, input: usize) -> Self {
-        let mut w = Vec::new();
-        let mut b = Vec::new();
-        let mut inputs = Vec::new();
-        for l in 0..cfg.mlp_layers {
-            w.push(params[&format!("{name}.{l}.weight")].as_slice());
-            b.push(params[&format!("{name}.{l}.bias")].as_slice());
-            inputs.push(if l == 0 { input } else { cfg.latent });
-        }
-        Self { w, b, inputs, latent: cfg.latent, activate_final: cfg.activate_final() }
+impl<'a> Layered<'a> {
+    fn new(stack: &'a Stack, params: &'a FlatParams, name: &'static str) -> Self {
+        let out_major =
+            (0..stack.layers.len()).map(|l| params[&format!("{name}.{l}.weight")].as_slice()).collect();
+        Self { stack, out_major, name }
     }
 
     fn relu_after(&self, layer: usize) -> bool {
-        layer + 1 < self.w.len() || self.activate_final
+        layer + 1 < self.stack.layers.len() || self.stack.activate_final
     }
+}
 
-    fn forward(&self, x: Vec<f32>, rows: usize) -> Cache {
-        let mut acts = vec![x];
-        for l in 0..self.w.len() {
-            let (input, out) = (self.inputs[l], self.latent);
-            // Input-major weights: the inner loop runs over the outputs and vectorises.
-            let mut wt = vec![0f32; input * out];
-            for o in 0..out {
-                for i in 0..input {
-                    wt[i * out + o] = self.w[l][o * input + i];
-                }
-            }
-            let prev = acts.last().expect("input");
-            let mut y = vec![0f32; rows * out];
-            let relu = self.relu_after(l);
-            y.par_chunks_mut(out * ROWS_PER_TASK).enumerate().for_each(|(c, block)| {
-                for (k, yr) in block.chunks_exact_mut(out).enumerate() {
-                    let r = c * ROWS_PER_TASK + k;
-                    yr.copy_from_slice(self.b[l]);
-                    for (i, &xv) in prev[r * input..(r + 1) * input].iter().enumerate() {
-                        for (acc, &wv) in yr.iter_mut().zip(&wt[i * out..(i + 1) * out]) {
-                            *acc = wv.mul_add(xv, *acc);
-                        }
-                    }
-                    if relu {
-                        for v in yr.iter_mut() {
-                            *v = v.max(0.0);
-                        }
-                    }
-                }
-            });
-            acts.push(y);
+/// Gradients of one stack, weights input-major like the kernel's (`w[i * L + o]`).
+#[derive(Clone)]
+struct StackGrad {
+    w: Vec<Vec<f32>>,
+    b: Vec<Vec<f32>>,
+}
+
+impl StackGrad {
+    fn zeros(stack: &Stack) -> Self {
+        Self {
+            w: stack.layers.iter().map(|d| vec![0.0; d.w.len()]).collect(),
+            b: stack.layers.iter().map(|d| vec![0.0; d.b.len()]).collect(),
         }
-        Cache { acts }
     }
 
-    /// Backpropagates `d_out` (rows x latent), adding weight gradients to `grads` under `name`; returns the
-    /// gradient of the input.
-    fn backward(
-        &self,
-        cache: &Cache,
-        mut d: Vec<f32>,
-        rows: usize,
-        grads: &mut FlatParams,
-        name: &str,
-    ) -> Vec<f32> {
-        for l in (0..self.w.len()).rev() {
-            let (input, out) = (self.inputs[l], self.latent);
-            let y = &cache.acts[l + 1];
-            if self.relu_after(l) {
-                for (dv, &yv) in d.iter_mut().zip(y) {
-                    if yv <= 0.0 {
-                        *dv = 0.0;
-                    }
+    fn add(&mut self, other: &Self) {
+        for (a, b) in self.w.iter_mut().chain(self.b.iter_mut()).zip(other.w.iter().chain(other.b.iter())) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
+    }
+
+    /// Writes the gradients under `name` in candle's layout.
+    fn export(&self, name: &str, latent: usize, out: &mut FlatParams) {
+        for (l, (w, b)) in self.w.iter().zip(&self.b).enumerate() {
+            let fan_in = w.len() / latent;
+            let mut flat = vec![0.0; w.len()];
+            for i in 0..fan_in {
+                for o in 0..latent {
+                    flat[o * fan_in + i] = w[i * latent + o];
                 }
             }
-            let x = &cache.acts[l];
-            // Weight and bias gradients: one pass of per-row outer products per block of rows; the block
-            // sums are added in block order, so the result does not depend on the thread count.
-            let partials: Vec<Vec<f32>> = d
-                .par_chunks(out * ROWS_PER_TASK)
-                .enumerate()
-                .map(|(c, dblock)| {
-                    let mut acc = vec![0f32; out * input + out];
-                    for (k, dr) in dblock.chunks_exact(out).enumerate() {
-                        let r = c * ROWS_PER_TASK + k;
-                        let xr = &x[r * input..(r + 1) * input];
-                        for (o, &g) in dr.iter().enumerate() {
-                            if g != 0.0 {
-                                for (a, &xv) in acc[o * input..(o + 1) * input].iter_mut().zip(xr) {
-                                    *a = g.mul_add(xv, *a);
+            out.insert(format!("{name}.{l}.weight"), flat);
+            out.insert(format!("{name}.{l}.bias"), b.clone());
+        }
+    }
+}
+
+/// Every gradient of the model, for one graph or a batch.
+#[derive(Clone)]
+struct Grads {
+    encoder_edge: StackGrad,
+    encoder_node: StackGrad,
+    core: Option<(StackGrad, StackGrad)>,
+    decoder_edge: StackGrad,
+    output_w: Vec<f32>,
+    output_b: f32,
+}
+
+impl Grads {
+    fn zeros(kernel: &Kernel) -> Self {
+        Self {
+            encoder_edge: StackGrad::zeros(&kernel.encoder_edge),
+            encoder_node: StackGrad::zeros(&kernel.encoder_node),
+            core: kernel.core.as_ref().map(|(e, n)| (StackGrad::zeros(e), StackGrad::zeros(n))),
+            decoder_edge: StackGrad::zeros(&kernel.decoder_edge),
+            output_w: vec![0.0; kernel.output_w.len()],
+            output_b: 0.0,
+        }
+    }
+
+    fn add(&mut self, other: &Self) {
+        self.encoder_edge.add(&other.encoder_edge);
+        self.encoder_node.add(&other.encoder_node);
+        if let (Some((ae, an)), Some((be, bn))) = (&mut self.core, &other.core) {
+            ae.add(be);
+            an.add(bn);
+        }
+        self.decoder_edge.add(&other.decoder_edge);
+        for (a, b) in self.output_w.iter_mut().zip(&other.output_w) {
+            *a += b;
+        }
+        self.output_b += other.output_b;
+    }
+}
+
+/// A row's cache: the output of every layer of a stack, `layers * L` values.
+#[inline(always)]
+fn forward_row<const L: usize>(stack: &Stack, mut z: [f32; L], row: &mut [f32]) {
+    let n = stack.layers.len();
+    for (li, layer) in stack.layers.iter().enumerate() {
+        if li > 0 {
+            let mut next: [f32; L] = layer.b[..].try_into().expect("bias of the latent width");
+            matvec_add(&mut next, &layer.w, &z);
+            z = next;
+        }
+        if li + 1 < n || stack.activate_final {
+            for v in z.iter_mut() {
+                *v = v.max(0.0);
+            }
+        }
+        row[li * L..(li + 1) * L].copy_from_slice(&z);
+    }
+}
+
+/// Back from `d` (the gradient of the stack's output) through a row cached by [`forward_row`]: adds the
+/// weight gradients of layers 1.. and every bias gradient, and returns the gradient of layer 0's
+/// pre-activation (the caller adds layer 0's weight gradient, whose input may be split in blocks).
+#[inline(always)]
+fn backward_row<const L: usize>(
+    net: &Layered,
+    row: &[f32],
+    mut d: [f32; L],
+    grad: &mut StackGrad,
+) -> [f32; L] {
+    for li in (0..net.stack.layers.len()).rev() {
+        flush_tiny(&mut d);
+        if net.relu_after(li) {
+            for (dv, &y) in d.iter_mut().zip(&row[li * L..(li + 1) * L]) {
+                if y <= 0.0 {
+                    *dv = 0.0;
+                }
+            }
+        }
+        for (b, &dv) in grad.b[li].iter_mut().zip(&d) {
+            *b += dv;
+        }
+        if li == 0 {
+            break;
+        }
+        outer_add(&mut grad.w[li], 0, &row[(li - 1) * L..li * L], &d);
+        let mut dx = [0.0; L];
+        input_grad_add(&mut dx, net.out_major[li], L, 0, &d);
+        d = dx;
+    }
+    d
+}
+
+/// Gradients below this are set to zero. Contributions from far along the graph shrink geometrically and
+/// reach subnormal floats, on which every multiplication is some hundred times slower (measured: the
+/// backward pass took 6 ms per `arl-sub-4r` graph instead of under 1 ms). The cut-off is 25 orders of
+/// magnitude below any gradient that moves a weight.
+const TINY: f32 = 1e-30;
+
+#[inline(always)]
+fn flush_tiny<const L: usize>(d: &mut [f32; L]) {
+    for v in d.iter_mut() {
+        if v.abs() < TINY {
+            *v = 0.0;
+        }
+    }
+}
+
+/// `gw[(from + i) * L + o] += x[i] * d[o]`: the weight gradient of the input block at `from`.
+#[inline(always)]
+fn outer_add<const L: usize>(gw: &mut [f32], from: usize, x: &[f32], d: &[f32; L]) {
+    // No skipping of zero inputs: after a ReLU they fall at random, and the mispredicted branches cost
+    // more than the multiplications they save (measured: the backward pass ran several times slower).
+    for (i, &xv) in x.iter().enumerate() {
+        let row: &mut [f32; L] =
+            (&mut gw[(from + i) * L..(from + i + 1) * L]).try_into().expect("gradient row");
+        axpy(row, d, xv);
+    }
+}
+
+/// `dx[i] += sum_o w[o][from + i] * d[o]` for out-major `w` with `fan_in` inputs: the gradient of an
+/// `L`-wide input block. Four partial sums in registers: accumulating straight into `dx` chains every
+/// step through a store and a reload (measured: most of the backward pass's time).
+#[inline(always)]
+fn input_grad_add<const L: usize>(dx: &mut [f32; L], w: &[f32], fan_in: usize, from: usize, d: &[f32; L]) {
+    let mut parts = [[0f32; L]; 4];
+    for c in 0..L / 4 {
+        for (j, part) in parts.iter_mut().enumerate() {
+            let o = c * 4 + j;
+            axpy(part, &w[o * fan_in + from..o * fan_in + from + L], d[o]);
+        }
+    }
+    for part in &parts {
+        for i in 0..L {
+            dx[i] += part[i];
+        }
+    }
+}
+
+#[inline(always)]
+fn add_row<const L: usize>(dst: &mut [f32], src: &[f32; L], scale: f32) {
+    for (a, &b) in dst.iter_mut().zip(src) {
+        *a = b.mul_add(scale, *a);
+    }
+}
+
+#[inline(always)]
+fn row<const L: usize>(data: &[f32], stride: usize, offset: usize, i: usize) -> &[f32; L] {
+    (&data[i * stride + offset..i * stride + offset + L]).try_into().expect("state row")
+}
+
+/// Sum over robots of the cross-entropy of `logits` (grouped by `offsets`) against `labels`; with `d`,
+/// writes the gradient of `scale` times that sum at each logit.
+fn cross_entropy(
+    logits: &[f32],
+    offsets: &[u32],
+    labels: &[u32],
+    scale: f32,
+    d: Option<&mut Vec<f32>>,
+) -> f64 {
+    let mut loss = 0.0;
+    let mut grads = d;
+    if let Some(d) = grads.as_deref_mut() {
+        d.clear();
+        d.resize(logits.len(), 0.0);
+    }
+    for (r, &label) in labels.iter().enumerate() {
+        let (lo, hi) = (offsets[r] as usize, offsets[r + 1] as usize);
+        let group = &logits[lo..hi];
+        let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let sum: f32 = group.iter().map(|&v| (v - max).exp()).sum();
+        loss += f64::from(max + sum.ln() - group[label as usize]);
+        if let Some(d) = grads.as_deref_mut() {
+            for (c, &v) in group.iter().enumerate() {
+                d[lo + c] = (v - max).exp() / sum * scale;
+            }
+            d[lo + label as usize] -= scale;
+        }
+    }
+    loss
+}
+
+/// Buffers of one graph's pass, reused across graphs.
+#[derive(Default)]
+struct GradWorkspace {
+    cone: Cone,
+    /// Row caches of the encoders, per cone node and edge.
+    enc_node: Vec<f32>,
+    enc_edge: Vec<f32>,
+    /// Per step j (index j - 1): the edge MLP's row caches (non-linear) or the edge states (linear).
+    edge: Vec<Vec<f32>>,
+    /// Per step j < K: the node MLP's row caches (non-linear) or the node states (linear).
+    node: Vec<Vec<f32>>,
+    /// Per step j < K, non-linear: the mean of each node's received edge states.
+    agg: Vec<Vec<f32>>,
+    /// Per tap: the decoder's row caches on the candidate edges.
+    dec: Vec<Vec<f32>>,
+    proj: Vec<f32>,
+    logits: Vec<f32>,
+    d_logit: Vec<f32>,
+    d_e: Vec<f32>,
+    d_e_prev: Vec<f32>,
+    d_h: Vec<f32>,
+    d_h_prev: Vec<f32>,
+    d_proj: Vec<f32>,
+}
+
+/// The model's weights in both layouts.
+struct Net<'a> {
+    kernel: &'a Kernel,
+    encoder_edge: Layered<'a>,
+    encoder_node: Layered<'a>,
+    core: Option<(Layered<'a>, Layered<'a>)>,
+    decoder_edge: Layered<'a>,
+}
+
+impl<'a> Net<'a> {
+    fn new(kernel: &'a Kernel, params: &'a FlatParams) -> Self {
+        Self {
+            kernel,
+            encoder_edge: Layered::new(&kernel.encoder_edge, params, "encoder.edge"),
+            encoder_node: Layered::new(&kernel.encoder_node, params, "encoder.node"),
+            core: kernel
+                .core
+                .as_ref()
+                .map(|(e, n)| (Layered::new(e, params, "core.edge"), Layered::new(n, params, "core.node"))),
+            decoder_edge: Layered::new(&kernel.decoder_edge, params, "decoder.edge"),
+        }
+    }
+
+    /// Where the state h_j (nodes) or e_j (edges) lives: buffer, row stride and offset of the output.
+    fn h_of<'w, const L: usize>(&self, ws: &'w GradWorkspace, j: usize) -> (&'w [f32], usize, usize) {
+        let stride = self.kernel.cfg.mlp_layers * L;
+        let out = stride - L;
+        match (j, self.core.is_some()) {
+            (0, _) => (&ws.enc_node, stride, out),
+            (_, true) => (&ws.node[j - 1], stride, out),
+            (_, false) => (&ws.node[j - 1], L, 0),
+        }
+    }
+
+    fn e_of<'w, const L: usize>(&self, ws: &'w GradWorkspace, j: usize) -> (&'w [f32], usize, usize) {
+        let stride = self.kernel.cfg.mlp_layers * L;
+        let out = stride - L;
+        match (j, self.core.is_some()) {
+            (0, _) => (&ws.enc_edge, stride, out),
+            (_, true) => (&ws.edge[j - 1], stride, out),
+            (_, false) => (&ws.edge[j - 1], L, 0),
+        }
+    }
+
+    /// Forward over the cone of `g`, caching every layer's output; fills `ws.logits`.
+    fn forward<const L: usize>(&self, g: &ObsGraph, ws: &mut GradWorkspace) {
+        let k = self.kernel.cfg.k;
+        let kernel = self.kernel;
+        ws.cone.build(g, k);
+        let stride = kernel.cfg.mlp_layers * L;
+        let (nv, ne, nc) = (ws.cone.node_of.len(), ws.cone.edge_of.len(), ws.cone.candidates.len());
+        for (buf, rows, stack, feats, width, of) in [
+            (&mut ws.enc_node, nv, &kernel.encoder_node, &g.node_features, NODE_FEATURES, &ws.cone.node_of),
+            (&mut ws.enc_edge, ne, &kernel.encoder_edge, &g.edge_features, EDGE_FEATURES, &ws.cone.edge_of),
+        ] {
+            buf.clear();
+            buf.resize(rows * stride, 0.0);
+            for (p, cache) in buf.chunks_exact_mut(stride).enumerate() {
+                let x = of[p] as usize;
+                let mut z = stack.bias::<L>();
+                stack.first_block(&mut z, 0, &feats[x * width..(x + 1) * width]);
+                forward_row(stack, z, cache);
+            }
+        }
+        ws.edge.resize_with(k, Vec::new);
+        ws.node.resize_with(k, Vec::new);
+        ws.agg.resize_with(k, Vec::new);
+        ws.dec.resize_with(k + 1, Vec::new);
+        ws.logits.clear();
+        ws.logits.resize(nc, kernel.output_b);
+        self.tap_forward::<L>(0, ws);
+        for j in 1..=k {
+            let reach = k - j;
+            let (n_edges, n_nodes) = (ws.cone.edges_within[reach], ws.cone.nodes_within[reach]);
+            let n_feeding = ws.cone.nodes_within[(reach + 1).min(k)];
+            let mut edge = std::mem::take(&mut ws.edge[j - 1]);
+            let mut node = std::mem::take(&mut ws.node[j - 1]);
+            let mut agg = std::mem::take(&mut ws.agg[j - 1]);
+            let mut proj = std::mem::take(&mut ws.proj);
+            let (h_prev, hs, ho) = self.h_of::<L>(ws, j - 1);
+            let (e_prev, es, eo) = self.e_of::<L>(ws, j - 1);
+            let cone = &ws.cone;
+            edge.clear();
+            node.clear();
+            agg.clear();
+            match &kernel.core {
+                Some((core_edge, core_node)) => {
+                    proj.clear();
+                    for p in 0..n_feeding {
+                        let x = row::<L>(h_prev, hs, ho, p);
+                        let (mut r_acc, mut s_acc) = ([0.0; L], [0.0; L]);
+                        core_edge.first_block(&mut r_acc, L, x);
+                        core_edge.first_block(&mut s_acc, 2 * L, x);
+                        proj.extend_from_slice(&r_acc);
+                        proj.extend_from_slice(&s_acc);
+                    }
+                    edge.resize(n_edges * stride, 0.0);
+                    for (q, cache) in edge.chunks_exact_mut(stride).enumerate() {
+                        let (s, r) = (cone.snd[q] as usize, cone.rcv[q] as usize);
+                        let mut z = core_edge.bias::<L>();
+                        let (pr, ps) =
+                            (&proj[r * 2 * L..r * 2 * L + L], &proj[s * 2 * L + L..(s + 1) * 2 * L]);
+                        for o in 0..L {
+                            z[o] += pr[o] + ps[o];
+                        }
+                        core_edge.first_block(&mut z, 0, row::<L>(e_prev, es, eo, q));
+                        forward_row(core_edge, z, cache);
+                    }
+                    if j < k {
+                        agg.resize(n_nodes * L, 0.0);
+                        node.resize(n_nodes * stride, 0.0);
+                        for p in 0..n_nodes {
+                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
+                            let mut mean = [0.0; L];
+                            for q in from..to {
+                                let e = row::<L>(&edge, stride, stride - L, q);
+                                for o in 0..L {
+                                    mean[o] += e[o];
                                 }
-                                acc[out * input + o] += g;
+                            }
+                            if to > from {
+                                let inv = 1.0 / (to - from) as f32;
+                                for v in mean.iter_mut() {
+                                    *v *= inv;
+                                }
+                            }
+                            agg[p * L..(p + 1) * L].copy_from_slice(&mean);
+                            let mut z = core_node.bias::<L>();
+                            core_node.first_block(&mut z, 0, &mean);
+                            core_node.first_block(&mut z, L, row::<L>(h_prev, hs, ho, p));
+                            forward_row(core_node, z, &mut node[p * stride..(p + 1) * stride]);
+                        }
+                    }
+                }
+                None => {
+                    for q in 0..n_edges {
+                        edge.extend_from_slice(row::<L>(h_prev, hs, ho, cone.snd[q] as usize));
+                    }
+                    if j < k {
+                        node.resize(n_nodes * L, 0.0);
+                        for p in 0..n_nodes {
+                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
+                            if to > from {
+                                let inv = 1.0 / (to - from) as f32;
+                                let dst = &mut node[p * L..(p + 1) * L];
+                                for q in from..to {
+                                    for o in 0..L {
+                                        dst[o] += edge[q * L + o];
+                                    }
+                                }
+                                for v in dst.iter_mut() {
+                                    *v *= inv;
+                                }
                             }
                         }
                     }
-                    acc
-                })
-                .collect();
-            let mut total = vec![0f32; out * input + out];
-            for part in &partials {
-                for (t, &p) in total.iter_mut().zip(part) {
-                    *t += p;
                 }
             }
-            let (gw, gb) = total.split_at(out * input);
-            add_into(grads, &format!("{name}.{l}.weight"), gw);
-            add_into(grads, &format!("{name}.{l}.bias"), gb);
-            let mut dx = vec![0f32; rows * input];
-            dx.par_chunks_mut(input).enumerate().for_each(|(r, dxr)| {
-                for o in 0..out {
-                    let g = d[r * out + o];
-                    if g != 0.0 {
-                        for (acc, &wv) in dxr.iter_mut().zip(&self.w[l][o * input..(o + 1) * input]) {
-                            *acc += g * wv;
+            ws.edge[j - 1] = edge;
+            ws.node[j - 1] = node;
+            ws.agg[j - 1] = agg;
+            ws.proj = proj;
+            self.tap_forward::<L>(j, ws);
+        }
+    }
+
+    /// The decoder on the candidate edges of e_j, folded into the logits.
+    fn tap_forward<const L: usize>(&self, j: usize, ws: &mut GradWorkspace) {
+        let dec = &self.kernel.decoder_edge;
+        let stride = dec.layers.len() * L;
+        let mut cache = std::mem::take(&mut ws.dec[j]);
+        let mut logits = std::mem::take(&mut ws.logits);
+        let (e, es, eo) = self.e_of::<L>(ws, j);
+        let w = &self.kernel.output_w[j * L..(j + 1) * L];
+        cache.clear();
+        cache.resize(ws.cone.candidates.len() * stride, 0.0);
+        for (c, rowc) in cache.chunks_exact_mut(stride).enumerate() {
+            let mut z = dec.bias::<L>();
+            dec.first_block(&mut z, 0, row::<L>(e, es, eo, ws.cone.candidates[c] as usize));
+            forward_row(dec, z, rowc);
+            logits[c] += rowc[stride - L..].iter().zip(w).map(|(a, b)| a * b).sum::<f32>();
+        }
+        ws.dec[j] = cache;
+        ws.logits = logits;
+    }
+
+    /// Backward through tap j: output weights, decoder, and the gradient of e_j added to `d_e`.
+    fn tap_backward<const L: usize>(&self, j: usize, ws: &GradWorkspace, d_e: &mut [f32], grads: &mut Grads) {
+        let stride = self.kernel.decoder_edge.layers.len() * L;
+        let (e, es, eo) = self.e_of::<L>(ws, j);
+        let w: &[f32; L] = self.kernel.output_w[j * L..(j + 1) * L].try_into().expect("tap weights");
+        let dec = &self.decoder_edge;
+        for (c, &q) in ws.cone.candidates.iter().enumerate() {
+            let dl = ws.d_logit[c];
+            let cache = &ws.dec[j][c * stride..(c + 1) * stride];
+            add_row::<L>(
+                &mut grads.output_w[j * L..(j + 1) * L],
+                cache[stride - L..].try_into().expect("tap"),
+                dl,
+            );
+            let mut d = [0.0; L];
+            add_row(&mut d, w, dl);
+            let g0 = backward_row(dec, cache, d, &mut grads.decoder_edge);
+            let q = q as usize;
+            outer_add(&mut grads.decoder_edge.w[0], 0, row::<L>(e, es, eo, q), &g0);
+            let dst: &mut [f32; L] = (&mut d_e[q * L..(q + 1) * L]).try_into().expect("edge row");
+            input_grad_add(dst, dec.out_major[0], L, 0, &g0);
+        }
+        grads.output_b += ws.d_logit.iter().sum::<f32>();
+    }
+
+    /// Backward over the cached forward of one graph, adding into `grads`.
+    fn backward<const L: usize>(&self, g: &ObsGraph, ws: &mut GradWorkspace, grads: &mut Grads) {
+        let k = self.kernel.cfg.k;
+        let stride = self.kernel.cfg.mlp_layers * L;
+        let (nv, ne) = (ws.cone.node_of.len(), ws.cone.edge_of.len());
+        let mut d_e = std::mem::take(&mut ws.d_e);
+        let mut d_e_prev = std::mem::take(&mut ws.d_e_prev);
+        let mut d_h = std::mem::take(&mut ws.d_h);
+        let mut d_h_prev = std::mem::take(&mut ws.d_h_prev);
+        let mut d_proj = std::mem::take(&mut ws.d_proj);
+        for (buf, len) in [(&mut d_e, ne), (&mut d_e_prev, ne), (&mut d_h, nv), (&mut d_h_prev, nv)] {
+            buf.clear();
+            buf.resize(len * L, 0.0);
+        }
+        self.tap_backward::<L>(k, ws, &mut d_e, grads);
+        for j in (1..=k).rev() {
+            let reach = k - j;
+            let cone = &ws.cone;
+            let (n_edges, n_nodes) = (cone.edges_within[reach], cone.nodes_within[reach]);
+            let n_feeding = cone.nodes_within[(reach + 1).min(k)];
+            let n_prev_edges = if j == 1 { ne } else { cone.edges_within[(reach + 1).min(k - 1)] };
+            d_h_prev[..n_feeding * L].fill(0.0);
+            d_e_prev[..n_prev_edges * L].fill(0.0);
+            let (h_prev, hs, ho) = self.h_of::<L>(ws, j - 1);
+            match (&self.core, grads.core.as_mut()) {
+                (Some((core_edge, core_node)), Some((g_edge, g_node))) => {
+                    if j < k {
+                        let (cache, agg) = (&ws.node[j - 1], &ws.agg[j - 1]);
+                        for p in 0..n_nodes {
+                            let d: [f32; L] = d_h[p * L..(p + 1) * L].try_into().expect("node row");
+                            let g0 = backward_row(core_node, &cache[p * stride..(p + 1) * stride], d, g_node);
+                            outer_add(&mut g_node.w[0], 0, &agg[p * L..(p + 1) * L], &g0);
+                            outer_add(&mut g_node.w[0], L, row::<L>(h_prev, hs, ho, p), &g0);
+                            let mut d_agg = [0.0; L];
+                            input_grad_add(&mut d_agg, core_node.out_major[0], 2 * L, 0, &g0);
+                            let dst: &mut [f32; L] =
+                                (&mut d_h_prev[p * L..(p + 1) * L]).try_into().expect("node row");
+                            input_grad_add(dst, core_node.out_major[0], 2 * L, L, &g0);
+                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
+                            if to > from {
+                                let inv = 1.0 / (to - from) as f32;
+                                for q in from..to {
+                                    add_row(&mut d_e[q * L..(q + 1) * L], &d_agg, inv);
+                                }
+                            }
                         }
                     }
+                    d_proj.clear();
+                    d_proj.resize(n_feeding * 2 * L, 0.0);
+                    let (e_prev, es, eo) = self.e_of::<L>(ws, j - 1);
+                    let cache = &ws.edge[j - 1];
+                    let w0 = core_edge.out_major[0];
+                    for q in 0..n_edges {
+                        let d: [f32; L] = d_e[q * L..(q + 1) * L].try_into().expect("edge row");
+                        let g0 = backward_row(core_edge, &cache[q * stride..(q + 1) * stride], d, g_edge);
+                        outer_add(&mut g_edge.w[0], 0, row::<L>(e_prev, es, eo, q), &g0);
+                        let dst: &mut [f32; L] =
+                            (&mut d_e_prev[q * L..(q + 1) * L]).try_into().expect("edge row");
+                        input_grad_add(dst, w0, 3 * L, 0, &g0);
+                        let (s, r) = (cone.snd[q] as usize, cone.rcv[q] as usize);
+                        add_row(&mut d_proj[r * 2 * L..r * 2 * L + L], &g0, 1.0);
+                        add_row(&mut d_proj[s * 2 * L + L..(s + 1) * 2 * L], &g0, 1.0);
+                    }
+                    for p in 0..n_feeding {
+                        let x = row::<L>(h_prev, hs, ho, p);
+                        let dr: [f32; L] = d_proj[p * 2 * L..p * 2 * L + L].try_into().expect("proj row");
+                        let ds: [f32; L] =
+                            d_proj[p * 2 * L + L..(p + 1) * 2 * L].try_into().expect("proj row");
+                        outer_add(&mut g_edge.w[0], L, x, &dr);
+                        outer_add(&mut g_edge.w[0], 2 * L, x, &ds);
+                        let dst: &mut [f32; L] =
+                            (&mut d_h_prev[p * L..(p + 1) * L]).try_into().expect("node row");
+                        input_grad_add(dst, w0, 3 * L, L, &dr);
+                        input_grad_add(dst, w0, 3 * L, 2 * L, &ds);
+                    }
                 }
-            });
-            d = dx;
-        }
-        d
-    }
-}
-
-fn add_into(grads: &mut FlatParams, name: &str, values: &[f32]) {
-    let entry = grads.entry(name.to_string()).or_insert_with(|| vec![0.0; values.len()]);
-    for (a, &v) in entry.iter_mut().zip(values) {
-        *a += v;
-    }
-}
-
-/// A batch as one disjoint union, with labels.
-struct Batch {
-    nodes: Vec<f32>,
-    edges: Vec<f32>,
-    snd: Vec<u32>,
-    rcv: Vec<u32>,
-    inv_degree: Vec<f32>,
-    candidates: Vec<u32>,
-    group: Vec<u32>,
-    picked: Vec<u32>,
-    n_nodes: usize,
-    n_robots: usize,
-}
-
-impl Batch {
-    fn new(graphs: &[(&ObsGraph, &[u32])]) -> Self {
-        let mut b = Batch {
-            nodes: Vec::new(),
-            edges: Vec::new(),
-            snd: Vec::new(),
-            rcv: Vec::new(),
-            inv_degree: Vec::new(),
-            candidates: Vec::new(),
-            group: Vec::new(),
-            picked: Vec::new(),
-            n_nodes: 0,
-            n_robots: 0,
-        };
-        let mut edge_base = 0u32;
-        for (g, labels) in graphs {
-            let node_base = b.n_nodes as u32;
-            b.nodes.extend_from_slice(&g.node_features);
-            b.edges.extend_from_slice(&g.edge_features);
-            b.snd.extend(g.senders.iter().map(|&s| s + node_base));
-            b.rcv.extend(g.receivers.iter().map(|&r| r + node_base));
-            b.inv_degree.extend(g.inverse_in_degree());
-            let cand_base = b.candidates.len() as u32;
-            b.candidates.extend(g.candidate_edges.iter().map(|&c| c + edge_base));
-            for r in 0..g.n_robots {
-                for _ in g.candidate_offsets[r]..g.candidate_offsets[r + 1] {
-                    b.group.push((b.n_robots + r) as u32);
+                _ => {
+                    if j < k {
+                        for p in 0..n_nodes {
+                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
+                            if to > from {
+                                let inv = 1.0 / (to - from) as f32;
+                                let d: [f32; L] = d_h[p * L..(p + 1) * L].try_into().expect("node row");
+                                for q in from..to {
+                                    add_row(&mut d_e[q * L..(q + 1) * L], &d, inv);
+                                }
+                            }
+                        }
+                    }
+                    for q in 0..n_edges {
+                        let s = cone.snd[q] as usize;
+                        let d: [f32; L] = d_e[q * L..(q + 1) * L].try_into().expect("edge row");
+                        add_row(&mut d_h_prev[s * L..(s + 1) * L], &d, 1.0);
+                    }
                 }
-                b.picked.push(cand_base + g.candidate_offsets[r] + labels[r]);
             }
-            b.n_nodes += g.n_nodes;
-            b.n_robots += g.n_robots;
-            edge_base += g.n_edges() as u32;
+            self.tap_backward::<L>(j - 1, ws, &mut d_e_prev, grads);
+            std::mem::swap(&mut d_e, &mut d_e_prev);
+            std::mem::swap(&mut d_h, &mut d_h_prev);
         }
-        b
+        // Now d_e and d_h hold the gradients of the encoders' outputs.
+        for (net, grad, cache, d, feats, width, of) in [
+            (
+                &self.encoder_edge,
+                &mut grads.encoder_edge,
+                &ws.enc_edge,
+                &d_e,
+                &g.edge_features,
+                EDGE_FEATURES,
+                &ws.cone.edge_of,
+            ),
+            (
+                &self.encoder_node,
+                &mut grads.encoder_node,
+                &ws.enc_node,
+                &d_h,
+                &g.node_features,
+                NODE_FEATURES,
+                &ws.cone.node_of,
+            ),
+        ] {
+            for (p, cache_row) in cache.chunks_exact(stride).enumerate() {
+                let dp: [f32; L] = d[p * L..(p + 1) * L].try_into().expect("state row");
+                let g0 = backward_row(net, cache_row, dp, grad);
+                let x = of[p] as usize;
+                outer_add(&mut grad.w[0], 0, &feats[x * width..(x + 1) * width], &g0);
+            }
+        }
+        ws.d_e = d_e;
+        ws.d_e_prev = d_e_prev;
+        ws.d_h = d_h;
+        ws.d_h_prev = d_h_prev;
+        ws.d_proj = d_proj;
+    }
+
+    /// Loss (summed over the graph's robots) and gradients (of the loss times `scale`) of one graph.
+    fn graph<const L: usize>(
+        &self,
+        g: &ObsGraph,
+        labels: &[u32],
+        scale: f32,
+        ws: &mut GradWorkspace,
+    ) -> (f64, Grads) {
+        self.forward::<L>(g, ws);
+        let mut d_logit = std::mem::take(&mut ws.d_logit);
+        let loss = cross_entropy(&ws.logits, &g.candidate_offsets, labels, scale, Some(&mut d_logit));
+        ws.d_logit = d_logit;
+        let mut grads = Grads::zeros(self.kernel);
+        self.backward::<L>(g, ws, &mut grads);
+        (loss, grads)
+    }
+
+    fn batch<const L: usize>(&self, graphs: &[(&ObsGraph, &[u32])], scale: f32) -> (f64, Grads) {
+        let parts: Vec<(f64, Grads)> = graphs
+            .par_iter()
+            .map_init(GradWorkspace::default, |ws, (g, labels)| self.graph::<L>(g, labels, scale, ws))
+            .collect();
+        let mut total = Grads::zeros(self.kernel);
+        let mut loss = 0.0;
+        for (l, g) in &parts {
+            loss += l;
+            total.add(g);
+        }
+        (loss, total)
     }
 }
 
-fn gather(src: &[f32], idx: &[u32], l: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(idx.len() * l);
-    for &i in idx {
-        out.extend_from_slice(&src[i as usize * l..(i as usize + 1) * l]);
+/// Checks that `labels` index a candidate of each robot of `g`.
+fn check_labels(g: &ObsGraph, labels: &[u32], index: usize) -> Result<(), GnnError> {
+    let bad = |reason: String| GnnError::Config { file: format!("batch graph {index}"), reason };
+    if labels.len() != g.n_robots {
+        return Err(bad(format!("{} labels for {} robots", labels.len(), g.n_robots)));
     }
-    out
-}
-
-fn mean_received(e: &[f32], b: &Batch, l: usize) -> Vec<f32> {
-    let mut agg = vec![0f32; b.n_nodes * l];
-    for (x, &r) in b.rcv.iter().enumerate() {
-        for o in 0..l {
-            agg[r as usize * l + o] += e[x * l + o];
+    for (r, &label) in labels.iter().enumerate() {
+        let count = g.candidate_offsets[r + 1] - g.candidate_offsets[r];
+        if label >= count {
+            return Err(bad(format!("robot {r}: label {label} but {count} candidates")));
         }
     }
-    for (v, &inv) in b.inv_degree.iter().enumerate() {
-        for o in 0..l {
-            agg[v * l + o] *= inv;
-        }
-    }
-    agg
+    Ok(())
 }
 
 /// Mean per-robot cross-entropy of `graphs` (each with the expert's candidate index per robot) and the
-/// gradient of every weight in `params`.
+/// gradient of every weight in `params` (`cfg`'s parameters, in candle's layout).
 pub fn loss_and_grads(
     cfg: &GnnConfig,
     params: &FlatParams,
     graphs: &[(&ObsGraph, &[u32])],
-) -> (f32, FlatParams) {
-    let l = cfg.latent;
-    let k = cfg.k;
-    let b = Batch::new(graphs);
-    let (ne, nc) = (b.snd.len(), b.candidates.len());
-    let enc_n = Mlp::new(cfg, params, "encoder.node", NODE_FEATURES);
-    let enc_e = Mlp::new(cfg, params, "encoder.edge", EDGE_FEATURES);
-    let dec = Mlp::new(cfg, params, "decoder.edge", l);
-    let core = (cfg.architecture == Architecture::NonLinear)
-        .then(|| (Mlp::new(cfg, params, "core.edge", 3 * l), Mlp::new(cfg, params, "core.node", 2 * l)));
-
-    // Forward, keeping what the backward pass needs.
-    let c_h0 = enc_n.forward(b.nodes.clone(), b.n_nodes);
-    let c_e0 = enc_e.forward(b.edges.clone(), ne);
-    let mut hs: Vec<Vec<f32>> = vec![c_h0.acts.last().expect("output").clone()];
-    let mut es: Vec<Vec<f32>> = vec![c_e0.acts.last().expect("output").clone()];
-    let mut edge_caches = Vec::new();
-    let mut node_caches = Vec::new();
-    for j in 1..=k {
-        let (h_prev, e_prev) = (&hs[j - 1], &es[j - 1]);
-        let e_j = match &core {
-            Some((core_e, _)) => {
-                let mut input = Vec::with_capacity(ne * 3 * l);
-                for x in 0..ne {
-                    input.extend_from_slice(&e_prev[x * l..(x + 1) * l]);
-                    let (r, s) = (b.rcv[x] as usize, b.snd[x] as usize);
-                    input.extend_from_slice(&h_prev[r * l..(r + 1) * l]);
-                    input.extend_from_slice(&h_prev[s * l..(s + 1) * l]);
-                }
-                let cache = core_e.forward(input, ne);
-                let out = cache.acts.last().expect("output").clone();
-                edge_caches.push(cache);
-                out
-            }
-            None => gather(h_prev, &b.snd, l),
-        };
-        let h_j = if j < k {
-            let agg = mean_received(&e_j, &b, l);
-            match &core {
-                Some((_, core_n)) => {
-                    let mut input = Vec::with_capacity(b.n_nodes * 2 * l);
-                    for v in 0..b.n_nodes {
-                        input.extend_from_slice(&agg[v * l..(v + 1) * l]);
-                        input.extend_from_slice(&h_prev[v * l..(v + 1) * l]);
-                    }
-                    let cache = core_n.forward(input, b.n_nodes);
-                    let out = cache.acts.last().expect("output").clone();
-                    node_caches.push(cache);
-                    out
-                }
-                None => agg,
-            }
-        } else {
-            Vec::new()
-        };
-        es.push(e_j);
-        hs.push(h_j);
+) -> Result<(f32, FlatParams), GnnError> {
+    let kernel = Kernel::from_flat(cfg, params)?;
+    for (i, (g, labels)) in graphs.iter().enumerate() {
+        check_labels(g, labels, i)?;
     }
-    let dec_caches: Vec<Cache> = es.iter().map(|e| dec.forward(gather(e, &b.candidates, l), nc)).collect();
-    let out_w = &params["output.weight"];
-    let out_b = params["output.bias"][0];
-    let logits: Vec<f32> = (0..nc)
-        .map(|c| {
-            out_b
-                + (0..=k)
-                    .map(|j| {
-                        let tap = &dec_caches[j].acts.last().expect("output")[c * l..(c + 1) * l];
-                        tap.iter().zip(&out_w[j * l..(j + 1) * l]).map(|(a, w)| a * w).sum::<f32>()
-                    })
-                    .sum::<f32>()
-        })
-        .collect();
-
-    // Loss and its gradient at the logits: softmax within each robot's candidates.
-    let mut max_g = vec![f32::NEG_INFINITY; b.n_robots];
-    for (c, &g) in b.group.iter().enumerate() {
-        max_g[g as usize] = max_g[g as usize].max(logits[c]);
-    }
-    let mut sum_g = vec![0f32; b.n_robots];
-    for (c, &g) in b.group.iter().enumerate() {
-        sum_g[g as usize] += (logits[c] - max_g[g as usize]).exp();
-    }
-    let mut loss = 0f32;
-    for (r, &p) in b.picked.iter().enumerate() {
-        loss += max_g[r] + sum_g[r].ln() - logits[p as usize];
-    }
-    let n = b.n_robots as f32;
-    loss /= n;
-    let mut d_logit: Vec<f32> = (0..nc)
-        .map(|c| {
-            let g = b.group[c] as usize;
-            (logits[c] - max_g[g]).exp() / sum_g[g] / n
-        })
-        .collect();
-    for &p in &b.picked {
-        d_logit[p as usize] -= 1.0 / n;
-    }
-
-    // Backward.
-    let mut grads = FlatParams::new();
-    let mut d_out_w = vec![0f32; (k + 1) * l];
-    for j in 0..=k {
-        let tap = dec_caches[j].acts.last().expect("output");
-        for c in 0..nc {
-            for o in 0..l {
-                d_out_w[j * l + o] += d_logit[c] * tap[c * l + o];
-            }
-        }
-    }
-    add_into(&mut grads, "output.weight", &d_out_w);
-    add_into(&mut grads, "output.bias", &[d_logit.iter().sum::<f32>()]);
-    let tap_grad = |j: usize, grads: &mut FlatParams, d_e: &mut [f32]| {
-        let mut d_tap = vec![0f32; nc * l];
-        for c in 0..nc {
-            for o in 0..l {
-                d_tap[c * l + o] = d_logit[c] * out_w[j * l + o];
-            }
-        }
-        let d_in = dec.backward(&dec_caches[j], d_tap, nc, grads, "decoder.edge");
-        for (c, &x) in b.candidates.iter().enumerate() {
-            for o in 0..l {
-                d_e[x as usize * l + o] += d_in[c * l + o];
-            }
+    let robots: usize = graphs.iter().map(|(g, _)| g.n_robots).sum();
+    let scale = 1.0 / robots.max(1) as f32;
+    let net = Net::new(&kernel, params);
+    let (loss, grads) = match cfg.latent {
+        4 => net.batch::<4>(graphs, scale),
+        8 => net.batch::<8>(graphs, scale),
+        16 => net.batch::<16>(graphs, scale),
+        32 => net.batch::<32>(graphs, scale),
+        l => {
+            debug_assert!(KERNEL_LATENTS.contains(&l));
+            net.batch::<64>(graphs, scale)
         }
     };
-    let mut d_e = vec![0f32; ne * l];
-    let mut d_h = vec![0f32; b.n_nodes * l];
-    for j in (1..=k).rev() {
-        tap_grad(j, &mut grads, &mut d_e);
-        let mut d_h_prev = vec![0f32; b.n_nodes * l];
-        if j < k {
-            // h_j = node update (or the plain mean) of the received e_j.
-            let d_agg = match &core {
-                Some((_, core_n)) => {
-                    let d_in = core_n.backward(
-                        &node_caches[j - 1],
-                        std::mem::take(&mut d_h),
-                        b.n_nodes,
-                        &mut grads,
-                        "core.node",
-                    );
-                    let mut d_agg = vec![0f32; b.n_nodes * l];
-                    for v in 0..b.n_nodes {
-                        d_agg[v * l..(v + 1) * l].copy_from_slice(&d_in[v * 2 * l..v * 2 * l + l]);
-                        for o in 0..l {
-                            d_h_prev[v * l + o] += d_in[v * 2 * l + l + o];
-                        }
-                    }
-                    d_agg
-                }
-                None => std::mem::take(&mut d_h),
-            };
-            for (x, &r) in b.rcv.iter().enumerate() {
-                let inv = b.inv_degree[r as usize];
-                for o in 0..l {
-                    d_e[x * l + o] += d_agg[r as usize * l + o] * inv;
-                }
-            }
-        }
-        let mut d_e_prev = vec![0f32; ne * l];
-        match &core {
-            Some((core_e, _)) => {
-                let d_in = core_e.backward(
-                    &edge_caches[j - 1],
-                    std::mem::take(&mut d_e),
-                    ne,
-                    &mut grads,
-                    "core.edge",
-                );
-                for x in 0..ne {
-                    let (r, s) = (b.rcv[x] as usize, b.snd[x] as usize);
-                    for o in 0..l {
-                        d_e_prev[x * l + o] += d_in[x * 3 * l + o];
-                        d_h_prev[r * l + o] += d_in[x * 3 * l + l + o];
-                        d_h_prev[s * l + o] += d_in[x * 3 * l + 2 * l + o];
-                    }
-                }
-            }
-            None => {
-                for x in 0..ne {
-                    let s = b.snd[x] as usize;
-                    for o in 0..l {
-                        d_h_prev[s * l + o] += d_e[x * l + o];
-                    }
-                }
-            }
-        }
-        d_e = d_e_prev;
-        d_h = d_h_prev;
+    let mut out = FlatParams::new();
+    let l = cfg.latent;
+    grads.encoder_edge.export(net.encoder_edge.name, l, &mut out);
+    grads.encoder_node.export(net.encoder_node.name, l, &mut out);
+    if let (Some((ge, gn)), Some((ne, nn))) = (&grads.core, &net.core) {
+        ge.export(ne.name, l, &mut out);
+        gn.export(nn.name, l, &mut out);
     }
-    tap_grad(0, &mut grads, &mut d_e);
-    enc_e.backward(&c_e0, d_e, ne, &mut grads, "encoder.edge");
-    enc_n.backward(&c_h0, d_h, b.n_nodes, &mut grads, "encoder.node");
-    // Every parameter has a gradient, zero where nothing reached it.
-    for (name, shape) in cfg.parameters() {
-        grads.entry(name).or_insert_with(|| vec![0.0; shape.iter().product()]);
+    grads.decoder_edge.export(net.decoder_edge.name, l, &mut out);
+    out.insert("output.weight".into(), grads.output_w);
+    out.insert("output.bias".into(), vec![grads.output_b]);
+    Ok(((loss * f64::from(scale)) as f32, out))
+}
+
+/// Mean per-robot cross-entropy of `graphs` under `kernel` (forward only, graphs in parallel).
+pub fn batch_loss(kernel: &Kernel, graphs: &[(&ObsGraph, &[u32])]) -> Result<f32, GnnError> {
+    for (i, (g, labels)) in graphs.iter().enumerate() {
+        check_labels(g, labels, i)?;
     }
-    (loss, grads)
+    let robots: usize = graphs.iter().map(|(g, _)| g.n_robots).sum();
+    let sums: Vec<f64> = graphs
+        .par_iter()
+        .map_init(super::Workspace::default, |ws, (g, labels)| {
+            cross_entropy(kernel.logits(g, ws), &g.candidate_offsets, labels, 1.0, None)
+        })
+        .collect();
+    Ok((sums.iter().sum::<f64>() / robots.max(1) as f64) as f32)
 }

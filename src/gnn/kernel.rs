@@ -14,9 +14,9 @@ use std::collections::HashMap;
 use candle_core::Tensor;
 use rayon::prelude::*;
 
-use super::GnnError;
 use super::config::{Architecture, GnnConfig};
 use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
+use super::{FlatParams, GnnError};
 
 /// Latent widths the kernel is compiled for.
 pub const KERNEL_LATENTS: &[usize] = &[4, 8, 16, 32, 64];
@@ -26,20 +26,20 @@ const PARALLEL_ROWS: usize = 1500;
 
 /// One dense layer, weights input-major: `w[i * out + o]`.
 #[derive(Debug, Clone)]
-struct Dense {
-    w: Vec<f32>,
-    b: Vec<f32>,
+pub(super) struct Dense {
+    pub(super) w: Vec<f32>,
+    pub(super) b: Vec<f32>,
 }
 
 /// A stack of dense layers with ReLU between them (and after the last when `activate_final`).
 #[derive(Debug, Clone)]
-struct Stack {
-    layers: Vec<Dense>,
-    activate_final: bool,
+pub(super) struct Stack {
+    pub(super) layers: Vec<Dense>,
+    pub(super) activate_final: bool,
 }
 
 #[inline(always)]
-fn axpy<const L: usize>(acc: &mut [f32; L], w: &[f32], x: f32) {
+pub(super) fn axpy<const L: usize>(acc: &mut [f32; L], w: &[f32], x: f32) {
     let w: &[f32; L] = w.try_into().expect("weight row of the latent width");
     for o in 0..L {
         acc[o] = w[o].mul_add(x, acc[o]);
@@ -49,7 +49,7 @@ fn axpy<const L: usize>(acc: &mut [f32; L], w: &[f32], x: f32) {
 /// `acc += W^T x` for input-major `w` (`x.len()` rows of `L`). Four independent partial sums keep the FMA
 /// units busy instead of waiting on one accumulator chain.
 #[inline(always)]
-fn matvec_add<const L: usize>(acc: &mut [f32; L], w: &[f32], x: &[f32]) {
+pub(super) fn matvec_add<const L: usize>(acc: &mut [f32; L], w: &[f32], x: &[f32]) {
     let mut parts = [[0f32; L]; 4];
     let quads = x.len() / 4;
     for c in 0..quads {
@@ -71,13 +71,13 @@ fn matvec_add<const L: usize>(acc: &mut [f32; L], w: &[f32], x: &[f32]) {
 impl Stack {
     /// Layer 0's contribution of input block `[from, from + x.len())`, added to `acc`.
     #[inline(always)]
-    fn first_block<const L: usize>(&self, acc: &mut [f32; L], from: usize, x: &[f32]) {
+    pub(super) fn first_block<const L: usize>(&self, acc: &mut [f32; L], from: usize, x: &[f32]) {
         matvec_add(acc, &self.layers[0].w[from * L..(from + x.len()) * L], x);
     }
 
     /// The rest of the stack after layer 0's pre-activation `acc` (which already holds its bias).
     #[inline(always)]
-    fn finish<const L: usize>(&self, mut acc: [f32; L]) -> [f32; L] {
+    pub(super) fn finish<const L: usize>(&self, mut acc: [f32; L]) -> [f32; L] {
         let n = self.layers.len();
         for (li, layer) in self.layers.iter().enumerate() {
             if li > 0 {
@@ -95,7 +95,7 @@ impl Stack {
     }
 
     #[inline(always)]
-    fn bias<const L: usize>(&self) -> [f32; L] {
+    pub(super) fn bias<const L: usize>(&self) -> [f32; L] {
         self.layers[0].b[..].try_into().expect("bias of the latent width")
     }
 
@@ -111,38 +111,47 @@ impl Stack {
 /// The kernel's weights.
 #[derive(Debug, Clone)]
 pub struct Kernel {
-    cfg: GnnConfig,
-    encoder_edge: Stack,
-    encoder_node: Stack,
-    core: Option<(Stack, Stack)>,
-    decoder_edge: Stack,
+    pub(super) cfg: GnnConfig,
+    pub(super) encoder_edge: Stack,
+    pub(super) encoder_node: Stack,
+    pub(super) core: Option<(Stack, Stack)>,
+    pub(super) decoder_edge: Stack,
     /// `[K + 1][latent]` output weights per tap.
-    output_w: Vec<f32>,
-    output_b: f32,
+    pub(super) output_w: Vec<f32>,
+    pub(super) output_b: f32,
     threads: usize,
 }
 
-/// Reusable buffers of one inference, in the kernel's renumbered order.
+/// The part of a graph the logits depend on, renumbered: nodes by hop distance from the robots (against
+/// the edge direction), edges grouped by receiver in that order, so each message-passing step works on a
+/// prefix of both. Shared by the inference kernel and the training backward pass.
 #[derive(Debug, Default, Clone)]
-pub struct Workspace {
+pub(super) struct Cone {
     dist: Vec<u32>,
     queue: Vec<u32>,
     in_offsets: Vec<u32>,
     in_edges: Vec<u32>,
     fill: Vec<u32>,
     /// Per new node: its original node, in distance order.
-    node_of: Vec<u32>,
+    pub(super) node_of: Vec<u32>,
     new_node: Vec<u32>,
     /// Per new edge (grouped by receiver in node order): original edge, new sender, new receiver.
-    edge_of: Vec<u32>,
-    snd: Vec<u32>,
-    rcv: Vec<u32>,
+    pub(super) edge_of: Vec<u32>,
+    pub(super) snd: Vec<u32>,
+    pub(super) rcv: Vec<u32>,
     /// Per new node, the start of its in-edges in the new edge order.
-    in_start: Vec<u32>,
+    pub(super) in_start: Vec<u32>,
     /// Prefix lengths: nodes and edges (by receiver) within `d` hops, for d = 0..=K.
-    nodes_within: Vec<usize>,
-    edges_within: Vec<usize>,
-    candidates: Vec<u32>,
+    pub(super) nodes_within: Vec<usize>,
+    pub(super) edges_within: Vec<usize>,
+    /// Per candidate (in `candidate_edges` order), its new edge index.
+    pub(super) candidates: Vec<u32>,
+}
+
+/// Reusable buffers of one inference, in the kernel's renumbered order.
+#[derive(Debug, Default, Clone)]
+pub struct Workspace {
+    cone: Cone,
     h: Vec<f32>,
     e: Vec<f32>,
     /// Per node, the receiver block then the sender block of the edge MLP's first layer.
@@ -153,6 +162,15 @@ pub struct Workspace {
 impl Kernel {
     /// Builds the kernel from weight tensors already checked against `cfg` (see `policy_from_tensors`).
     pub fn from_tensors(cfg: &GnnConfig, tensors: &HashMap<String, Tensor>) -> Result<Self, GnnError> {
+        let mut flat = FlatParams::new();
+        for (name, t) in tensors {
+            flat.insert(name.clone(), t.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Self::from_flat(cfg, &flat)
+    }
+
+    /// Builds the kernel from flat weights (each `[out][in]` row-major, as candle stores them).
+    pub fn from_flat(cfg: &GnnConfig, params: &FlatParams) -> Result<Self, GnnError> {
         if !KERNEL_LATENTS.contains(&cfg.latent) {
             return Err(GnnError::Config {
                 file: "config.json".into(),
@@ -162,13 +180,17 @@ impl Kernel {
                 ),
             });
         }
+        let shapes: HashMap<String, usize> =
+            cfg.parameters().into_iter().map(|(n, shape)| (n, shape.iter().product())).collect();
         let get = |name: &str| -> Result<Vec<f32>, GnnError> {
-            let t = tensors.get(name).ok_or_else(|| GnnError::Weights {
-                file: "kernel".into(),
-                tensor: name.into(),
-                reason: "missing".into(),
-            })?;
-            Ok(t.flatten_all()?.to_vec1::<f32>()?)
+            let weights =
+                |reason: String| GnnError::Weights { file: "kernel".into(), tensor: name.into(), reason };
+            let values = params.get(name).ok_or_else(|| weights("missing".into()))?;
+            let expected = shapes.get(name).copied().unwrap_or(0);
+            if values.len() != expected {
+                return Err(weights(format!("{} values, the config needs {expected}", values.len())));
+            }
+            Ok(values.clone())
         };
         let stack = |name: &str, input: usize| -> Result<Stack, GnnError> {
             let mut layers = Vec::new();
@@ -226,8 +248,8 @@ impl Kernel {
 
     fn run<const L: usize>(&self, g: &ObsGraph, ws: &mut Workspace) {
         let k = self.cfg.k;
-        self.prepare(g, ws);
-        let (nv, ne) = (ws.node_of.len(), ws.edge_of.len());
+        ws.cone.build(g, k);
+        let (nv, ne) = (ws.cone.node_of.len(), ws.cone.edge_of.len());
         ws.h.clear();
         ws.h.resize(nv * L, 0.0);
         ws.e.clear();
@@ -235,19 +257,19 @@ impl Kernel {
         ws.proj.clear();
         ws.proj.resize(nv * 2 * L, 0.0);
         ws.logits.clear();
-        ws.logits.resize(ws.candidates.len(), self.output_b);
+        ws.logits.resize(ws.cone.candidates.len(), self.output_b);
         let threads = self.threads;
 
         // Encoders on the whole cone.
         {
-            let node_of = &ws.node_of;
+            let node_of = &ws.cone.node_of;
             par_rows::<L>(&mut ws.h[..], threads, |p, row| {
                 let n = node_of[p] as usize;
                 *row = self
                     .encoder_node
                     .apply::<L>(&g.node_features[n * NODE_FEATURES..(n + 1) * NODE_FEATURES]);
             });
-            let edge_of = &ws.edge_of;
+            let edge_of = &ws.cone.edge_of;
             par_rows::<L>(&mut ws.e[..], threads, |q, row| {
                 let x = edge_of[q] as usize;
                 *row = self
@@ -258,13 +280,13 @@ impl Kernel {
         self.tap::<L>(0, ws);
         for step in 1..=k {
             let reach = k - step;
-            let n_edges = ws.edges_within[reach];
-            let n_nodes = ws.nodes_within[reach];
+            let n_edges = ws.cone.edges_within[reach];
+            let n_nodes = ws.cone.nodes_within[reach];
             match &self.core {
                 Some((core_edge, core_node)) => {
                     // Receiver and sender blocks of the edge MLP's first layer, once per node that feeds an
                     // active edge (senders may be one hop further out than receivers).
-                    let n_feeding = ws.nodes_within[(reach + 1).min(k)];
+                    let n_feeding = ws.cone.nodes_within[(reach + 1).min(k)];
                     {
                         let h = &ws.h;
                         proj_rows::<L>(&mut ws.proj[..n_feeding * 2 * L], threads, |p, r_part, s_part| {
@@ -277,7 +299,7 @@ impl Kernel {
                         });
                     }
                     {
-                        let (snd, rcv, proj) = (&ws.snd, &ws.rcv, &ws.proj);
+                        let (snd, rcv, proj) = (&ws.cone.snd, &ws.cone.rcv, &ws.proj);
                         par_rows::<L>(&mut ws.e[..n_edges * L], threads, |q, row| {
                             let (s, r) = (snd[q] as usize, rcv[q] as usize);
                             let mut acc = core_edge.bias::<L>();
@@ -292,7 +314,7 @@ impl Kernel {
                         });
                     }
                     if step < k {
-                        let (e, in_start) = (&ws.e, &ws.in_start);
+                        let (e, in_start) = (&ws.e, &ws.cone.in_start);
                         par_rows::<L>(&mut ws.h[..n_nodes * L], threads, |p, row| {
                             let agg = mean_rows::<L>(e, in_start[p] as usize, in_start[p + 1] as usize);
                             let mut acc = core_node.bias::<L>();
@@ -305,14 +327,14 @@ impl Kernel {
                 None => {
                     // Each edge takes its sender's state; each node the mean of what it receives.
                     {
-                        let (snd, h) = (&ws.snd, &ws.h);
+                        let (snd, h) = (&ws.cone.snd, &ws.h);
                         par_rows::<L>(&mut ws.e[..n_edges * L], threads, |q, row| {
                             let s = snd[q] as usize;
                             row.copy_from_slice(&h[s * L..(s + 1) * L]);
                         });
                     }
                     if step < k {
-                        let (e, in_start) = (&ws.e, &ws.in_start);
+                        let (e, in_start) = (&ws.e, &ws.cone.in_start);
                         par_rows::<L>(&mut ws.h[..n_nodes * L], threads, |p, row| {
                             *row = mean_rows::<L>(e, in_start[p] as usize, in_start[p + 1] as usize);
                         });
@@ -326,98 +348,99 @@ impl Kernel {
     /// Folds tap `step` (the decoder on the candidate edges) into the logits.
     fn tap<const L: usize>(&self, step: usize, ws: &mut Workspace) {
         let w = &self.output_w[step * L..(step + 1) * L];
-        for (c, &q) in ws.candidates.iter().enumerate() {
+        for (c, &q) in ws.cone.candidates.iter().enumerate() {
             let q = q as usize;
             let out = self.decoder_edge.apply::<L>(&ws.e[q * L..(q + 1) * L]);
             ws.logits[c] += out.iter().zip(w).map(|(a, b)| a * b).sum::<f32>();
         }
     }
+}
 
+impl Cone {
     /// Distances from the robots, the renumbering by distance, in-edge ranges and prefix lengths.
-    fn prepare(&self, g: &ObsGraph, ws: &mut Workspace) {
+    pub(super) fn build(&mut self, g: &ObsGraph, k: usize) {
         let (v, e) = (g.n_nodes, g.n_edges());
-        let k = self.cfg.k;
-        ws.in_offsets.clear();
-        ws.in_offsets.resize(v + 1, 0);
+        self.in_offsets.clear();
+        self.in_offsets.resize(v + 1, 0);
         for &r in &g.receivers {
-            ws.in_offsets[r as usize + 1] += 1;
+            self.in_offsets[r as usize + 1] += 1;
         }
         for i in 0..v {
-            ws.in_offsets[i + 1] += ws.in_offsets[i];
+            self.in_offsets[i + 1] += self.in_offsets[i];
         }
-        ws.in_edges.clear();
-        ws.in_edges.resize(e, 0);
-        ws.fill.clear();
-        ws.fill.extend_from_slice(&ws.in_offsets[..v]);
+        self.in_edges.clear();
+        self.in_edges.resize(e, 0);
+        self.fill.clear();
+        self.fill.extend_from_slice(&self.in_offsets[..v]);
         for (x, &r) in g.receivers.iter().enumerate() {
-            ws.in_edges[ws.fill[r as usize] as usize] = x as u32;
-            ws.fill[r as usize] += 1;
+            self.in_edges[self.fill[r as usize] as usize] = x as u32;
+            self.fill[r as usize] += 1;
         }
         // Breadth-first from the robots against the edge direction: the sender of an in-edge is one hop out.
-        ws.dist.clear();
-        ws.dist.resize(v, u32::MAX);
-        ws.queue.clear();
+        self.dist.clear();
+        self.dist.resize(v, u32::MAX);
+        self.queue.clear();
         for r in 0..g.n_robots as u32 {
-            ws.dist[r as usize] = 0;
-            ws.queue.push(r);
+            self.dist[r as usize] = 0;
+            self.queue.push(r);
         }
         let mut head = 0;
-        while head < ws.queue.len() {
-            let u = ws.queue[head] as usize;
+        while head < self.queue.len() {
+            let u = self.queue[head] as usize;
             head += 1;
-            let du = ws.dist[u];
+            let du = self.dist[u];
             if du as usize >= k {
                 continue;
             }
-            for &x in &ws.in_edges[ws.in_offsets[u] as usize..ws.in_offsets[u + 1] as usize] {
+            for &x in &self.in_edges[self.in_offsets[u] as usize..self.in_offsets[u + 1] as usize] {
                 let s = g.senders[x as usize] as usize;
-                if ws.dist[s] == u32::MAX {
-                    ws.dist[s] = du + 1;
-                    ws.queue.push(s as u32);
+                if self.dist[s] == u32::MAX {
+                    self.dist[s] = du + 1;
+                    self.queue.push(s as u32);
                 }
             }
         }
         // New node order: the queue (distance order). New edges: in-edges of the nodes within K - 1 hops, by
         // receiver in node order (so each node's in-edges are one range); their senders are within K hops.
-        ws.node_of.clear();
-        ws.node_of.extend_from_slice(&ws.queue);
-        ws.new_node.clear();
-        ws.new_node.resize(v, u32::MAX);
-        for (p, &n) in ws.node_of.iter().enumerate() {
-            ws.new_node[n as usize] = p as u32;
+        self.node_of.clear();
+        self.node_of.extend_from_slice(&self.queue);
+        self.new_node.clear();
+        self.new_node.resize(v, u32::MAX);
+        for (p, &n) in self.node_of.iter().enumerate() {
+            self.new_node[n as usize] = p as u32;
         }
-        ws.edge_of.clear();
-        ws.snd.clear();
-        ws.rcv.clear();
-        ws.in_start.clear();
-        for (p, &n) in ws.node_of.iter().enumerate() {
-            ws.in_start.push(ws.edge_of.len() as u32);
-            if (ws.dist[n as usize] as usize) < k {
-                for &x in
-                    &ws.in_edges[ws.in_offsets[n as usize] as usize..ws.in_offsets[n as usize + 1] as usize]
+        self.edge_of.clear();
+        self.snd.clear();
+        self.rcv.clear();
+        self.in_start.clear();
+        for (p, &n) in self.node_of.iter().enumerate() {
+            self.in_start.push(self.edge_of.len() as u32);
+            if (self.dist[n as usize] as usize) < k {
+                for &x in &self.in_edges
+                    [self.in_offsets[n as usize] as usize..self.in_offsets[n as usize + 1] as usize]
                 {
-                    ws.edge_of.push(x);
-                    ws.snd.push(ws.new_node[g.senders[x as usize] as usize]);
-                    ws.rcv.push(p as u32);
+                    self.edge_of.push(x);
+                    self.snd.push(self.new_node[g.senders[x as usize] as usize]);
+                    self.rcv.push(p as u32);
                 }
             }
         }
-        ws.in_start.push(ws.edge_of.len() as u32);
-        ws.nodes_within.clear();
-        ws.edges_within.clear();
+        self.in_start.push(self.edge_of.len() as u32);
+        self.nodes_within.clear();
+        self.edges_within.clear();
         for d in 0..=k as u32 {
-            let n = ws.node_of.partition_point(|&x| ws.dist[x as usize] <= d);
-            ws.nodes_within.push(n);
-            ws.edges_within.push(ws.in_start[n] as usize);
+            let n = self.node_of.partition_point(|&x| self.dist[x as usize] <= d);
+            self.nodes_within.push(n);
+            self.edges_within.push(self.in_start[n] as usize);
         }
         // Candidate edges (receiver: a robot, distance 0) in the new numbering.
-        ws.candidates.clear();
-        ws.fill.clear();
-        ws.fill.resize(e, u32::MAX);
-        for (q, &x) in ws.edge_of.iter().enumerate() {
-            ws.fill[x as usize] = q as u32;
+        self.candidates.clear();
+        self.fill.clear();
+        self.fill.resize(e, u32::MAX);
+        for (q, &x) in self.edge_of.iter().enumerate() {
+            self.fill[x as usize] = q as u32;
         }
-        ws.candidates.extend(g.candidate_edges.iter().map(|&x| ws.fill[x as usize]));
+        self.candidates.extend(g.candidate_edges.iter().map(|&x| self.fill[x as usize]));
     }
 }
 

@@ -26,6 +26,9 @@ use crate::control::Controller;
 use crate::core::rng::seeded;
 use crate::core::snapshot::{Snapshot, WaypointId};
 
+/// Weights or gradients by name, each row-major as candle stores it (`[out][in]` for a weight).
+pub type FlatParams = HashMap<String, Vec<f32>>;
+
 /// Why a model could not be loaded or run.
 #[derive(Debug, thiserror::Error)]
 pub enum GnnError {

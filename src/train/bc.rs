@@ -15,10 +15,10 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{Demonstration, Sample, samples_of};
 use crate::core::rng::{derive_seed, seeded};
 use crate::eval::evaluate;
-use crate::gnn::grad::{FlatParams, loss_and_grads};
+use crate::gnn::grad::{self, FlatParams};
 use crate::gnn::model::grouped_log_softmax;
 use crate::gnn::{
-    GnnConfig, GnnController, GnnPolicy, GraphTensors, ObsGraph, random_tensors, save_model_dir,
+    GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, ObsGraph, random_tensors, save_model_dir,
 };
 
 /// Training settings (defaults: the paper's, reference 6.2).
@@ -40,10 +40,11 @@ pub struct TrainOptions {
     pub seed: u64,
     /// Fraction of episodes held out for validation.
     pub val_fraction: f64,
-    /// Compute gradients with the hand-written backward pass (`gnn::grad`) instead of candle's autograd.
-    /// Both give the same gradients (tested); the hand-written one is not yet the faster, so it is opt-in.
+    /// Compute gradients with candle's autograd on the op-by-op model instead of the hand-written
+    /// backward pass (`gnn::grad`). Both give the same gradients (tested); autograd is several times
+    /// slower and kept as the reference.
     #[serde(default)]
-    pub hand_gradients: bool,
+    pub autograd: bool,
 }
 
 impl TrainOptions {
@@ -58,7 +59,7 @@ impl TrainOptions {
             decay_steps: 200,
             seed: 0,
             val_fraction: 0.1,
-            hand_gradients: false,
+            autograd: false,
         }
     }
 }
@@ -176,25 +177,27 @@ pub fn train(
             let lr = options.lr * options.decay.powf(state.steps as f64 / options.decay_steps.max(1) as f64);
             optimizer.set_learning_rate(lr);
             let samples: Vec<&Sample> = chunk.iter().map(|&i| &train_samples[i]).collect();
-            let value = if options.hand_gradients {
-                hand_step(&options.config, &varmap, &samples, &mut optimizer)?
-            } else {
+            let value = if options.autograd {
                 let loss = batch_loss(&policy, &samples, &dev)?;
                 optimizer.backward_step(&loss)?;
                 f64::from(loss.to_scalar::<f32>()?)
+            } else {
+                training_step(&options.config, &varmap, &samples, &mut optimizer)?
             };
             loss_sum += value;
             state.steps += 1;
             on_batch(b + 1, batches.len(), value);
         }
+        let kernel = Kernel::from_tensors(&options.config, &current_tensors(&varmap)?)?;
         let mut val_loss = 0.0;
-        let val_batches: Vec<Vec<&Sample>> =
-            val_samples.chunks(options.batch).map(|c| c.iter().collect()).collect();
+        let val_batches: Vec<Vec<(&ObsGraph, &[u32])>> = val_samples
+            .chunks(options.batch)
+            .map(|c| c.iter().map(|s| (&s.graph, s.labels.as_slice())).collect())
+            .collect();
         for chunk in &val_batches {
-            val_loss += f64::from(batch_loss(&policy, chunk, &dev)?.to_scalar::<f32>()?);
+            val_loss += f64::from(grad::batch_loss(&kernel, chunk)?);
         }
-        let mut controller =
-            GnnController::from_tensors("validation".into(), &options.config, &current_tensors(&varmap)?)?;
+        let mut controller = GnnController::new("validation".into(), kernel);
         let val_reward = evaluate(&val_scenarios, task, &mut controller, options.seed, |_, _| {})?.mean;
         state.seconds += started.elapsed().as_secs_f64();
         let epoch_report = EpochReport {
@@ -227,8 +230,8 @@ pub fn recorded_seconds(out: &Path) -> Option<f64> {
     serde_json::from_str::<TrainState>(&text).ok().map(|s| s.seconds)
 }
 
-/// One update with the hand-written gradients; returns the batch loss.
-fn hand_step(
+/// One update of the weights in `varmap` with the hand-written gradients of `samples`; returns the batch loss.
+pub fn training_step(
     cfg: &GnnConfig,
     varmap: &VarMap,
     samples: &[&Sample],
@@ -240,7 +243,7 @@ fn hand_step(
         params.insert(name.clone(), var.as_tensor().flatten_all()?.to_vec1::<f32>()?);
     }
     let batch: Vec<(&ObsGraph, &[u32])> = samples.iter().map(|s| (&s.graph, s.labels.as_slice())).collect();
-    let (loss, grads) = loss_and_grads(cfg, &params, &batch);
+    let (loss, grads) = grad::loss_and_grads(cfg, &params, &batch)?;
     let mut store = GradStore::default();
     for (name, var) in data.iter() {
         let g = grads.get(name).ok_or_else(|| anyhow::anyhow!("no gradient for {name}"))?;
