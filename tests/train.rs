@@ -8,7 +8,8 @@ use covplan::routing::{OpenLoopExpert, SolverOptions};
 mod common;
 use common::grid_graph;
 use covplan::train::{
-    TrainOptions, demonstration_to_json_line, parse_demonstrations, record_episode, samples_of, train,
+    ExpertView, TrainOptions, demonstration_to_json_line, parse_demonstrations, record_episode, samples_of,
+    train,
 };
 
 fn grid_scenarios(count: u64) -> Vec<Scenario> {
@@ -22,7 +23,10 @@ fn grid_scenarios(count: u64) -> Vec<Scenario> {
 fn demos(count: u64) -> Vec<covplan::train::Demonstration> {
     let mut expert =
         OpenLoopExpert::new(SolverOptions { max_iterations: Some(200), ..SolverOptions::default() });
-    grid_scenarios(count).iter().map(|s| record_episode(s, Task::Coverage, &mut expert, 1).unwrap()).collect()
+    grid_scenarios(count)
+        .iter()
+        .map(|s| record_episode(s, Task::Coverage, &mut expert, ExpertView::Observed, None, 1).unwrap())
+        .collect()
 }
 
 #[test]
@@ -58,7 +62,7 @@ fn behaviour_cloning_learns_checkpoints_and_resumes() {
         val_fraction: 0.25,
         ..TrainOptions::paper(cfg.clone())
     };
-    let history = train(&data, &options, dir.path(), |_, _| {}, |_, _, _| {}).unwrap();
+    let history = train(&data, &options, dir.path(), &mut ()).unwrap();
     assert_eq!(history.len(), 4);
     assert!(history[3].train_loss < history[0].train_loss, "{history:?}");
     let best = load_model_dir(&dir.path().join("best")).unwrap();
@@ -66,32 +70,72 @@ fn behaviour_cloning_learns_checkpoints_and_resumes() {
 
     // Asking for more epochs resumes after the fourth.
     let more = TrainOptions { epochs: 5, ..options.clone() };
-    let resumed = train(&data, &more, dir.path(), |_, _| {}, |_, _, _| {}).unwrap();
+    let resumed = train(&data, &more, dir.path(), &mut ()).unwrap();
     assert_eq!(resumed.len(), 5);
     assert_eq!(resumed[..4].iter().map(|r| r.epoch).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
     assert_eq!(resumed[0].train_loss, history[0].train_loss);
 
     // The same seed from scratch gives the same first epoch.
     let again_dir = tempfile::tempdir().unwrap();
-    let again = train(
-        &data,
-        &TrainOptions { epochs: 1, ..options.clone() },
-        again_dir.path(),
-        |_, _| {},
-        |_, _, _| {},
-    )
-    .unwrap();
+    let again =
+        train(&data, &TrainOptions { epochs: 1, ..options.clone() }, again_dir.path(), &mut ()).unwrap();
     assert_eq!(again[0].train_loss, history[0].train_loss);
 
     // Candle's autograd trains the same way from the same start.
     let hand_dir = tempfile::tempdir().unwrap();
     let hand = TrainOptions { epochs: 2, autograd: true, ..options.clone() };
-    let hand_history = train(&data, &hand, hand_dir.path(), |_, _| {}, |_, _, _| {}).unwrap();
+    let hand_history = train(&data, &hand, hand_dir.path(), &mut ()).unwrap();
     assert!(hand_history[1].train_loss < hand_history[0].train_loss, "{hand_history:?}");
     assert!((hand_history[0].train_loss - history[0].train_loss).abs() < 1e-3 * history[0].train_loss);
 
     // A checkpoint of another model is refused.
     let other = TrainOptions { config: GnnConfig { k: 3, ..cfg }, ..options };
-    let err = train(&data, &other, dir.path(), |_, _| {}, |_, _, _| {}).unwrap_err().to_string();
+    let err = train(&data, &other, dir.path(), &mut ()).unwrap_err().to_string();
     assert!(err.contains("another model config"), "{err}");
+}
+
+#[test]
+fn dagger_rounds_label_the_policys_states_and_resume() {
+    let data = demos(6);
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let options = TrainOptions {
+        epochs: 1,
+        batch: 4,
+        val_fraction: 0.34,
+        dagger_rounds: 1,
+        dagger_epochs: 1,
+        dagger_episodes: 2,
+        ..TrainOptions::paper(cfg)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let history = train(&data, &options, dir.path(), &mut ()).unwrap();
+    assert_eq!(history.len(), 2);
+    let path = dir.path().join("dagger-1.jsonl");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let rollouts = parse_demonstrations(&text, "dagger").unwrap();
+    assert_eq!(rollouts.len(), 2);
+    for demo in &rollouts {
+        // The policy drove; the labels are the expert's, one per executed step, and replay into samples.
+        let executed = demo.executed.as_ref().expect("executed moves");
+        assert_eq!(executed.len(), demo.targets.len());
+        assert_eq!(samples_of(demo).unwrap().len(), demo.targets.len());
+    }
+    // Nothing is left to do: a second call resumes past both phases and returns the same history.
+    let again = train(&data, &options, dir.path(), &mut ()).unwrap();
+    assert_eq!(again.len(), 2);
+    assert_eq!(again[1].train_loss, history[1].train_loss);
+}
+
+#[test]
+fn a_privileged_expert_labels_exploration_from_the_explorers_view() {
+    let mut expert =
+        OpenLoopExpert::new(SolverOptions { max_iterations: Some(200), ..SolverOptions::default() });
+    let task = Task::Exploration { sensing_radius: 6.0 };
+    for s in grid_scenarios(3) {
+        let demo = record_episode(&s, task, &mut expert, ExpertView::Privileged, None, 1).unwrap();
+        // Every label is a candidate of the explorer's own snapshot.
+        assert_eq!(samples_of(&demo).unwrap().len(), demo.targets.len());
+        let observed = record_episode(&s, task, &mut expert, ExpertView::Observed, None, 1).unwrap();
+        assert!(demo.reward >= observed.reward, "{} < {}", demo.reward, observed.reward);
+    }
 }

@@ -9,7 +9,7 @@ use covplan::core::rng::derive_seed;
 use covplan::core::sim::Task;
 use covplan::eval::{ControllerSpec, build_controller};
 use covplan::routing::SolverOptions;
-use covplan::train::{demonstration_to_json_line, record_episode};
+use covplan::train::{ExpertView, demonstration_to_json_line, record_episode};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::episodes::{ScenarioSource, TaskArgs};
@@ -28,6 +28,10 @@ pub(crate) struct RecordCmd {
     /// Ruin-and-recreate iterations per solve (default: scaled to the instance).
     #[arg(long)]
     expert_iterations: Option<u64>,
+    /// Exploration: the expert sees the whole map and every interest waypoint (a privileged teacher; the
+    /// recorded observations are still the explorer's).
+    #[arg(long)]
+    privileged: bool,
     #[command(flatten)]
     source: ScenarioSource,
     /// Dataset file (JSON Lines). Episodes already in it are kept and not recorded again.
@@ -81,6 +85,8 @@ pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {
             scenario,
             task,
             controller.as_mut(),
+            if cmd.privileged { ExpertView::Privileged } else { ExpertView::Observed },
+            None,
             derive_seed(cmd.source.episodes.seed, i as u64),
         )
         .map_err(|e| anyhow::anyhow!("episode {}: {e}", scenario.name))?;

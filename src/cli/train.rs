@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use covplan::gnn::{Architecture, GnnConfig};
-use covplan::train::{TrainOptions, parse_demonstrations, train};
+use covplan::train::{EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -42,6 +42,19 @@ pub(crate) struct TrainCmd {
     /// slower; kept as the reference).
     #[arg(long)]
     autograd: bool,
+    /// DAgger rounds after behaviour cloning: the policy drives on training episodes, the receding-horizon
+    /// expert labels the states it visits, and training continues on the aggregate.
+    #[arg(long, default_value_t = 0)]
+    dagger: usize,
+    /// Epochs after each DAgger round.
+    #[arg(long, default_value_t = 4)]
+    dagger_epochs: usize,
+    /// Training episodes rolled out per DAgger round (0: all).
+    #[arg(long, default_value_t = 200)]
+    dagger_episodes: usize,
+    /// DAgger's expert sees the whole map (exploration; see `covplan record --privileged`).
+    #[arg(long)]
+    privileged: bool,
     /// Use only the first N episodes of the data.
     #[arg(long)]
     limit: Option<usize>,
@@ -70,6 +83,10 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         lr: cmd.lr,
         seed: cmd.seed,
         autograd: cmd.autograd,
+        dagger_rounds: cmd.dagger,
+        dagger_epochs: cmd.dagger_epochs,
+        dagger_episodes: cmd.dagger_episodes,
+        privileged: cmd.privileged,
         ..TrainOptions::paper(GnnConfig::paper(architecture, cmd.k))
     };
     eprintln!("training {architecture:?} K={} on {} episodes -> {}", cmd.k, demos.len(), cmd.out.display());
@@ -77,29 +94,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
     bar.set_style(ProgressStyle::with_template(
         "epoch batches [{bar:30}] {pos}/{len}, loss {msg} ({elapsed}, eta {eta})",
     )?);
-    let history =
-        train(
-            &demos,
-            &options,
-            &cmd.out,
-            |r, best| {
-                bar.suspend(|| eprintln!(
-                "epoch {:3}: train loss {:.4}, val loss {:.4}, val reward {:.2}{}, {:.1} s, {} updates",
-                r.epoch,
-                r.train_loss,
-                r.val_loss,
-                r.val_reward,
-                if best { " (best)" } else { "" },
-                r.seconds,
-                r.steps
-            ))
-            },
-            |b, total, loss| {
-                bar.set_length(total as u64);
-                bar.set_position(b as u64);
-                bar.set_message(format!("{loss:.4}"));
-            },
-        )?;
+    let history = train(&demos, &options, &cmd.out, &mut BarObserver { bar: &bar })?;
     bar.finish_and_clear();
     let best = history.iter().map(|r| r.val_reward).fold(f64::NEG_INFINITY, f64::max);
     eprintln!(
@@ -108,4 +103,40 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         cmd.out.join("best").display()
     );
     Ok(())
+}
+
+/// Prints epochs and DAgger rounds above a progress bar of the epoch's batches.
+struct BarObserver<'a> {
+    bar: &'a ProgressBar,
+}
+
+impl TrainObserver for BarObserver<'_> {
+    fn epoch(&mut self, r: &EpochReport, best: bool) {
+        self.bar.suspend(|| {
+            eprintln!(
+                "epoch {:3}: train loss {:.4}, val loss {:.4}, val reward {:.2}{}, {:.1} s, {} updates",
+                r.epoch,
+                r.train_loss,
+                r.val_loss,
+                r.val_reward,
+                if best { " (best)" } else { "" },
+                r.seconds,
+                r.steps
+            )
+        });
+    }
+
+    fn batch(&mut self, done: usize, total: usize, loss: f64) {
+        self.bar.set_length(total as u64);
+        self.bar.set_position(done as u64);
+        self.bar.set_message(format!("{loss:.4}"));
+    }
+
+    fn dagger(&mut self, round: usize, episodes: usize, policy_reward: f64) {
+        self.bar.suspend(|| {
+            eprintln!(
+                "DAgger round {round}: {episodes} episodes labelled, policy mean reward {policy_reward:.2}"
+            )
+        });
+    }
 }

@@ -12,7 +12,10 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
-use super::dataset::{Demonstration, Sample, samples_of};
+use super::dataset::{
+    Demonstration, ExpertView, Sample, demonstration_to_json_line, parse_demonstrations, record_episode,
+    samples_of,
+};
 use crate::core::rng::{derive_seed, seeded};
 use crate::eval::evaluate;
 use crate::gnn::grad::{self, FlatParams};
@@ -20,6 +23,8 @@ use crate::gnn::model::grouped_log_softmax;
 use crate::gnn::{
     GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, ObsGraph, random_tensors, save_model_dir,
 };
+use crate::routing::{RecedingHorizonExpert, SolverOptions};
+use rayon::prelude::*;
 
 /// Training settings (defaults: the paper's, reference 6.2).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -45,7 +50,40 @@ pub struct TrainOptions {
     /// slower and kept as the reference.
     #[serde(default)]
     pub autograd: bool,
+    /// DAgger rounds after behaviour cloning: each rolls the current policy out on training episodes, has
+    /// the expert label every state it visits, adds those samples and trains `dagger_epochs` more epochs.
+    #[serde(default)]
+    pub dagger_rounds: usize,
+    /// Epochs after each DAgger round.
+    #[serde(default = "default_dagger_epochs")]
+    pub dagger_epochs: usize,
+    /// Training episodes rolled out per DAgger round (0: all of them).
+    #[serde(default)]
+    pub dagger_episodes: usize,
+    /// DAgger's labelling expert sees the whole map (exploration), as `covplan record --privileged`.
+    #[serde(default)]
+    pub privileged: bool,
 }
+
+fn default_dagger_epochs() -> usize {
+    4
+}
+
+/// Each DAgger round restarts the learning-rate schedule at this fraction of the initial rate: the
+/// behaviour-cloning schedule has decayed to almost nothing by then, and the new samples need real steps.
+pub const DAGGER_LR_SCALE: f64 = 0.3;
+
+/// Receives training progress; every method defaults to doing nothing.
+pub trait TrainObserver {
+    /// After every epoch, with whether it is the best so far.
+    fn epoch(&mut self, _report: &EpochReport, _best: bool) {}
+    /// After every update: batches done and in the epoch, and the batch loss.
+    fn batch(&mut self, _done: usize, _total: usize, _loss: f64) {}
+    /// After a DAgger round's rollouts: the round, the episodes and the policy's mean reward on them.
+    fn dagger(&mut self, _round: usize, _episodes: usize, _policy_reward: f64) {}
+}
+
+impl TrainObserver for () {}
 
 impl TrainOptions {
     /// The paper's schedule for `config`.
@@ -60,7 +98,23 @@ impl TrainOptions {
             seed: 0,
             val_fraction: 0.1,
             autograd: false,
+            dagger_rounds: 0,
+            dagger_epochs: default_dagger_epochs(),
+            dagger_episodes: 0,
+            privileged: false,
         }
+    }
+
+    /// Epochs in all: behaviour cloning, then the DAgger rounds'.
+    pub fn total_epochs(&self) -> usize {
+        self.epochs + self.dagger_rounds * self.dagger_epochs.max(1)
+    }
+
+    /// The DAgger round that starts before epoch index `epoch` (0-based), if one does.
+    fn round_starting_at(&self, epoch: usize) -> Option<usize> {
+        let per = self.dagger_epochs.max(1);
+        (epoch >= self.epochs && (epoch - self.epochs).is_multiple_of(per))
+            .then(|| (epoch - self.epochs) / per + 1)
     }
 }
 
@@ -83,13 +137,29 @@ pub struct EpochReport {
 
 /// The resumable state written next to each checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-struct TrainState {
-    options: TrainOptions,
-    epochs_done: usize,
-    steps: usize,
-    best_val_reward: f64,
-    history: Vec<EpochReport>,
-    seconds: f64,
+pub struct TrainState {
+    /// The run's options.
+    pub options: TrainOptions,
+    /// Epochs finished.
+    pub epochs_done: usize,
+    /// Updates so far.
+    pub steps: usize,
+    /// Best validation reward so far (the model in `best/`).
+    pub best_val_reward: f64,
+    /// Every epoch so far.
+    pub history: Vec<EpochReport>,
+    /// Training wall time so far, over all resumed sessions.
+    pub seconds: f64,
+    /// The update count at which the current learning-rate schedule started (DAgger restarts it).
+    #[serde(default)]
+    pub phase_start: usize,
+}
+
+/// Reads the training state of the run under `out`.
+pub fn read_train_state(out: &Path) -> anyhow::Result<TrainState> {
+    let path = checkpoint_dir(out).join("state.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a training state", path.display()))
 }
 
 /// Where training writes: `checkpoint/` (latest, for resuming) and `best/` (a model directory).
@@ -97,14 +167,14 @@ pub fn checkpoint_dir(out: &Path) -> PathBuf {
     out.join("checkpoint")
 }
 
-/// Trains on `demos`, writing under `out`; resumes from `out/checkpoint` when it exists. `report` is called
-/// after every epoch. Returns the epoch history.
+/// Trains on `demos`, writing under `out`; resumes from `out/checkpoint` when it exists. DAgger rounds
+/// write their labelled rollouts to `out/dagger-<round>.jsonl` and reuse them on resume. Returns the
+/// epoch history.
 pub fn train(
     demos: &[Demonstration],
     options: &TrainOptions,
     out: &Path,
-    mut report: impl FnMut(&EpochReport, bool),
-    mut on_batch: impl FnMut(usize, usize, f64),
+    observer: &mut dyn TrainObserver,
 ) -> anyhow::Result<Vec<EpochReport>> {
     options.config.validate().map_err(anyhow::Error::msg)?;
     anyhow::ensure!(options.batch > 0, "batch must be at least 1");
@@ -160,21 +230,55 @@ pub fn train(
             best_val_reward: f64::NEG_INFINITY,
             history: Vec::new(),
             seconds: 0.0,
+            phase_start: 0,
         }
     };
+    // DAgger rounds already started (before a resume) contribute their samples again.
+    for round in 1..=options.dagger_rounds {
+        let start = options.epochs + (round - 1) * options.dagger_epochs.max(1);
+        if start < state.epochs_done {
+            let path = dagger_path(out, round);
+            let text =
+                std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+            for demo in parse_demonstrations(&text, &path.display().to_string())? {
+                train_samples
+                    .extend(samples_of(&demo).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?);
+            }
+        }
+    }
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
     let policy = GnnPolicy::new(&options.config, vb)?;
     let params = ParamsAdamW { lr: options.lr, weight_decay: 0.0, eps: 1e-8, ..ParamsAdamW::default() };
     let mut optimizer = AdamW::new(varmap.all_vars(), params)?;
 
-    for epoch in state.epochs_done..options.epochs {
+    for epoch in state.epochs_done..options.total_epochs() {
         let started = Instant::now();
+        let mut base_lr = options.lr;
+        if epoch >= options.epochs {
+            base_lr *= DAGGER_LR_SCALE;
+        }
+        if let Some(round) = options.round_starting_at(epoch) {
+            let kernel = Kernel::from_tensors(&options.config, &current_tensors(&varmap)?)?;
+            let rollouts = dagger_round(&demos_of(demos, train_idx), options, round, kernel)?;
+            let path = dagger_path(out, round);
+            let lines: String = rollouts.iter().map(|d| demonstration_to_json_line(d) + "\n").collect();
+            std::fs::write(&path, lines).with_context(|| format!("cannot write {}", path.display()))?;
+            let mean =
+                rollouts.iter().map(|d| f64::from(d.reward)).sum::<f64>() / rollouts.len().max(1) as f64;
+            for demo in &rollouts {
+                train_samples
+                    .extend(samples_of(demo).map_err(|e| anyhow::anyhow!("DAgger round {round}: {e}"))?);
+            }
+            state.phase_start = state.steps;
+            observer.dagger(round, rollouts.len(), mean);
+        }
         let mut batch_order: Vec<usize> = (0..train_samples.len()).collect();
         batch_order.shuffle(&mut seeded(derive_seed(options.seed, 100 + epoch as u64)));
         let mut loss_sum = 0.0;
         let batches: Vec<&[usize]> = batch_order.chunks(options.batch).collect();
         for (b, chunk) in batches.iter().enumerate() {
-            let lr = options.lr * options.decay.powf(state.steps as f64 / options.decay_steps.max(1) as f64);
+            let since = (state.steps - state.phase_start) as f64;
+            let lr = base_lr * options.decay.powf(since / options.decay_steps.max(1) as f64);
             optimizer.set_learning_rate(lr);
             let samples: Vec<&Sample> = chunk.iter().map(|&i| &train_samples[i]).collect();
             let value = if options.autograd {
@@ -186,7 +290,7 @@ pub fn train(
             };
             loss_sum += value;
             state.steps += 1;
-            on_batch(b + 1, batches.len(), value);
+            observer.batch(b + 1, batches.len(), value);
         }
         let kernel = Kernel::from_tensors(&options.config, &current_tensors(&varmap)?)?;
         let mut val_loss = 0.0;
@@ -219,15 +323,49 @@ pub fn train(
         varmap.save(ckpt.join("model.safetensors")).context("writing the checkpoint")?;
         std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)
             .with_context(|| format!("cannot write {}", state_path.display()))?;
-        report(&epoch_report, improved);
+        observer.epoch(&epoch_report, improved);
     }
     Ok(state.history)
 }
 
-/// Total training time recorded in the checkpoint under `out`, if any.
-pub fn recorded_seconds(out: &Path) -> Option<f64> {
-    let text = std::fs::read_to_string(checkpoint_dir(out).join("state.json")).ok()?;
-    serde_json::from_str::<TrainState>(&text).ok().map(|s| s.seconds)
+fn dagger_path(out: &Path, round: usize) -> PathBuf {
+    out.join(format!("dagger-{round}.jsonl"))
+}
+
+fn demos_of<'a>(demos: &'a [Demonstration], idx: &[usize]) -> Vec<&'a Demonstration> {
+    idx.iter().map(|&i| &demos[i]).collect()
+}
+
+/// One DAgger round: the policy drives on (a seeded choice of) the training episodes and the receding-
+/// horizon expert labels every state it visits. Episodes run in parallel; each has its own seed, so the
+/// result does not depend on the thread count.
+fn dagger_round(
+    train_demos: &[&Demonstration],
+    options: &TrainOptions,
+    round: usize,
+    kernel: Kernel,
+) -> anyhow::Result<Vec<Demonstration>> {
+    let mut order: Vec<usize> = (0..train_demos.len()).collect();
+    order.shuffle(&mut seeded(derive_seed(options.seed, 10_000 + round as u64)));
+    if options.dagger_episodes > 0 {
+        order.truncate(options.dagger_episodes);
+    }
+    let view = if options.privileged { ExpertView::Privileged } else { ExpertView::Observed };
+    let policy = GnnController::new(format!("dagger-{round}"), kernel);
+    order
+        .par_iter()
+        .map(|&i| {
+            let demo = train_demos[i];
+            let seed = derive_seed(options.seed, (round as u64) << 32 | i as u64);
+            let mut expert = RecedingHorizonExpert::new(
+                RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
+                SolverOptions { seed, threads: 1, ..SolverOptions::default() },
+            );
+            let mut driver = policy.clone();
+            record_episode(&demo.scenario, demo.task, &mut expert, view, Some(&mut driver), seed)
+                .map_err(|e| anyhow::anyhow!("DAgger round {round}, episode {}: {e}", demo.scenario.name))
+        })
+        .collect()
 }
 
 /// One update of the weights in `varmap` with the hand-written gradients of `samples`; returns the batch loss.

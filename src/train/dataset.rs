@@ -1,6 +1,7 @@
 //! Expert demonstration datasets: one JSON line per episode (the scenario, the task, the expert's requested
-//! waypoint for every robot at every step). Snapshots are not stored: replaying the simulator with the
-//! recorded requests rebuilds them exactly, so the files stay small and cannot disagree with the simulator.
+//! waypoint for every robot at every step, and the moves made when another controller drove, as in
+//! DAgger). Snapshots are not stored: replaying the simulator with the moves made rebuilds them exactly,
+//! so the files stay small and cannot disagree with the simulator.
 
 use serde::{Deserialize, Serialize};
 
@@ -18,9 +19,12 @@ pub struct Demonstration {
     pub scenario: Scenario,
     /// The task it was recorded in.
     pub task: Task,
-    /// Per step, the waypoint id each robot was sent to by the expert.
+    /// Per step, the waypoint id the expert asked each robot to go to (the labels).
     pub targets: Vec<Vec<u64>>,
-    /// Reward the expert collected.
+    /// Per step, the requests the simulator executed, when another controller drove (DAgger); `None`
+    /// when the expert's own requests were executed.
+    pub executed: Option<Vec<Vec<u64>>>,
+    /// Reward collected in the episode.
     pub reward: u32,
 }
 
@@ -30,25 +34,69 @@ struct DemoLine {
     task: String,
     sensing_radius: f64,
     targets: Vec<Vec<u64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    executed: Option<Vec<Vec<u64>>>,
     reward: u32,
 }
 
-/// Runs `expert` on `scenario` and records its requests.
+/// What the expert sees while it labels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExpertView {
+    /// The same snapshot as the learner (in exploration: only the discovered waypoints).
+    Observed,
+    /// The whole map with every interest waypoint, whatever the task hides from the learner. A privileged
+    /// expert is a teacher only: the learner still sees the task's snapshot.
+    Privileged,
+}
+
+/// Runs `scenario` in `task`, the expert labelling every step; the expert's requests drive the robots,
+/// or `driver`'s when given (DAgger: the learner drives, the expert labels the states it visits).
 pub fn record_episode(
     scenario: &Scenario,
     task: Task,
     expert: &mut dyn Controller,
+    view: ExpertView,
+    mut driver: Option<&mut dyn Controller>,
     seed: u64,
 ) -> Result<Demonstration, String> {
     let mut sim = Simulator::new(scenario, task).map_err(|e| e.to_string())?;
+    // The privileged view is a coverage simulator moved in lockstep: same moves, same visits.
+    let mut full = match (view, task) {
+        (ExpertView::Privileged, Task::Exploration { .. }) => {
+            Some(Simulator::new(scenario, Task::Coverage).map_err(|e| e.to_string())?)
+        }
+        _ => None,
+    };
     expert.reset(seed, scenario.horizon);
-    let mut targets = Vec::new();
-    while !sim.done() {
-        let request = expert.next_waypoints(&sim.snapshot()).map_err(|e| e.to_string())?;
-        sim.step(&request).map_err(|e| e.to_string())?;
-        targets.push(request);
+    if let Some(d) = driver.as_deref_mut() {
+        d.reset(seed, scenario.horizon);
     }
-    Ok(Demonstration { scenario: scenario.clone(), task, targets, reward: sim.total_reward() })
+    let (mut targets, mut executed) = (Vec::new(), Vec::new());
+    while !sim.done() {
+        let observed = sim.snapshot();
+        let label = match &mut full {
+            Some(f) => expert.next_waypoints(&f.snapshot()),
+            None => expert.next_waypoints(&observed),
+        }
+        .map_err(|e| e.to_string())?;
+        let moves = match driver.as_deref_mut() {
+            Some(d) => d.next_waypoints(&observed).map_err(|e| e.to_string())?,
+            None => label.clone(),
+        };
+        sim.step(&moves).map_err(|e| e.to_string())?;
+        if let Some(f) = &mut full {
+            f.step(&moves).map_err(|e| e.to_string())?;
+        }
+        targets.push(label);
+        executed.push(moves);
+    }
+    Ok(Demonstration {
+        scenario: scenario.clone(),
+        task,
+        targets,
+        executed: driver.is_some().then_some(executed),
+        reward: sim.total_reward(),
+    })
 }
 
 /// One demonstration as a JSON line.
@@ -64,6 +112,7 @@ pub fn demonstration_to_json_line(demo: &Demonstration) -> String {
         task: task.to_string(),
         sensing_radius,
         targets: demo.targets.clone(),
+        executed: demo.executed.clone(),
         reward: demo.reward,
     };
     serde_json::to_string(&line).unwrap_or_default()
@@ -87,7 +136,22 @@ pub fn parse_demonstrations(text: &str, file: &str) -> Result<Vec<Demonstration>
             "exploration" => Task::Exploration { sensing_radius: raw.sensing_radius },
             other => return Err(CoreError::format(file, location, format!("unknown task `{other}`"))),
         };
-        out.push(Demonstration { scenario, task, targets: raw.targets, reward: raw.reward });
+        if let Some(executed) = &raw.executed
+            && executed.len() != raw.targets.len()
+        {
+            return Err(CoreError::format(
+                file,
+                location,
+                format!("executed: {} steps but targets has {}", executed.len(), raw.targets.len()),
+            ));
+        }
+        out.push(Demonstration {
+            scenario,
+            task,
+            targets: raw.targets,
+            executed: raw.executed,
+            reward: raw.reward,
+        });
     }
     Ok(out)
 }
@@ -120,7 +184,8 @@ pub fn samples_of(demo: &Demonstration) -> Result<Vec<Sample>, String> {
             labels.push(pos as u32);
         }
         out.push(Sample { graph, labels });
-        sim.step(request).map_err(|e| format!("step {step}: {e}"))?;
+        let moves = demo.executed.as_ref().map_or(request, |e| &e[step]);
+        sim.step(moves).map_err(|e| format!("step {step}: {e}"))?;
     }
     Ok(out)
 }

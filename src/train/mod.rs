@@ -3,7 +3,8 @@
 pub mod bc;
 pub mod dataset;
 
-pub use bc::{EpochReport, TrainOptions, train};
+pub use bc::{EpochReport, TrainObserver, TrainOptions, train};
 pub use dataset::{
-    Demonstration, Sample, demonstration_to_json_line, parse_demonstrations, record_episode, samples_of,
+    Demonstration, ExpertView, Sample, demonstration_to_json_line, parse_demonstrations, record_episode,
+    samples_of,
 };
