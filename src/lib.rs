@@ -7,6 +7,7 @@
 //! - [`gnn`]: the learned policy (observation graphs, the two GNN architectures, weights, controller).
 //! - [`clock`]: wall-clock deadlines for the planner.
 //! - [`eval`]: runs controllers on scenarios and checks every episode and plan independently.
+//! - [`service`]: the planning service (gRPC and REST over one internal API).
 //! - [`train`]: expert demonstrations and behaviour cloning of the GNN.
 //! - `cli` (in the binary): argument parsing, file I/O, progress bars.
 //!
@@ -33,4 +34,5 @@ pub mod core;
 pub mod eval;
 pub mod gnn;
 pub mod routing;
+pub mod service;
 pub mod train;

@@ -31,9 +31,10 @@ pub(crate) struct EvalCmd {
     /// Expert: ruin-and-recreate iterations per solve (default: scaled to the instance).
     #[arg(long)]
     expert_iterations: Option<u64>,
-    /// GNN: model directory holding `config.json` and `model.safetensors`.
+    /// GNN: a shipped model's name (`coverage-nl19`, `exploration-nl19`, `coverage-linear19`) or a model
+    /// directory holding `config.json` and `model.safetensors`. Default: the task's shipped model.
     #[arg(long)]
-    model: Option<PathBuf>,
+    model: Option<String>,
     /// Expert: time limit per solve in milliseconds (the best plan found by then is used).
     #[arg(long)]
     time_limit_ms: Option<u64>,
@@ -65,6 +66,7 @@ pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
         },
         time_limit: cmd.time_limit_ms.map(Duration::from_millis),
         model: cmd.model.clone(),
+        task,
     };
     let mut controller = build_controller(&spec).map_err(anyhow::Error::msg)?;
     let bar = if cmd.quiet { ProgressBar::hidden() } else { ProgressBar::new(scenarios.len() as u64) };

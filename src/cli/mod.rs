@@ -4,9 +4,11 @@ mod episodes;
 mod eval;
 mod map;
 mod map_source;
+mod package;
 mod plan;
 mod record;
 mod scenarios;
+mod serve;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -31,8 +33,12 @@ enum Command {
     Record(record::RecordCmd),
     /// Train a GNN policy by behaviour cloning on recorded demonstrations (resumable).
     Train(train::TrainCmd),
+    /// Package a finished training run as a model directory with its manifest (evaluated, hashed).
+    Package(package::PackageCmd),
     /// Generate scenarios on a map and write them as JSON Lines.
     Scenarios(scenarios::ScenariosCmd),
+    /// Run the planning service (gRPC and REST on one port) on the embedded models.
+    Serve(serve::ServeCmd),
 }
 
 /// Runs the parsed command.
@@ -43,6 +49,8 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Plan(cmd) => plan::run(cmd),
         Command::Record(cmd) => record::run(cmd),
         Command::Train(cmd) => train::run(cmd),
+        Command::Package(cmd) => package::run(cmd),
         Command::Scenarios(cmd) => scenarios::run(cmd),
+        Command::Serve(cmd) => serve::run(cmd),
     }
 }

@@ -31,9 +31,10 @@ use super::snapshot::{Snapshot, WaypointId};
 pub const DEFAULT_SENSING_RADIUS: f64 = 22.0;
 
 /// Which task an episode runs.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub enum Task {
     /// Every waypoint is known; visit as many interest waypoints as possible.
+    #[default]
     Coverage,
     /// Waypoints are hidden until a robot comes within `sensing_radius` metres (Euclidean).
     Exploration {

@@ -1,12 +1,13 @@
 //! The controller registry: turns a name and options into a controller, for the CLI and the experiments.
 
-use std::path::PathBuf;
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
 use crate::clock::Deadline;
 use crate::control::{Controller, Greedy, RandomController};
-use crate::gnn::{GnnController, load_kernel_dir};
+use crate::core::Task;
+use crate::gnn::{GnnController, SHIPPED_MODELS, ShippedModel, load_kernel_dir};
 use crate::routing::{OpenLoopExpert, Quota, QuotaFactory, RecedingHorizonExpert, SolverOptions};
 
 /// Names accepted by [`build_controller`].
@@ -26,8 +27,11 @@ pub struct ControllerSpec {
     pub solver: SolverOptions,
     /// Bounds each expert solve.
     pub time_limit: Option<Duration>,
-    /// GNN: the model directory (`config.json`, `model.safetensors`).
-    pub model: Option<PathBuf>,
+    /// GNN: a shipped model's name (see `models/README.md`) or a model directory (`config.json`,
+    /// `model.safetensors`); when absent, the task's default shipped model.
+    pub model: Option<String>,
+    /// The task the controller will run (picks the default model).
+    pub task: Task,
 }
 
 /// Builds the controller `spec` names.
@@ -39,11 +43,29 @@ pub fn build_controller(spec: &ControllerSpec) -> Result<Box<dyn Controller>, St
     });
     match spec.name.as_str() {
         "gnn" => {
-            let Some(dir) = &spec.model else {
-                return Err("the gnn controller needs a model directory (--model DIR)".to_string());
+            let task = match spec.task {
+                Task::Coverage => "coverage",
+                Task::Exploration { .. } => "exploration",
             };
-            let kernel = load_kernel_dir(dir).map_err(|e| e.to_string())?;
-            Ok(Box::new(GnnController::new(format!("gnn({})", dir.display()), kernel)))
+            let (name, kernel) = match spec.model.as_deref() {
+                None => {
+                    let m = ShippedModel::default_for(task);
+                    (m.name.to_string(), m.kernel())
+                }
+                Some(name) => match ShippedModel::named(name) {
+                    Some(m) => (m.name.to_string(), m.kernel()),
+                    None if Path::new(name).is_dir() => (name.to_string(), load_kernel_dir(Path::new(name))),
+                    None => {
+                        let known: Vec<&str> = SHIPPED_MODELS.iter().map(|m| m.name).collect();
+                        return Err(format!(
+                            "--model {name}: neither a shipped model ({}) nor a model directory",
+                            known.join(", ")
+                        ));
+                    }
+                },
+            };
+            let kernel = kernel.map_err(|e| e.to_string())?.with_threads(spec.solver.threads.max(1));
+            Ok(Box::new(GnnController::new(format!("gnn({name})"), kernel)))
         }
         "expert" => {
             let expert =

@@ -135,18 +135,86 @@ fn load_model_tensors(dir: &Path) -> Result<(GnnConfig, HashMap<String, Tensor>,
     let weights_file = weights_path.display().to_string();
     let text = std::fs::read_to_string(&config_path)
         .map_err(|e| GnnError::Io { file: config_file.clone(), reason: e.to_string() })?;
-    let cfg: GnnConfig = serde_json::from_str(&text)
-        .map_err(|e| GnnError::Config { file: config_file.clone(), reason: e.to_string() })?;
-    cfg.validate().map_err(|reason| GnnError::Config { file: config_file, reason })?;
     let bytes = std::fs::read(&weights_path)
         .map_err(|e| GnnError::Io { file: weights_file.clone(), reason: e.to_string() })?;
+    parse_model(&text, &config_file, &bytes, &weights_file)
+}
+
+/// Parses a config and a safetensors buffer; errors name `config_file` or `weights_file`.
+fn parse_model(
+    config: &str,
+    config_file: &str,
+    weights: &[u8],
+    weights_file: &str,
+) -> Result<(GnnConfig, HashMap<String, Tensor>, String), GnnError> {
+    let cfg: GnnConfig = serde_json::from_str(config)
+        .map_err(|e| GnnError::Config { file: config_file.to_string(), reason: e.to_string() })?;
+    cfg.validate().map_err(|reason| GnnError::Config { file: config_file.to_string(), reason })?;
     let tensors =
-        candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| GnnError::Weights {
-            file: weights_file.clone(),
+        candle_core::safetensors::load_buffer(weights, &Device::Cpu).map_err(|e| GnnError::Weights {
+            file: weights_file.to_string(),
             tensor: "*".to_string(),
             reason: format!("not a readable safetensors file (truncated?): {e}"),
         })?;
-    Ok((cfg, tensors, weights_file))
+    Ok((cfg, tensors, weights_file.to_string()))
+}
+
+/// A model shipped in `models/` and embedded in the binary, so it loads from any working directory.
+#[derive(Debug, Clone, Copy)]
+pub struct ShippedModel {
+    /// The directory name under `models/`.
+    pub name: &'static str,
+    /// What it was trained for.
+    pub task: &'static str,
+    config: &'static str,
+    weights: &'static [u8],
+    /// The model's `manifest.json`.
+    pub manifest: &'static str,
+}
+
+macro_rules! shipped {
+    ($name:literal, $task:literal) => {
+        ShippedModel {
+            name: $name,
+            task: $task,
+            config: include_str!(concat!("../../models/", $name, "/config.json")),
+            weights: include_bytes!(concat!("../../models/", $name, "/model.safetensors")),
+            manifest: include_str!(concat!("../../models/", $name, "/manifest.json")),
+        }
+    };
+}
+
+/// Every shipped model; the first of a task is that task's default.
+pub const SHIPPED_MODELS: &[ShippedModel] = &[
+    shipped!("coverage-nl19", "coverage"),
+    shipped!("exploration-nl19", "exploration"),
+    shipped!("coverage-linear19", "coverage"),
+];
+
+impl ShippedModel {
+    /// The shipped model called `name`.
+    pub fn named(name: &str) -> Option<&'static ShippedModel> {
+        SHIPPED_MODELS.iter().find(|m| m.name == name)
+    }
+
+    /// The default model of `task` (`coverage` or `exploration`).
+    pub fn default_for(task: &str) -> &'static ShippedModel {
+        SHIPPED_MODELS.iter().find(|m| m.task == task).unwrap_or(&SHIPPED_MODELS[0])
+    }
+
+    /// The embedded weights as the inference kernel (checked like a file).
+    pub fn kernel(&self) -> Result<Kernel, GnnError> {
+        let file = format!("models/{}/model.safetensors", self.name);
+        let (cfg, tensors, file) =
+            parse_model(self.config, &format!("models/{}/config.json", self.name), self.weights, &file)?;
+        check_tensors(&cfg, &tensors, &file)?;
+        Kernel::from_tensors(&cfg, &tensors)
+    }
+
+    /// The embedded weights' bytes.
+    pub fn weights(&self) -> &'static [u8] {
+        self.weights
+    }
 }
 
 /// Seeded random weights for `cfg` (uniform in +-1/sqrt(fan_in), biases too): tests and fresh training.
@@ -214,13 +282,49 @@ impl Controller for GnnController {
     fn next_waypoints(&mut self, snapshot: &Snapshot) -> crate::control::Result<Vec<WaypointId>> {
         let graph = ObsGraph::from_snapshot(snapshot);
         let scores = self.kernel.logits(&graph, &mut self.workspace);
-        Ok((0..snapshot.num_robots())
-            .map(|r| {
-                let (lo, hi) = (graph.candidate_offsets[r] as usize, graph.candidate_offsets[r + 1] as usize);
-                // The first best candidate wins ties: the robot's own waypoint, then lower ids.
-                let best = (lo..hi).fold(lo, |b, c| if scores[c] > scores[b] { c } else { b });
-                snapshot.id(graph.candidate_waypoints[best])
-            })
-            .collect())
+        Ok(decode_without_conflicts(&graph, scores).into_iter().map(|w| snapshot.id(w)).collect())
     }
+}
+
+/// Each robot's target (a dense waypoint index) from the candidate logits, chosen so that the simulator's
+/// move rule holds nobody back.
+///
+/// Robots choose one after another, the most confident first (the largest softmax probability of its best
+/// candidate; ties by index). Each takes its best candidate that no robot before it took and that is not
+/// where a robot still to choose stands; staying is always allowed (nobody may take a waypoint a robot
+/// still stands on), so every robot gets a target and no two robots swap. Why not a plain argmax per
+/// robot: two robots that want the same waypoint, or each other's, are both held back by the move rule,
+/// see the same state next step and ask again, and a deterministic policy then stays stuck for the rest
+/// of the episode (measured on `arl-sub-4r`: about a quarter of all moves held back).
+pub fn decode_without_conflicts(graph: &ObsGraph, scores: &[f32]) -> Vec<u32> {
+    let robots = graph.n_robots;
+    let range = |r: usize| graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize;
+    let confidence: Vec<f32> = (0..robots)
+        .map(|r| {
+            let group = &scores[range(r)];
+            let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            1.0 / group.iter().map(|&v| (v - max).exp()).sum::<f32>()
+        })
+        .collect();
+    let mut order: Vec<usize> = (0..robots).collect();
+    order.sort_by(|&a, &b| confidence[b].total_cmp(&confidence[a]).then(a.cmp(&b)));
+    // A robot's own waypoint is its first candidate.
+    let own = |r: usize| graph.candidate_waypoints[range(r).start];
+    let mut standing: HashMap<u32, usize> = (0..robots).map(|r| (own(r), r)).collect();
+    let mut taken: std::collections::HashSet<u32> = std::collections::HashSet::with_capacity(robots);
+    let mut target = vec![0u32; robots];
+    for r in order {
+        standing.remove(&own(r));
+        let mut cands: Vec<usize> = range(r).collect();
+        // Stable: among equal scores the earlier candidate (own waypoint, then lower ids) wins.
+        cands.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+        let pick = cands
+            .into_iter()
+            .map(|c| graph.candidate_waypoints[c])
+            .find(|&w| w == own(r) || (!taken.contains(&w) && !standing.contains_key(&w)))
+            .unwrap_or(own(r));
+        taken.insert(pick);
+        target[r] = pick;
+    }
+    target
 }

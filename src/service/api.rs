@@ -1,0 +1,385 @@
+//! The service's one internal API: validated domain requests in, domain results out. gRPC and REST only
+//! translate to and from it, so both give the same answers and the same errors.
+
+use std::cell::RefCell;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::sync::{Semaphore, oneshot};
+
+use crate::clock::Deadline;
+use crate::core::CoreError;
+use crate::core::sim::resolve_moves;
+use crate::core::snapshot::{RobotState, Snapshot, WaypointId, WaypointState};
+use crate::gnn::{Architecture, Kernel};
+use crate::gnn::{ObsGraph, SHIPPED_MODELS, ShippedModel, Workspace, decode_without_conflicts};
+use crate::routing::{self, SolveStatus, SolverOptions};
+
+/// Why a request failed; mapped once to gRPC codes (`grpc.rs`) and once to HTTP statuses (`http.rs`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ServiceError {
+    /// The request is malformed or over a limit; nothing was done.
+    #[error("invalid {field}: {reason}")]
+    InvalidArgument {
+        /// The field at fault, e.g. `snapshot.edges[3]`.
+        field: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A named thing does not exist.
+    #[error("{0}")]
+    NotFound(String),
+    /// Every worker slot is busy; retry later.
+    #[error("{0}")]
+    ResourceExhausted(String),
+    /// Authentication is required or failed.
+    #[error("{0}")]
+    Unauthenticated(String),
+    /// The server failed.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ServiceError {
+    fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::InvalidArgument { field: field.into(), reason: reason.into() }
+    }
+}
+
+/// Sizes the service accepts, and its concurrency bounds.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// Most waypoints in a snapshot.
+    pub max_waypoints: usize,
+    /// Most robots in a snapshot.
+    pub max_robots: usize,
+    /// Most edges in a snapshot.
+    pub max_edges: usize,
+    /// Largest request body in bytes (gRPC message or JSON body).
+    pub max_request_bytes: usize,
+    /// Requests computing or waiting for a worker at once; beyond it requests fail at once with
+    /// `RESOURCE_EXHAUSTED` / 429.
+    pub max_in_flight: usize,
+    /// Longest expert solve a request may ask for.
+    pub max_plan_time: Duration,
+    /// Solve time when a request gives none.
+    pub default_plan_time: Duration,
+    /// Longest plan horizon.
+    pub max_horizon: u32,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_waypoints: 100_000,
+            max_robots: 10_000,
+            max_edges: 400_000,
+            max_request_bytes: 32 * 1024 * 1024,
+            max_in_flight: 256,
+            max_plan_time: Duration::from_secs(60),
+            default_plan_time: Duration::from_secs(2),
+            max_horizon: 10_000,
+        }
+    }
+}
+
+/// A snapshot as the transports deliver it, before validation.
+#[derive(Debug, Clone, Default)]
+pub struct SnapshotInput {
+    /// Waypoints.
+    pub waypoints: Vec<WaypointState>,
+    /// Undirected edges by waypoint id.
+    pub edges: Vec<(WaypointId, WaypointId)>,
+    /// Robots.
+    pub robots: Vec<RobotState>,
+}
+
+impl SnapshotInput {
+    /// Checks sizes against `limits`, then every id, edge and position; errors name the field.
+    pub fn validate(&self, limits: &Limits) -> Result<Snapshot, ServiceError> {
+        for (field, len, max) in [
+            ("snapshot.waypoints", self.waypoints.len(), limits.max_waypoints),
+            ("snapshot.edges", self.edges.len(), limits.max_edges),
+            ("snapshot.robots", self.robots.len(), limits.max_robots),
+        ] {
+            if len > max {
+                return Err(ServiceError::invalid(field, format!("{len} entries, the limit is {max}")));
+            }
+        }
+        Snapshot::new(&self.waypoints, &self.edges, &self.robots).map_err(|e| match e {
+            CoreError::Invalid { field, reason } => {
+                ServiceError::invalid(format!("snapshot.{field}"), reason)
+            }
+            other => ServiceError::invalid("snapshot", other.to_string()),
+        })
+    }
+}
+
+/// A model the server answers with.
+#[derive(Debug, Clone)]
+pub struct LoadedModel {
+    /// Its name (a shipped model's directory name).
+    pub name: String,
+    /// The first 12 hex digits of its weights' sha256.
+    pub version: String,
+    /// `coverage` or `exploration`.
+    pub task: String,
+    /// `linear` or `non-linear`.
+    pub architecture: String,
+    /// Receptive field.
+    pub k: usize,
+    /// Weight count.
+    pub parameters: usize,
+    /// The manifest, as JSON.
+    pub manifest: String,
+    kernel: Kernel,
+}
+
+/// One robot's answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotAction {
+    /// The robot's id.
+    pub robot: u64,
+    /// Where it should go next.
+    pub next_waypoint: WaypointId,
+    /// Its candidates (own waypoint first) with logit and probability.
+    pub candidates: Vec<(WaypointId, f32, f32)>,
+    /// It did not get its best-scoring candidate.
+    pub held_back: bool,
+}
+
+/// The answer to NextActions.
+#[derive(Debug, Clone)]
+pub struct NextActions {
+    /// Per robot, in request order.
+    pub actions: Vec<RobotAction>,
+    /// The model that answered.
+    pub model: String,
+    /// Its version.
+    pub model_version: String,
+    /// Time spent, including waiting for a worker.
+    pub elapsed: Duration,
+}
+
+/// The answer to PlanRoutes.
+#[derive(Debug, Clone)]
+pub struct RoutePlan {
+    /// Per robot (id), its walk of waypoint ids.
+    pub walks: Vec<(u64, Vec<WaypointId>)>,
+    /// Interest waypoints covered.
+    pub covered: usize,
+    /// Upper bound on coverage.
+    pub upper_bound: usize,
+    /// `completed` or `time_limit`.
+    pub status: &'static str,
+    /// Time spent.
+    pub elapsed: Duration,
+}
+
+thread_local! {
+    static WORKSPACE: RefCell<Workspace> = RefCell::new(Workspace::default());
+}
+
+/// The planner behind both transports: the models, a worker pool for CPU-bound work, and the limits.
+pub struct Planner {
+    models: Vec<LoadedModel>,
+    default_model: usize,
+    pool: rayon::ThreadPool,
+    permits: Arc<Semaphore>,
+    limits: Limits,
+}
+
+impl std::fmt::Debug for Planner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Planner").field("models", &self.models.len()).field("limits", &self.limits).finish()
+    }
+}
+
+fn sha256_prefix(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes).iter().take(6).map(|b| format!("{b:02x}")).collect()
+}
+
+impl Planner {
+    /// Loads every shipped model (the default first is `default_model`, or the coverage default), with
+    /// `workers` threads for inference and planning.
+    pub fn new(default_model: Option<&str>, workers: usize, limits: Limits) -> Result<Self, ServiceError> {
+        let mut models = Vec::new();
+        for m in SHIPPED_MODELS {
+            models.push(Self::load(m)?);
+        }
+        let default_name = default_model.unwrap_or(ShippedModel::default_for("coverage").name);
+        let default_model = models.iter().position(|m| m.name == default_name).ok_or_else(|| {
+            ServiceError::NotFound(format!("default model `{default_name}` is not a shipped model"))
+        })?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(workers.max(1))
+            .thread_name(|i| format!("covplan-worker-{i}"))
+            .build()
+            .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let permits = Arc::new(Semaphore::new(limits.max_in_flight.max(1)));
+        Ok(Self { models, default_model, pool, permits, limits })
+    }
+
+    fn load(m: &ShippedModel) -> Result<LoadedModel, ServiceError> {
+        let kernel = m.kernel().map_err(|e| ServiceError::Internal(format!("model {}: {e}", m.name)))?;
+        let cfg = kernel.config().clone();
+        Ok(LoadedModel {
+            name: m.name.to_string(),
+            version: sha256_prefix(m.weights()),
+            task: m.task.to_string(),
+            architecture: match cfg.architecture {
+                Architecture::Linear => "linear".into(),
+                Architecture::NonLinear => "non-linear".into(),
+            },
+            k: cfg.k,
+            parameters: cfg.parameter_count(),
+            manifest: m.manifest.to_string(),
+            kernel,
+        })
+    }
+
+    /// The limits in force.
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    /// Every model, and which is the default.
+    pub fn models(&self) -> (&[LoadedModel], usize) {
+        (&self.models, self.default_model)
+    }
+
+    /// Requests in flight (computing or queued for a worker).
+    pub fn in_flight(&self) -> usize {
+        self.limits.max_in_flight.max(1) - self.permits.available_permits()
+    }
+
+    /// Runs `work` on the worker pool, or fails at once when `max_in_flight` requests are in flight.
+    async fn run<T: Send + 'static>(
+        &self,
+        work: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        let permit = self.permits.clone().try_acquire_owned().map_err(|_| {
+            ServiceError::ResourceExhausted(format!(
+                "{} requests in flight, the limit; retry later",
+                self.limits.max_in_flight
+            ))
+        })?;
+        let (tx, rx) = oneshot::channel();
+        self.pool.spawn(move || {
+            let out = work();
+            drop(permit);
+            let _ = tx.send(out);
+        });
+        rx.await.map_err(|_| ServiceError::Internal("a worker stopped".into()))
+    }
+
+    /// Each robot's next waypoint from `model` (the default when `None` or empty).
+    pub async fn next_actions(
+        &self,
+        input: SnapshotInput,
+        model: Option<&str>,
+    ) -> Result<NextActions, ServiceError> {
+        let started = Instant::now();
+        let index = match model.filter(|m| !m.is_empty()) {
+            None => self.default_model,
+            Some(name) => self.models.iter().position(|m| m.name == name).ok_or_else(|| {
+                let known: Vec<&str> = self.models.iter().map(|m| m.name.as_str()).collect();
+                ServiceError::invalid(
+                    "model",
+                    format!("unknown model `{name}` (known: {})", known.join(", ")),
+                )
+            })?,
+        };
+        let snapshot = input.validate(&self.limits)?;
+        let loaded = &self.models[index];
+        let threads = if snapshot.num_robots() >= 50 { 2 } else { 1 };
+        let kernel = loaded.kernel.clone().with_threads(threads);
+        let actions = self.run(move || actions_of(&snapshot, &kernel)).await?;
+        Ok(NextActions {
+            actions,
+            model: loaded.name.clone(),
+            model_version: loaded.version.clone(),
+            elapsed: started.elapsed(),
+        })
+    }
+
+    /// The expert plan for `input` within `time_limit` (the default when `None`).
+    pub async fn plan_routes(
+        &self,
+        input: SnapshotInput,
+        horizon: u32,
+        time_limit: Option<Duration>,
+        seed: u64,
+    ) -> Result<RoutePlan, ServiceError> {
+        let started = Instant::now();
+        if horizon == 0 || horizon > self.limits.max_horizon {
+            return Err(ServiceError::invalid(
+                "horizon",
+                format!("{horizon} moves; must be 1 to {}", self.limits.max_horizon),
+            ));
+        }
+        let limit = time_limit.unwrap_or(self.limits.default_plan_time);
+        if limit > self.limits.max_plan_time {
+            return Err(ServiceError::invalid(
+                "time_limit_ms",
+                format!(
+                    "{} ms, the limit is {} ms",
+                    limit.as_millis(),
+                    self.limits.max_plan_time.as_millis()
+                ),
+            ));
+        }
+        let snapshot = input.validate(&self.limits)?;
+        let plan = self
+            .run(move || {
+                let options = SolverOptions { seed, threads: 1, ..SolverOptions::default() };
+                routing::solve(&snapshot, horizon, &options, &Deadline::new(Some(limit)), &|_| {})
+                    .map(|p| (snapshot, p))
+            })
+            .await?
+            .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let (snapshot, plan) = plan;
+        Ok(RoutePlan {
+            walks: snapshot.robot_ids().iter().copied().zip(plan.walks).collect(),
+            covered: plan.covered,
+            upper_bound: plan.upper_bound,
+            status: match plan.status {
+                SolveStatus::Completed => "completed",
+                SolveStatus::TimeLimit => "time_limit",
+                SolveStatus::Cancelled => "cancelled",
+            },
+            elapsed: started.elapsed(),
+        })
+    }
+}
+
+/// The policy's moves for `snapshot`, made conflict-free and checked against the simulator's move rule.
+fn actions_of(snapshot: &Snapshot, kernel: &Kernel) -> Vec<RobotAction> {
+    let graph = ObsGraph::from_snapshot(snapshot);
+    let scores = WORKSPACE.with(|ws| kernel.logits(&graph, &mut ws.borrow_mut()).to_vec());
+    let mut targets = decode_without_conflicts(&graph, &scores);
+    let current = snapshot.robot_waypoints().to_vec();
+    // The decoder never asks for a conflicting move; the rule is applied anyway, so the answer holds by
+    // construction of the simulator's own check.
+    let held_by_rule = resolve_moves(&current, &mut targets);
+    (0..snapshot.num_robots())
+        .map(|r| {
+            let range = graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize;
+            let group = &scores[range.clone()];
+            let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let sum: f32 = group.iter().map(|&v| (v - max).exp()).sum();
+            let best = range.clone().fold(range.start, |b, c| if scores[c] > scores[b] { c } else { b });
+            RobotAction {
+                robot: snapshot.robot_ids()[r],
+                next_waypoint: snapshot.id(targets[r]),
+                candidates: range
+                    .map(|c| {
+                        (snapshot.id(graph.candidate_waypoints[c]), scores[c], (scores[c] - max).exp() / sum)
+                    })
+                    .collect(),
+                held_back: held_by_rule[r] || graph.candidate_waypoints[best] != targets[r],
+            }
+        })
+        .collect()
+}
