@@ -2,6 +2,7 @@
 
 mod episodes;
 mod eval;
+mod loadgen;
 mod map;
 mod map_source;
 mod package;
@@ -37,6 +38,8 @@ enum Command {
     Package(package::PackageCmd),
     /// Generate scenarios on a map and write them as JSON Lines.
     Scenarios(scenarios::ScenariosCmd),
+    /// Load-test a running service's NextActions over gRPC: throughput, latency percentiles, errors.
+    Loadgen(loadgen::LoadgenCmd),
     /// Run the planning service (gRPC and REST on one port) on the embedded models.
     Serve(serve::ServeCmd),
 }
@@ -52,5 +55,6 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Package(cmd) => package::run(cmd),
         Command::Scenarios(cmd) => scenarios::run(cmd),
         Command::Serve(cmd) => serve::run(cmd),
+        Command::Loadgen(cmd) => loadgen::run(cmd),
     }
 }

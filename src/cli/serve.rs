@@ -1,5 +1,6 @@
 //! `covplan serve`: the planning service on one port (gRPC and REST), on the embedded default models.
 
+use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
@@ -48,9 +49,11 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_from_env("COVPLAN_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     match cmd.log_format {
-        LogFormat::Text => {
-            tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init()
-        }
+        LogFormat::Text => tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .with_ansi(std::io::stderr().is_terminal())
+            .init(),
         LogFormat::Json => {
             tracing_subscriber::fmt().json().with_env_filter(filter).with_writer(std::io::stderr).init()
         }

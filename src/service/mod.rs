@@ -39,6 +39,14 @@ pub async fn serve(
     planner: Arc<Planner>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    use axum::serve::ListenerExt;
     let app = router(planner).await.map_err(std::io::Error::other)?;
+    // Without TCP_NODELAY a small HTTP/2 frame written after another waits for the peer's delayed ACK
+    // (up to 40 ms): measured, every NextActions answer took 44 ms at the median instead of under 1 ms.
+    let listener = listener.tap_io(|tcp| {
+        if let Err(e) = tcp.set_nodelay(true) {
+            tracing::warn!("cannot set TCP_NODELAY: {e}");
+        }
+    });
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await
 }
