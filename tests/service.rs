@@ -35,28 +35,7 @@ fn sub_map(index: usize) -> Scenario {
 
 /// The scenario's start as a protobuf snapshot.
 fn pb_snapshot(s: &Scenario) -> pb::Snapshot {
-    let snap = Simulator::new(s, Task::Coverage).unwrap().snapshot();
-    let interest: std::collections::HashSet<u64> =
-        snap.waypoint_states().filter(|w| w.interest).map(|w| w.id).collect();
-    pb::Snapshot {
-        waypoints: snap
-            .waypoint_states()
-            .map(|w| pb::Waypoint {
-                id: w.id,
-                x: w.position[0],
-                y: w.position[1],
-                interest: interest.contains(&w.id),
-                frontier: false,
-            })
-            .collect(),
-        edges: snap.graph().edges().map(|(a, b)| pb::Edge { a: snap.id(a), b: snap.id(b) }).collect(),
-        robots: snap
-            .robot_ids()
-            .iter()
-            .zip(snap.robot_waypoints())
-            .map(|(&id, &w)| pb::Robot { id, waypoint: snap.id(w) })
-            .collect(),
-    }
+    pb::Snapshot::from(&Simulator::new(s, Task::Coverage).unwrap().snapshot())
 }
 
 fn json_snapshot(s: &pb::Snapshot) -> serde_json::Value {

@@ -35,26 +35,7 @@ fn snapshot_of(path: &PathBuf) -> anyhow::Result<pb::Snapshot> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let first = text.lines().next().unwrap_or_default();
     let scenario = parse_scenarios(first, &path.display().to_string())?.remove(0);
-    let snap = Simulator::new(&scenario, Task::Coverage)?.snapshot();
-    Ok(pb::Snapshot {
-        waypoints: snap
-            .waypoint_states()
-            .map(|w| pb::Waypoint {
-                id: w.id,
-                x: w.position[0],
-                y: w.position[1],
-                interest: w.interest,
-                frontier: w.frontier,
-            })
-            .collect(),
-        edges: snap.graph().edges().map(|(a, b)| pb::Edge { a: snap.id(a), b: snap.id(b) }).collect(),
-        robots: snap
-            .robot_ids()
-            .iter()
-            .zip(snap.robot_waypoints())
-            .map(|(&id, &w)| pb::Robot { id, waypoint: snap.id(w) })
-            .collect(),
-    })
+    Ok(pb::Snapshot::from(&Simulator::new(&scenario, Task::Coverage)?.snapshot()))
 }
 
 pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {

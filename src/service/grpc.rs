@@ -7,7 +7,7 @@ use std::time::Duration;
 use tonic::{Request, Response, Status};
 
 use super::api::{Planner, ServiceError, SnapshotInput};
-use crate::core::{RobotState, WaypointState};
+use crate::core::{RobotState, Snapshot, WaypointState};
 
 /// The generated protobuf types and service traits.
 #[allow(missing_docs, unreachable_pub, clippy::all, clippy::pedantic)]
@@ -27,6 +27,31 @@ impl From<ServiceError> for Status {
             ServiceError::ResourceExhausted(_) => Status::resource_exhausted(message),
             ServiceError::Unauthenticated(_) => Status::unauthenticated(message),
             ServiceError::Internal(_) => Status::internal(message),
+        }
+    }
+}
+
+/// A domain snapshot as the protobuf message a client sends (the load generator and the tests).
+impl From<&Snapshot> for pb::Snapshot {
+    fn from(snap: &Snapshot) -> Self {
+        pb::Snapshot {
+            waypoints: snap
+                .waypoint_states()
+                .map(|w| pb::Waypoint {
+                    id: w.id,
+                    x: w.position[0],
+                    y: w.position[1],
+                    interest: w.interest,
+                    frontier: w.frontier,
+                })
+                .collect(),
+            edges: snap.graph().edges().map(|(a, b)| pb::Edge { a: snap.id(a), b: snap.id(b) }).collect(),
+            robots: snap
+                .robot_ids()
+                .iter()
+                .zip(snap.robot_waypoints())
+                .map(|(&id, &w)| pb::Robot { id, waypoint: snap.id(w) })
+                .collect(),
         }
     }
 }
