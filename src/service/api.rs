@@ -132,8 +132,14 @@ pub struct LoadedModel {
     pub parameters: usize,
     /// The manifest, as JSON.
     pub manifest: String,
-    kernel: Kernel,
+    /// The kernel on one thread, for small teams.
+    kernel: Arc<Kernel>,
+    /// The same weights split over two threads, for teams of `WIDE_TEAM` robots or more.
+    wide: Arc<Kernel>,
 }
+
+/// Teams at least this large are scored on two threads (smaller cones do not pay for the split).
+const WIDE_TEAM: usize = 50;
 
 /// One robot's answer.
 #[derive(Debug, Clone, PartialEq)]
@@ -235,7 +241,8 @@ impl Planner {
             k: cfg.k,
             parameters: cfg.parameter_count(),
             manifest: m.manifest.to_string(),
-            kernel,
+            wide: Arc::new(kernel.clone().with_threads(2)),
+            kernel: Arc::new(kernel),
         })
     }
 
@@ -293,8 +300,9 @@ impl Planner {
         };
         let snapshot = input.validate(&self.limits)?;
         let loaded = &self.models[index];
-        let threads = if snapshot.num_robots() >= 50 { 2 } else { 1 };
-        let kernel = loaded.kernel.clone().with_threads(threads);
+        // Shared, not cloned: a clone would copy every weight on each request.
+        let kernel =
+            if snapshot.num_robots() >= WIDE_TEAM { loaded.wide.clone() } else { loaded.kernel.clone() };
         let actions = self.run(move || actions_of(&snapshot, &kernel)).await?;
         Ok(NextActions {
             actions,
