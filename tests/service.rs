@@ -1,32 +1,81 @@
 //! The planning service end to end: an in-process server on 127.0.0.1:0 driven by a real tonic client and
-//! a real HTTP client, for every RPC and route: answers, parity between the transports, validation errors,
-//! health, reflection and the in-flight bound.
+//! a real HTTP client, for every RPC and route: answers, parity between the transports, plan jobs and
+//! missions streamed to the end, cancellation, validation errors (and 1000 random malformed requests),
+//! authentication, deadlines, health transitions, metrics, the OpenAPI document, reflection, the
+//! in-flight bound and shutdown.
 
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use covplan::core::sim::resolve_moves;
 use covplan::core::{Scenario, Simulator, Task};
 use covplan::service::grpc::pb;
 use covplan::service::grpc::pb::planner_client::PlannerClient;
 use covplan::service::{Limits, Planner};
+use serde_json::{Value, json};
 use tonic::Code;
 
 mod common;
 
 struct Server {
     addr: std::net::SocketAddr,
-    _shutdown: tokio::sync::oneshot::Sender<()>,
+    planner: Arc<Planner>,
+    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
+    handle: tokio::task::JoinHandle<std::io::Result<()>>,
 }
 
-async fn start(limits: Limits) -> Server {
+async fn start_with(limits: Limits, token: Option<&str>) -> Server {
     let planner = Arc::new(Planner::new(None, 2, limits).unwrap());
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(covplan::service::serve(listener, planner, async {
-        let _ = rx.await;
-    }));
-    Server { addr, _shutdown: tx }
+    let handle =
+        tokio::spawn(covplan::service::serve(listener, planner.clone(), token.map(str::to_string), async {
+            let _ = rx.await;
+        }));
+    Server { addr, planner, shutdown: Some(tx), handle }
+}
+
+async fn start(limits: Limits) -> Server {
+    start_with(limits, None).await
+}
+
+fn request(snapshot: &pb::Snapshot) -> pb::NextActionsRequest {
+    pb::NextActionsRequest { snapshot: Some(snapshot.clone()), ..Default::default() }
+}
+
+/// The Server-Sent Events of `response` as `(event name, JSON data)`, until the stream ends or
+/// `until` accepts one.
+async fn read_sse(mut response: reqwest::Response, until: impl Fn(&Value) -> bool) -> Vec<(String, Value)> {
+    let mut buffer = String::new();
+    let mut events = Vec::new();
+    while let Some(chunk) =
+        tokio::time::timeout(Duration::from_secs(30), response.chunk()).await.unwrap().unwrap()
+    {
+        buffer.push_str(std::str::from_utf8(&chunk).unwrap());
+        while let Some(end) = buffer.find("\n\n") {
+            let block: String = buffer.drain(..end + 2).collect();
+            let mut name = String::new();
+            let mut data = String::new();
+            for line in block.lines() {
+                if let Some(v) = line.strip_prefix("event:") {
+                    name = v.trim().to_string();
+                } else if let Some(v) = line.strip_prefix("data:") {
+                    data.push_str(v.trim());
+                }
+            }
+            if data.is_empty() {
+                continue; // a keep-alive comment
+            }
+            let value: Value = serde_json::from_str(&data).unwrap();
+            let stop = until(&value);
+            events.push((name, value));
+            if stop {
+                return events;
+            }
+        }
+    }
+    events
 }
 
 fn sub_map(index: usize) -> Scenario {
@@ -59,11 +108,7 @@ async fn next_actions_over_grpc_and_rest_agree_and_are_conflict_free() {
     let http = reqwest::Client::new();
     for index in [0, 7] {
         let snapshot = pb_snapshot(&sub_map(index));
-        let reply = client
-            .next_actions(pb::NextActionsRequest { snapshot: Some(snapshot.clone()), model: String::new() })
-            .await
-            .unwrap()
-            .into_inner();
+        let reply = client.next_actions(request(&snapshot)).await.unwrap().into_inner();
         assert_eq!(reply.model, "coverage-nl19");
         assert_eq!(reply.model_version.len(), 12);
         assert_eq!(reply.actions.len(), snapshot.robots.len());
@@ -109,35 +154,25 @@ async fn bad_requests_are_rejected_naming_the_field() {
     let mut good = four.clone();
     good.robots.truncate(2);
     let mut cases: Vec<(pb::NextActionsRequest, &str)> =
-        vec![(pb::NextActionsRequest { snapshot: None, model: String::new() }, "snapshot")];
+        vec![(pb::NextActionsRequest::default(), "snapshot")];
     let mut dangling = good.clone();
     dangling.edges.push(pb::Edge { a: good.waypoints[0].id, b: 999_999 });
-    cases.push((pb::NextActionsRequest { snapshot: Some(dangling), model: String::new() }, "snapshot.edges"));
+    cases.push((request(&dangling), "snapshot.edges"));
     let mut duplicate = good.clone();
     duplicate.waypoints.push(duplicate.waypoints[3]);
-    cases.push((
-        pb::NextActionsRequest { snapshot: Some(duplicate), model: String::new() },
-        "snapshot.waypoints",
-    ));
+    cases.push((request(&duplicate), "snapshot.waypoints"));
     let mut lost = good.clone();
     lost.robots[0].waypoint = 123_456_789;
-    cases.push((pb::NextActionsRequest { snapshot: Some(lost), model: String::new() }, "snapshot.robots"));
+    cases.push((request(&lost), "snapshot.robots"));
     let mut nan = good.clone();
     nan.waypoints[2].x = f64::NAN;
-    cases.push((pb::NextActionsRequest { snapshot: Some(nan), model: String::new() }, "snapshot"));
-    cases.push((
-        pb::NextActionsRequest { snapshot: Some(good.clone()), model: "no-such-model".into() },
-        "model",
-    ));
+    cases.push((request(&nan), "snapshot"));
+    cases.push((pb::NextActionsRequest { model: "no-such-model".into(), ..request(&good) }, "model"));
     // Four robots, over this server's limit of three.
-    cases.push((
-        pb::NextActionsRequest { snapshot: Some(four.clone()), model: String::new() },
-        "snapshot.robots",
-    ));
+    cases.push((request(&four), "snapshot.robots"));
     let mut empty = good.clone();
     empty.waypoints.clear();
-    cases
-        .push((pb::NextActionsRequest { snapshot: Some(empty), model: String::new() }, "snapshot.waypoints"));
+    cases.push((request(&empty), "snapshot.waypoints"));
     for (request, field) in cases {
         let status = client.next_actions(request).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
@@ -223,18 +258,22 @@ async fn health_readiness_reflection_and_models() {
         let response = http.get(format!("http://{}{path}", server.addr)).send().await.unwrap();
         assert_eq!(response.status(), 200, "{path}");
     }
-    for (method, path) in covplan::service::http::ROUTES {
-        // Every documented route exists (a wrong method or path would be 404 or 405 before the body is read).
-        let url = format!("http://{}{path}", server.addr);
+    for (method, path, _) in covplan::service::http::ROUTES {
+        // Every documented route exists: a wrong method or path is 405 or an empty 404 before any handler
+        // runs, whereas an unknown id is a 404 with a JSON error body.
+        let url = format!("http://{}{}", server.addr, path.replace("{id}", "no-such-id"));
         let response = match *method {
             "GET" => http.get(&url).send().await.unwrap(),
+            "DELETE" => http.delete(&url).send().await.unwrap(),
             _ => http.post(&url).body("{}").send().await.unwrap(),
         };
-        assert!(
-            response.status() == 200 || response.status() == 400,
-            "{method} {path}: {}",
-            response.status()
-        );
+        let status = response.status().as_u16();
+        let body = response.text().await.unwrap();
+        match status {
+            200 | 400 => {}
+            404 => assert!(body.contains("NOT_FOUND"), "{method} {path}: 404 without an error body"),
+            other => panic!("{method} {path}: {other}"),
+        }
     }
 }
 
@@ -289,10 +328,7 @@ async fn plan_routes_and_the_in_flight_bound() {
         .await
     });
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-    let status = client
-        .next_actions(pb::NextActionsRequest { snapshot: Some(snapshot.clone()), model: String::new() })
-        .await
-        .unwrap_err();
+    let status = client.next_actions(request(&snapshot)).await.unwrap_err();
     assert_eq!(status.code(), Code::ResourceExhausted);
     let response = reqwest::Client::new()
         .post(format!("http://{}/v1/plans", server.addr))
@@ -302,4 +338,568 @@ async fn plan_routes_and_the_in_flight_bound() {
         .unwrap();
     assert_eq!(response.status(), 429);
     assert!(running.await.unwrap().is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn plan_jobs_stream_to_their_result_and_cancel() {
+    let server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let snapshot = pb_snapshot(&sub_map(3));
+    let job = client
+        .create_plan_job(pb::CreatePlanJobRequest {
+            snapshot: Some(snapshot.clone()),
+            horizon: 49,
+            time_limit_ms: 2000,
+            seed: 4,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(job.status == "queued" || job.status == "running", "{}", job.status);
+    let mut stream =
+        client.watch_plan_job(pb::GetPlanJobRequest { id: job.id.clone() }).await.unwrap().into_inner();
+    let mut seen = Vec::new();
+    while let Some(event) = stream.message().await.unwrap() {
+        seen.push(event);
+    }
+    let last = seen.last().unwrap();
+    assert!(last.status == "completed" || last.status == "time_limit", "{}", last.status);
+    assert!(seen[..seen.len() - 1].iter().all(|e| e.status == "queued" || e.status == "running"));
+    let result = last.result.as_ref().unwrap();
+    assert_eq!(result.walks.len(), snapshot.robots.len());
+    assert!(result.covered > 0 && result.covered <= result.upper_bound);
+    // Same snapshot, horizon and seed through the synchronous call: the same plan when neither was cut short.
+    let got = client.get_plan_job(pb::GetPlanJobRequest { id: job.id.clone() }).await.unwrap().into_inner();
+    assert_eq!(got.result, last.result);
+    if last.status == "completed" {
+        let plan = client
+            .plan_routes(pb::PlanRoutesRequest {
+                snapshot: Some(snapshot.clone()),
+                horizon: 49,
+                time_limit_ms: 10_000,
+                seed: 4,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        if plan.status == "completed" {
+            assert_eq!(plan.walks, result.walks);
+        }
+    }
+
+    // A long solve, cancelled: the watcher gets the final `cancelled` state with the best plan so far.
+    let long = pb_snapshot(&common::bench_scenarios("arl-explorefull-100r", 1).remove(0));
+    let job = client
+        .create_plan_job(pb::CreatePlanJobRequest {
+            snapshot: Some(long),
+            horizon: 49,
+            time_limit_ms: 60_000,
+            seed: 1,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut stream =
+        client.watch_plan_job(pb::GetPlanJobRequest { id: job.id.clone() }).await.unwrap().into_inner();
+    let first = stream.message().await.unwrap().unwrap();
+    assert_eq!(first.id, job.id);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let cancelled =
+        client.cancel_plan_job(pb::GetPlanJobRequest { id: job.id.clone() }).await.unwrap().into_inner();
+    assert_eq!(cancelled.status, "cancelled");
+    let mut last = first;
+    while let Some(event) = stream.message().await.unwrap() {
+        last = event;
+    }
+    assert_eq!(last.status, "cancelled");
+    assert!(last.result.is_some());
+
+    // The REST mirror: create, read, events to the end, cancel a finished job (no change), unknown ids.
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", server.addr);
+    let body =
+        json!({ "snapshot": json_snapshot(&snapshot), "horizon": 20, "time_limit_ms": 500, "seed": 2 });
+    let job: Value =
+        http.post(format!("{base}/v1/plan-jobs")).json(&body).send().await.unwrap().json().await.unwrap();
+    let id = job["id"].as_str().unwrap().to_string();
+    let events = http.get(format!("{base}/v1/plan-jobs/{id}/events")).send().await.unwrap();
+    assert_eq!(events.headers()["content-type"], "text/event-stream");
+    let events = read_sse(events, |_| false).await;
+    let (name, last) = events.last().unwrap();
+    assert_eq!(name, "job");
+    assert!(last["status"] == "completed" || last["status"] == "time_limit", "{last}");
+    assert_eq!(last["result"]["walks"].as_array().unwrap().len(), snapshot.robots.len());
+    let got: Value =
+        http.get(format!("{base}/v1/plan-jobs/{id}")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(got["result"], last["result"]);
+    let after: Value =
+        http.delete(format!("{base}/v1/plan-jobs/{id}")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(after["status"], last["status"]);
+    let missing = http.get(format!("{base}/v1/plan-jobs/job-999999")).send().await.unwrap();
+    assert_eq!(missing.status(), 404);
+    let status = client.get_plan_job(pb::GetPlanJobRequest { id: "nope".into() }).await.unwrap_err();
+    assert_eq!(status.code(), Code::NotFound);
+    let status = client
+        .create_plan_job(pb::CreatePlanJobRequest {
+            snapshot: Some(snapshot),
+            horizon: 0,
+            time_limit_ms: 0,
+            seed: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn missions_follow_next_actions_and_stream_every_step() {
+    let server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let scenario = sub_map(4);
+    let mut sim = Simulator::new(&scenario, Task::Coverage).unwrap();
+    let start_snapshot = pb::Snapshot::from(&sim.snapshot());
+    let mission = client
+        .create_mission(pb::CreateMissionRequest {
+            id: "site-a".into(),
+            snapshot: Some(start_snapshot.clone()),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(mission.id, "site-a");
+    assert_eq!(mission.model, "coverage-nl19");
+    let state = mission.state.unwrap();
+    assert_eq!((state.step, state.visited, state.status.as_str()), (0, 0, "active"));
+    let mut watch =
+        client.watch_mission(pb::GetMissionRequest { id: "site-a".into() }).await.unwrap().into_inner();
+    assert_eq!(watch.message().await.unwrap().unwrap().step, 0);
+
+    // The fleet drives with NextActions, naming the mission; the simulator stands in for the robots.
+    let mut rewards = Vec::new();
+    for step in 1..=3u32 {
+        let snapshot = pb::Snapshot::from(&sim.snapshot());
+        let reply = client
+            .next_actions(pb::NextActionsRequest { mission_id: "site-a".into(), ..request(&snapshot) })
+            .await
+            .unwrap()
+            .into_inner();
+        let event = watch.message().await.unwrap().unwrap();
+        assert_eq!(event.step, step);
+        // A snapshot reports where the robots stand before they move, so after `step` calls the mission
+        // has seen the first `step - 1` moves.
+        assert_eq!(event.visited as u32, rewards.iter().sum::<u32>(), "step {step}");
+        assert_eq!(event.robots.len(), snapshot.robots.len());
+        let targets: Vec<u64> = reply.actions.iter().map(|a| a.next_waypoint).collect();
+        rewards.push(sim.step(&targets).unwrap().reward);
+    }
+    let got = client.get_mission(pb::GetMissionRequest { id: "site-a".into() }).await.unwrap().into_inner();
+    assert_eq!(got.state.unwrap().step, 3);
+    // A rejected request changes nothing.
+    let mut bad = start_snapshot.clone();
+    bad.robots[0].waypoint = 987_654_321;
+    let status = client
+        .next_actions(pb::NextActionsRequest { mission_id: "site-a".into(), ..request(&bad) })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert_eq!(
+        client
+            .get_mission(pb::GetMissionRequest { id: "site-a".into() })
+            .await
+            .unwrap()
+            .into_inner()
+            .state
+            .unwrap()
+            .step,
+        3
+    );
+    let status = client
+        .next_actions(pb::NextActionsRequest { mission_id: "nope".into(), ..request(&start_snapshot) })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::NotFound);
+
+    // Invalid missions are refused naming the field; the id is taken.
+    let invalid: Vec<(pb::CreateMissionRequest, &str)> = vec![
+        (
+            pb::CreateMissionRequest {
+                id: "site-a".into(),
+                snapshot: Some(start_snapshot.clone()),
+                ..Default::default()
+            },
+            "id",
+        ),
+        (
+            pb::CreateMissionRequest {
+                id: "bad id!".into(),
+                snapshot: Some(start_snapshot.clone()),
+                ..Default::default()
+            },
+            "id",
+        ),
+        (
+            pb::CreateMissionRequest {
+                task: "mowing".into(),
+                snapshot: Some(start_snapshot.clone()),
+                ..Default::default()
+            },
+            "task",
+        ),
+        (
+            pb::CreateMissionRequest {
+                controller: "oracle".into(),
+                snapshot: Some(start_snapshot.clone()),
+                ..Default::default()
+            },
+            "controller",
+        ),
+        (
+            pb::CreateMissionRequest {
+                model: "nope".into(),
+                snapshot: Some(start_snapshot.clone()),
+                ..Default::default()
+            },
+            "model",
+        ),
+        (
+            pb::CreateMissionRequest {
+                snapshot: Some(start_snapshot.clone()),
+                simulate: Some(pb::Simulate { tick_hz: 0.0, horizon: 10 }),
+                ..Default::default()
+            },
+            "simulate.tick_hz",
+        ),
+        (pb::CreateMissionRequest::default(), "snapshot"),
+    ];
+    for (req, field) in invalid {
+        let status = client.create_mission(req).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{field}: {}", status.message());
+        assert!(status.message().contains(field), "{field}: {}", status.message());
+    }
+
+    // A simulated mission over REST: every step streamed as SSE until it completes.
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", server.addr);
+    let body = json!({
+        "id": "sim-1",
+        "snapshot": json_snapshot(&start_snapshot),
+        "controller": "greedy",
+        "simulate": { "tick_hz": 50.0, "horizon": 12 },
+    });
+    let created = http.post(format!("{base}/v1/missions")).json(&body).send().await.unwrap();
+    assert_eq!(created.status(), 200);
+    let events = read_sse(http.get(format!("{base}/v1/missions/sim-1/events")).send().await.unwrap(), |e| {
+        e["status"] != "active"
+    })
+    .await;
+    let last = &events.last().unwrap().1;
+    assert_eq!(last["status"], "completed");
+    assert_eq!(last["step"], 12);
+    let steps: Vec<u64> = events.iter().map(|(_, e)| e["step"].as_u64().unwrap()).collect();
+    assert!(steps.windows(2).all(|w| w[1] == w[0] + 1), "{steps:?}");
+    // Greedy on the same scenario in our own simulator visits the same waypoints.
+    let mut own = Simulator::new(&scenario, Task::Coverage).unwrap();
+    let mut greedy = covplan::control::Greedy::new(None);
+    covplan::control::Controller::reset(&mut greedy, 0, 12);
+    for _ in 0..12 {
+        let snap = own.snapshot();
+        let targets = covplan::control::Controller::next_waypoints(&mut greedy, &snap).unwrap();
+        own.step(&targets).unwrap();
+    }
+    assert_eq!(last["visited"].as_u64().unwrap(), u64::from(own.total_reward()));
+    let status = client
+        .next_actions(pb::NextActionsRequest { mission_id: "sim-1".into(), ..request(&start_snapshot) })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+
+    let list: Value = http.get(format!("{base}/v1/missions")).send().await.unwrap().json().await.unwrap();
+    let ids: Vec<&str> =
+        list["missions"].as_array().unwrap().iter().map(|m| m["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["sim-1", "site-a"]);
+    let listed = client.list_missions(pb::ListMissionsRequest {}).await.unwrap().into_inner();
+    assert_eq!(listed.missions.len(), 2);
+
+    // Deleting ends the watchers' streams with a `deleted` event; the id is gone.
+    let deleted =
+        client.delete_mission(pb::GetMissionRequest { id: "site-a".into() }).await.unwrap().into_inner();
+    assert_eq!(deleted.state.unwrap().status, "deleted");
+    let mut last = None;
+    while let Some(event) = watch.message().await.unwrap() {
+        last = Some(event);
+    }
+    assert_eq!(last.unwrap().status, "deleted");
+    let gone = http.get(format!("{base}/v1/missions/site-a")).send().await.unwrap();
+    assert_eq!(gone.status(), 404);
+    let gone = http.delete(format!("{base}/v1/missions/sim-1")).send().await.unwrap();
+    assert_eq!(gone.status(), 200);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_demo_mission_streams_progress_on_the_built_in_map() {
+    let server = start(Limits::default()).await;
+    server.planner.create_mission(covplan::service::missions::demo_spec(50.0).unwrap()).unwrap();
+    let response = reqwest::get(format!("http://{}/v1/missions/demo/events", server.addr)).await.unwrap();
+    let events = read_sse(response, |e| e["step"].as_u64().unwrap() >= 5).await;
+    assert_eq!(events[0].1["step"], 0);
+    let last = &events.last().unwrap().1;
+    assert_eq!(last["robots"].as_array().unwrap().len(), 10);
+    assert!(last["visited"].as_u64().unwrap() > 0, "{last}");
+    assert!(last["coverage"].as_f64().unwrap() > 0.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_token_guards_every_operation_but_health() {
+    let token = "s3cret-token-for-tests";
+    let server = start_with(Limits::default(), Some(token)).await;
+    let snapshot = pb_snapshot(&sub_map(0));
+    let mut client = grpc(server.addr).await;
+    let status = client.next_actions(request(&snapshot)).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated);
+    let mut wrong = tonic::Request::new(request(&snapshot));
+    wrong.metadata_mut().insert("authorization", "Bearer not-the-token-at-all".parse().unwrap());
+    assert_eq!(client.next_actions(wrong).await.unwrap_err().code(), Code::Unauthenticated);
+    let mut right = tonic::Request::new(request(&snapshot));
+    right.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+    assert_eq!(client.next_actions(right).await.unwrap().into_inner().actions.len(), 4);
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    assert!(health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.is_ok());
+
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", server.addr);
+    for path in ["/healthz", "/readyz"] {
+        assert_eq!(http.get(format!("{base}{path}")).send().await.unwrap().status(), 200, "{path}");
+    }
+    for path in ["/v1/models", "/metrics", "/v1/missions"] {
+        let response = http.get(format!("{base}{path}")).send().await.unwrap();
+        assert_eq!(response.status(), 401, "{path}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "UNAUTHENTICATED");
+        let ok = http.get(format!("{base}{path}")).bearer_auth(token).send().await.unwrap();
+        assert_eq!(ok.status(), 200, "{path}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deadlines_metrics_openapi_and_health_transitions() {
+    let server = start(Limits::default()).await;
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", server.addr);
+    let snapshot = pb_snapshot(&sub_map(5));
+    // A deadline that has passed when a worker picks the request up: DEADLINE_EXCEEDED, no answer.
+    let late = http
+        .post(format!("{base}/v1/next-actions"))
+        .header("x-timeout-ms", "0")
+        .json(&json!({ "snapshot": json_snapshot(&snapshot) }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(late.status(), 504);
+    let bad = http
+        .post(format!("{base}/v1/next-actions"))
+        .header("x-timeout-ms", "soon")
+        .json(&json!({ "snapshot": json_snapshot(&snapshot) }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(bad.status(), 400);
+    assert_eq!(bad.json::<Value>().await.unwrap()["error"]["field"], "X-Timeout-Ms");
+    // A solve asked for 20 s under a 1 s grpc-timeout stops in time, with its best plan so far.
+    let mut client = grpc(server.addr).await;
+    let long = pb_snapshot(&common::bench_scenarios("arl-explorefull-100r", 1).remove(0));
+    let mut req = tonic::Request::new(pb::PlanRoutesRequest {
+        snapshot: Some(long),
+        horizon: 49,
+        time_limit_ms: 20_000,
+        seed: 0,
+    });
+    req.set_timeout(Duration::from_secs(1));
+    let started = Instant::now();
+    let outcome = client.plan_routes(req).await;
+    match outcome {
+        Ok(plan) => assert_eq!(plan.into_inner().status, "time_limit"),
+        Err(status) => assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}"),
+    }
+    assert!(started.elapsed() < Duration::from_secs(10), "the deadline was ignored");
+
+    // Metrics count what was answered.
+    client.next_actions(request(&snapshot)).await.unwrap();
+    let text = http.get(format!("{base}/metrics")).send().await.unwrap().text().await.unwrap();
+    for needle in [
+        "covplan_requests_total{operation=\"NextActions\",transport=\"grpc\",code=\"Ok\"} 1",
+        "covplan_requests_total{operation=\"POST /v1/next-actions\",transport=\"http\",code=\"504\"} 1",
+        "covplan_request_duration_seconds_bucket{",
+        "covplan_inference_duration_seconds_count{model=\"coverage-nl19\"}",
+        "covplan_queue_depth",
+        "covplan_plan_jobs_active 0",
+        "covplan_missions 0",
+    ] {
+        assert!(text.contains(needle), "{needle} missing from\n{text}");
+    }
+
+    // The OpenAPI document lists every route, and every RPC of the proto has a route.
+    let doc: Value = http.get(format!("{base}/openapi.json")).send().await.unwrap().json().await.unwrap();
+    let routes = covplan::service::http::ROUTES;
+    for (method, path, _) in routes {
+        assert!(
+            doc["paths"][path][method.to_lowercase()].is_object(),
+            "{method} {path} not in /openapi.json"
+        );
+    }
+    let documented: usize =
+        doc["paths"].as_object().unwrap().values().map(|p| p.as_object().unwrap().len()).sum();
+    assert_eq!(documented, routes.len(), "/openapi.json has operations that are not routes");
+    let proto =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/covplan/v1/planner.proto"))
+            .unwrap();
+    let rpcs: Vec<&str> =
+        proto.lines().filter_map(|l| l.trim().strip_prefix("rpc ")?.split('(').next()).collect();
+    assert!(rpcs.len() >= 12, "{rpcs:?}");
+    for rpc in rpcs {
+        assert!(routes.iter().any(|r| r.2 == rpc), "RPC {rpc} has no REST route");
+    }
+
+    // Health: SERVING now, NOT_SERVING (and /readyz 503) once the planner shuts down.
+    let channel = tonic::transport::Channel::from_shared(base.clone()).unwrap().connect().await.unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let check = |service: &str| tonic_health::pb::HealthCheckRequest { service: service.into() };
+    use tonic_health::pb::health_check_response::ServingStatus;
+    assert_eq!(
+        health.check(check("covplan.v1.Planner")).await.unwrap().into_inner().status,
+        ServingStatus::Serving as i32
+    );
+    server.planner.shutdown();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    for service in ["covplan.v1.Planner", ""] {
+        assert_eq!(
+            health.check(check(service)).await.unwrap().into_inner().status,
+            ServingStatus::NotServing as i32
+        );
+    }
+    assert_eq!(http.get(format!("{base}/readyz")).send().await.unwrap().status(), 503);
+    let refused = client
+        .create_plan_job(pb::CreatePlanJobRequest {
+            snapshot: Some(snapshot),
+            horizon: 5,
+            time_limit_ms: 0,
+            seed: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Code::Unavailable);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_cancels_jobs_with_a_final_event_and_returns_in_time() {
+    let mut server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let long = pb_snapshot(&common::bench_scenarios("arl-explorefull-100r", 1).remove(0));
+    let job = client
+        .create_plan_job(pb::CreatePlanJobRequest {
+            snapshot: Some(long),
+            horizon: 49,
+            time_limit_ms: 120_000,
+            seed: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut stream = client.watch_plan_job(pb::GetPlanJobRequest { id: job.id }).await.unwrap().into_inner();
+    stream.message().await.unwrap().unwrap();
+    let started = Instant::now();
+    server.shutdown.take().unwrap().send(()).unwrap();
+    let mut last = None;
+    while let Ok(Some(event)) = stream.message().await {
+        last = Some(event);
+    }
+    assert_eq!(last.unwrap().status, "cancelled");
+    tokio::time::timeout(Duration::from_secs(6), &mut server.handle)
+        .await
+        .expect("serve returned")
+        .unwrap()
+        .unwrap();
+    assert!(started.elapsed() < Duration::from_secs(6));
+}
+
+/// A valid snapshot with one random corruption that validation must catch.
+fn corrupt(good: &pb::Snapshot, rng: &mut impl rand::Rng) -> pb::Snapshot {
+    let mut s = good.clone();
+    let n = s.waypoints.len();
+    match rng.random_range(0..9) {
+        0 => {
+            let r = rng.random_range(0..s.robots.len());
+            s.robots[r].waypoint = 1_000_000 + rng.random_range(0..1000);
+        }
+        1 => {
+            let w = s.waypoints[rng.random_range(0..n)];
+            s.waypoints.push(w);
+        }
+        2 => {
+            let a = s.waypoints[rng.random_range(0..n)].id;
+            s.edges.push(pb::Edge { a, b: 2_000_000 + rng.random_range(0..1000) });
+        }
+        3 => {
+            s.waypoints[rng.random_range(0..n)].x =
+                [f64::NAN, f64::INFINITY, f64::NEG_INFINITY][rng.random_range(0..3)]
+        }
+        4 => s.waypoints[rng.random_range(0..n)].y = f64::NAN,
+        5 => s.waypoints.clear(),
+        6 => {
+            let r = s.robots[0];
+            s.robots.push(pb::Robot { id: r.id, waypoint: s.waypoints[rng.random_range(0..n)].id });
+        }
+        7 => {
+            let w = s.robots[0].waypoint;
+            s.robots[1].waypoint = w;
+        }
+        _ => {
+            let i = rng.random_range(0..n);
+            let a = s.waypoints[i].id;
+            s.edges.push(pb::Edge { a, b: a });
+        }
+    }
+    s
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_thousand_malformed_requests_are_all_rejected_and_the_service_stays_ready() {
+    use rand::{Rng, SeedableRng};
+    let server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let http = reqwest::Client::new();
+    let url = format!("http://{}/v1/next-actions", server.addr);
+    let good = pb_snapshot(&sub_map(6));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    for i in 0..1000 {
+        if i % 2 == 0 {
+            let status = client.next_actions(request(&corrupt(&good, &mut rng))).await.unwrap_err();
+            assert_eq!(status.code(), Code::InvalidArgument, "request {i}: {}", status.message());
+        } else {
+            // REST also gets corruptions of the JSON itself: cut short, wrong types, unknown fields.
+            let mut body = json!({ "snapshot": json_snapshot(&corrupt(&good, &mut rng)) }).to_string();
+            match rng.random_range(0..4) {
+                0 => body.truncate(rng.random_range(0..body.len())),
+                1 => body = body.replacen("\"x\":", "\"x\":\"", 1),
+                2 => body = body.replacen("\"robots\"", "\"robotz\"", 1),
+                _ => {}
+            }
+            // NaN and infinity have no JSON spelling (they serialise as null): also a rejection.
+            let response =
+                http.post(&url).header("content-type", "application/json").body(body).send().await.unwrap();
+            assert_eq!(response.status(), 400, "request {i}");
+            let error: Value = response.json().await.unwrap();
+            assert_eq!(error["error"]["code"], "INVALID_ARGUMENT");
+        }
+    }
+    assert_eq!(http.get(format!("http://{}/readyz", server.addr)).send().await.unwrap().status(), 200);
+    assert_eq!(
+        client.next_actions(request(&good)).await.unwrap().into_inner().actions.len(),
+        good.robots.len()
+    );
 }

@@ -29,6 +29,20 @@ pub(crate) struct LoadgenCmd {
     /// Target rate in requests per second over all tasks (0: as fast as answers come).
     #[arg(long, default_value_t = 0)]
     rate: u64,
+    /// The server's process id (Linux): sample its resident memory every second and report it after the
+    /// first minute and at the end, for soak tests.
+    #[arg(long)]
+    server_pid: Option<u32>,
+    /// A file holding the server's bearer token (when it runs with --auth-token-file).
+    #[arg(long, env = "COVPLAN_AUTH_TOKEN_FILE")]
+    auth_token_file: Option<PathBuf>,
+}
+
+/// Resident memory of `pid` in KiB, from `/proc/PID/status`.
+fn rss_kib(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }
 
 fn snapshot_of(path: &PathBuf) -> anyhow::Result<pb::Snapshot> {
@@ -40,6 +54,18 @@ fn snapshot_of(path: &PathBuf) -> anyhow::Result<pb::Snapshot> {
 
 pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
     let snapshot = snapshot_of(&cmd.scenarios)?;
+    let auth: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>> = match &cmd.auth_token_file {
+        None => None,
+        Some(path) => {
+            let token =
+                std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            Some(
+                format!("Bearer {}", token.trim())
+                    .parse()
+                    .context("the token is not a valid header value")?,
+            )
+        }
+    };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     runtime.block_on(async move {
         let mut channels = Vec::new();
@@ -57,7 +83,8 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
             let mut client = PlannerClient::new(channels[t % channels.len()].clone())
                 .max_decoding_message_size(64 << 20)
                 .max_encoding_message_size(64 << 20);
-            let request = pb::NextActionsRequest { snapshot: Some(snapshot.clone()), model: String::new() };
+            let request = pb::NextActionsRequest { snapshot: Some(snapshot.clone()), ..Default::default() };
+            let auth = auth.clone();
             tasks.push(tokio::spawn(async move {
                 let (mut latencies, mut errors) = (Vec::new(), 0u64);
                 let mut next = Instant::now();
@@ -67,15 +94,37 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
                         next += gap;
                     }
                     let started = Instant::now();
-                    match client.next_actions(request.clone()).await {
+                    let mut call = tonic::Request::new(request.clone());
+                    if let Some(value) = &auth {
+                        call.metadata_mut().insert("authorization", value.clone());
+                    }
+                    match client.next_actions(call).await {
                         Ok(_) => latencies.push(started.elapsed()),
-                        Err(_) => errors += 1,
+                        Err(status) => {
+                            if errors == 0 {
+                                eprintln!("first error: {status}");
+                            }
+                            errors += 1;
+                        }
                     }
                 }
                 (latencies, errors)
             }));
         }
         let started = Instant::now();
+        let sampler = cmd.server_pid.map(|pid| {
+            tokio::spawn(async move {
+                let mut samples = Vec::new();
+                let mut ticks = tokio::time::interval(Duration::from_secs(1));
+                while Instant::now() < deadline {
+                    ticks.tick().await;
+                    if let Some(kib) = rss_kib(pid) {
+                        samples.push((started.elapsed().as_secs_f64(), kib));
+                    }
+                }
+                samples
+            })
+        });
         let (mut all, mut errors) = (Vec::new(), 0u64);
         for task in tasks {
             let (l, e) = task.await?;
@@ -100,6 +149,22 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
             snapshot.waypoints.len(),
             cmd.concurrency
         );
+        if let Some(sampler) = sampler {
+            let samples = sampler.await?;
+            let at = |t: f64| samples.iter().find(|s| s.0 >= t).or(samples.last()).map(|s| s.1);
+            let (Some(first_minute), Some(end)) = (at(60.0), samples.last().map(|s| s.1)) else {
+                anyhow::bail!("could not read the resident memory of process {}", cmd.server_pid.unwrap_or(0));
+            };
+            let max = samples.iter().map(|s| s.1).max().unwrap_or(end);
+            println!(
+                "server resident memory: {:.1} MiB after the first minute, {:.1} MiB at the end ({:+.1} %), max {:.1} MiB, {} samples",
+                first_minute as f64 / 1024.0,
+                end as f64 / 1024.0,
+                (end as f64 / first_minute as f64 - 1.0) * 100.0,
+                max as f64 / 1024.0,
+                samples.len()
+            );
+        }
         Ok(())
     })
 }

@@ -8,6 +8,7 @@ mod map_source;
 mod package;
 mod plan;
 mod record;
+mod request;
 mod scenarios;
 mod serve;
 mod train;
@@ -42,6 +43,10 @@ enum Command {
     Loadgen(loadgen::LoadgenCmd),
     /// Run the planning service (gRPC and REST on one port) on the embedded models.
     Serve(serve::ServeCmd),
+    /// Print a NextActions request body (JSON) for the start of a scenario.
+    Request(request::RequestCmd),
+    /// Check that a running service is ready (GET /readyz); for container health checks.
+    Healthcheck(serve::HealthcheckCmd),
 }
 
 /// Runs the parsed command.
@@ -55,6 +60,8 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Package(cmd) => package::run(cmd),
         Command::Scenarios(cmd) => scenarios::run(cmd),
         Command::Serve(cmd) => serve::run(cmd),
+        Command::Request(cmd) => request::run(cmd),
+        Command::Healthcheck(cmd) => serve::healthcheck(cmd),
         Command::Loadgen(cmd) => loadgen::run(cmd),
     }
 }

@@ -3,9 +3,12 @@
 
 use std::cell::RefCell;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use dashmap::DashMap;
 use tokio::sync::{Semaphore, oneshot};
+use tokio_util::sync::CancellationToken;
 
 use crate::clock::Deadline;
 use crate::core::CoreError;
@@ -35,13 +38,19 @@ pub enum ServiceError {
     /// Authentication is required or failed.
     #[error("{0}")]
     Unauthenticated(String),
+    /// The request's deadline passed before the answer was ready; the work was abandoned.
+    #[error("{0}")]
+    DeadlineExceeded(String),
+    /// The server is shutting down.
+    #[error("{0}")]
+    Unavailable(String),
     /// The server failed.
     #[error("internal error: {0}")]
     Internal(String),
 }
 
 impl ServiceError {
-    fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+    pub(super) fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
         Self::InvalidArgument { field: field.into(), reason: reason.into() }
     }
 }
@@ -66,6 +75,26 @@ pub struct Limits {
     pub default_plan_time: Duration,
     /// Longest plan horizon.
     pub max_horizon: u32,
+    /// Plan jobs kept at once (queued, running, or finished and not yet expired).
+    pub max_jobs: usize,
+    /// Plan jobs solving at once (each on its own thread of the job pool); the rest wait, queued.
+    pub max_running_jobs: usize,
+    /// Solve time of a plan job that gives none.
+    pub default_job_time: Duration,
+    /// Longest solve a plan job may ask for.
+    pub max_job_time: Duration,
+    /// How long a finished plan job stays readable.
+    pub job_ttl: Duration,
+    /// Missions kept at once.
+    pub max_missions: usize,
+    /// A mission with no update (no NextActions call, no simulated step) for this long is removed.
+    pub mission_ttl: Duration,
+    /// Fastest simulation tick rate, steps per second.
+    pub max_tick_hz: f64,
+    /// Longest simulated mission, in steps.
+    pub max_sim_steps: u32,
+    /// Deadline of a request that carries none (`grpc-timeout` or `X-Timeout-Ms`).
+    pub request_timeout: Duration,
 }
 
 impl Default for Limits {
@@ -79,6 +108,16 @@ impl Default for Limits {
             max_plan_time: Duration::from_secs(60),
             default_plan_time: Duration::from_secs(2),
             max_horizon: 10_000,
+            max_jobs: 256,
+            max_running_jobs: 1,
+            default_job_time: Duration::from_secs(10),
+            max_job_time: Duration::from_secs(600),
+            job_ttl: Duration::from_secs(600),
+            max_missions: 1000,
+            mission_ttl: Duration::from_secs(3600),
+            max_tick_hz: 100.0,
+            max_sim_steps: 10_000,
+            request_timeout: Duration::from_secs(75),
         }
     }
 }
@@ -133,7 +172,7 @@ pub struct LoadedModel {
     /// The manifest, as JSON.
     pub manifest: String,
     /// The kernel on one thread, for small teams.
-    kernel: Arc<Kernel>,
+    pub(super) kernel: Arc<Kernel>,
     /// The same weights split over two threads, for teams of `WIDE_TEAM` robots or more.
     wide: Arc<Kernel>,
 }
@@ -186,13 +225,23 @@ thread_local! {
     static WORKSPACE: RefCell<Workspace> = RefCell::new(Workspace::default());
 }
 
-/// The planner behind both transports: the models, a worker pool for CPU-bound work, and the limits.
+/// The planner behind both transports: the models, a worker pool for CPU-bound work, plan jobs,
+/// missions, and the limits.
 pub struct Planner {
-    models: Vec<LoadedModel>,
-    default_model: usize,
-    pool: rayon::ThreadPool,
+    pub(super) models: Vec<LoadedModel>,
+    pub(super) default_model: usize,
+    pub(super) pool: Arc<rayon::ThreadPool>,
     permits: Arc<Semaphore>,
-    limits: Limits,
+    pub(super) limits: Limits,
+    /// Long expert solves run here, so they never starve NextActions of workers.
+    pub(super) job_pool: Arc<rayon::ThreadPool>,
+    pub(super) job_slots: Arc<Semaphore>,
+    pub(super) jobs: DashMap<String, Arc<super::jobs::Job>>,
+    pub(super) missions: DashMap<String, Arc<super::missions::Mission>>,
+    pub(super) next_id: AtomicU64,
+    /// Fired once by [`Planner::shutdown`]: jobs are cancelled, simulations and event streams end.
+    pub(super) shutdown: CancellationToken,
+    pub(super) metrics: super::metrics::Metrics,
 }
 
 impl std::fmt::Debug for Planner {
@@ -223,8 +272,83 @@ impl Planner {
             .thread_name(|i| format!("covplan-worker-{i}"))
             .build()
             .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let job_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(limits.max_running_jobs.max(1))
+            .thread_name(|i| format!("covplan-job-{i}"))
+            .build()
+            .map_err(|e| ServiceError::Internal(e.to_string()))?;
         let permits = Arc::new(Semaphore::new(limits.max_in_flight.max(1)));
-        Ok(Self { models, default_model, pool, permits, limits })
+        let job_slots = Arc::new(Semaphore::new(limits.max_running_jobs.max(1)));
+        Ok(Self {
+            models,
+            default_model,
+            pool: Arc::new(pool),
+            permits,
+            limits,
+            job_pool: Arc::new(job_pool),
+            job_slots,
+            jobs: DashMap::new(),
+            missions: DashMap::new(),
+            next_id: AtomicU64::new(1),
+            shutdown: CancellationToken::new(),
+            metrics: super::metrics::Metrics::default(),
+        })
+    }
+
+    /// A fresh id such as `job-000001`.
+    pub(super) fn new_id(&self, prefix: &str) -> String {
+        format!("{prefix}-{:06}", self.next_id.fetch_add(1, Ordering::Relaxed))
+    }
+
+    /// Stops accepting jobs and missions, cancels running jobs (their watchers get the final event) and
+    /// ends simulations and event streams. In-flight NextActions and PlanRoutes calls finish.
+    pub fn shutdown(&self) {
+        self.shutdown.cancel();
+        for job in &self.jobs {
+            job.cancel();
+        }
+    }
+
+    /// A token that fires when [`Planner::shutdown`] is called.
+    pub fn shutdown_token(&self) -> CancellationToken {
+        self.shutdown.clone()
+    }
+
+    /// True once [`Planner::shutdown`] was called.
+    pub fn is_shutting_down(&self) -> bool {
+        self.shutdown.is_cancelled()
+    }
+
+    pub(super) fn refuse_if_shutting_down(&self) -> Result<(), ServiceError> {
+        if self.is_shutting_down() {
+            return Err(ServiceError::Unavailable("the server is shutting down".into()));
+        }
+        Ok(())
+    }
+
+    /// The model index for `name` (empty or `None`: `fallback`, else the default).
+    pub(super) fn model_index(
+        &self,
+        name: Option<&str>,
+        fallback: Option<&str>,
+    ) -> Result<usize, ServiceError> {
+        let Some(name) = name.filter(|m| !m.is_empty()).or(fallback.filter(|m| !m.is_empty())) else {
+            return Ok(self.default_model);
+        };
+        self.models.iter().position(|m| m.name == name).ok_or_else(|| {
+            let known: Vec<&str> = self.models.iter().map(|m| m.name.as_str()).collect();
+            ServiceError::invalid("model", format!("unknown model `{name}` (known: {})", known.join(", ")))
+        })
+    }
+
+    /// The metrics registry's text exposition (Prometheus format), with the gauges read now.
+    pub fn metrics_text(&self) -> String {
+        self.metrics.encode(self.in_flight(), self.active_jobs(), self.missions.len())
+    }
+
+    /// Records one finished request for the metrics.
+    pub fn observe_request(&self, operation: &str, transport: &'static str, code: &str, elapsed: Duration) {
+        self.metrics.observe_request(operation, transport, code, elapsed);
     }
 
     fn load(m: &ShippedModel) -> Result<LoadedModel, ServiceError> {
@@ -262,8 +386,11 @@ impl Planner {
     }
 
     /// Runs `work` on the worker pool, or fails at once when `max_in_flight` requests are in flight.
+    /// Work whose `deadline` passed while it waited for a worker is skipped, and the caller stops waiting
+    /// at the deadline.
     async fn run<T: Send + 'static>(
         &self,
+        deadline: Instant,
         work: impl FnOnce() -> T + Send + 'static,
     ) -> Result<T, ServiceError> {
         let permit = self.permits.clone().try_acquire_owned().map_err(|_| {
@@ -274,36 +401,67 @@ impl Planner {
         })?;
         let (tx, rx) = oneshot::channel();
         self.pool.spawn(move || {
-            let out = work();
+            if Instant::now() < deadline {
+                let _ = tx.send(work());
+            }
             drop(permit);
-            let _ = tx.send(out);
         });
-        rx.await.map_err(|_| ServiceError::Internal("a worker stopped".into()))
+        let expired = || ServiceError::DeadlineExceeded("the request's deadline passed".into());
+        match tokio::time::timeout_at(deadline.into(), rx).await {
+            Ok(Ok(out)) => Ok(out),
+            Ok(Err(_)) if Instant::now() >= deadline => Err(expired()),
+            Ok(Err(_)) => Err(ServiceError::Internal("a worker stopped".into())),
+            Err(_) => Err(expired()),
+        }
     }
 
-    /// Each robot's next waypoint from `model` (the default when `None` or empty).
+    /// The deadline of a request that arrived now with `timeout` (None: the server's default).
+    pub fn deadline(&self, timeout: Option<Duration>) -> Instant {
+        Instant::now() + timeout.unwrap_or(self.limits.request_timeout)
+    }
+
+    /// Each robot's next waypoint from `model` (empty or `None`: the mission's model, else the default).
+    /// With a `mission_id`, the snapshot then updates that mission (see [`super::missions`]).
     pub async fn next_actions(
         &self,
         input: SnapshotInput,
         model: Option<&str>,
+        mission_id: Option<&str>,
+        deadline: Instant,
     ) -> Result<NextActions, ServiceError> {
         let started = Instant::now();
-        let index = match model.filter(|m| !m.is_empty()) {
-            None => self.default_model,
-            Some(name) => self.models.iter().position(|m| m.name == name).ok_or_else(|| {
-                let known: Vec<&str> = self.models.iter().map(|m| m.name.as_str()).collect();
-                ServiceError::invalid(
-                    "model",
-                    format!("unknown model `{name}` (known: {})", known.join(", ")),
-                )
-            })?,
+        let mission = match mission_id.filter(|m| !m.is_empty()) {
+            Some(id) => {
+                let m = self.mission(id)?;
+                if m.simulated {
+                    return Err(ServiceError::invalid(
+                        "mission_id",
+                        format!("mission `{id}` is simulated by the server; it takes no NextActions updates"),
+                    ));
+                }
+                Some(m)
+            }
+            None => None,
         };
-        let snapshot = input.validate(&self.limits)?;
+        let index = self.model_index(model, mission.as_ref().map(|m| m.model.as_str()))?;
+        let snapshot = Arc::new(input.validate(&self.limits)?);
         let loaded = &self.models[index];
         // Shared, not cloned: a clone would copy every weight on each request.
         let kernel =
             if snapshot.num_robots() >= WIDE_TEAM { loaded.wide.clone() } else { loaded.kernel.clone() };
-        let actions = self.run(move || actions_of(&snapshot, &kernel)).await?;
+        let snap = snapshot.clone();
+        let (actions, inference) = self
+            .run(deadline, move || {
+                let t = Instant::now();
+                let actions = actions_of(&snap, &kernel);
+                (actions, t.elapsed())
+            })
+            .await?;
+        self.metrics.observe_inference(&loaded.name, inference);
+        // Only a request that succeeded updates its mission: a rejected one changes nothing.
+        if let Some(mission) = mission {
+            mission.observe_snapshot(&snapshot);
+        }
         Ok(NextActions {
             actions,
             model: loaded.name.clone(),
@@ -312,53 +470,75 @@ impl Planner {
         })
     }
 
-    /// The expert plan for `input` within `time_limit` (the default when `None`).
-    pub async fn plan_routes(
+    /// Checks a plan request's horizon and time limit (`default` when `None`, at most `max`).
+    pub(super) fn check_plan_request(
         &self,
-        input: SnapshotInput,
         horizon: u32,
         time_limit: Option<Duration>,
-        seed: u64,
-    ) -> Result<RoutePlan, ServiceError> {
-        let started = Instant::now();
+        default: Duration,
+        max: Duration,
+    ) -> Result<Duration, ServiceError> {
         if horizon == 0 || horizon > self.limits.max_horizon {
             return Err(ServiceError::invalid(
                 "horizon",
                 format!("{horizon} moves; must be 1 to {}", self.limits.max_horizon),
             ));
         }
-        let limit = time_limit.unwrap_or(self.limits.default_plan_time);
-        if limit > self.limits.max_plan_time {
+        let limit = time_limit.unwrap_or(default);
+        if limit > max {
             return Err(ServiceError::invalid(
                 "time_limit_ms",
-                format!(
-                    "{} ms, the limit is {} ms",
-                    limit.as_millis(),
-                    self.limits.max_plan_time.as_millis()
-                ),
+                format!("{} ms, the limit is {} ms", limit.as_millis(), max.as_millis()),
             ));
         }
+        Ok(limit)
+    }
+
+    /// The expert plan for `input` within `time_limit` (the default when `None`), cut short so that it
+    /// answers before `deadline`.
+    pub async fn plan_routes(
+        &self,
+        input: SnapshotInput,
+        horizon: u32,
+        time_limit: Option<Duration>,
+        seed: u64,
+        deadline: Instant,
+    ) -> Result<RoutePlan, ServiceError> {
+        let started = Instant::now();
+        let limit = self.check_plan_request(
+            horizon,
+            time_limit,
+            self.limits.default_plan_time,
+            self.limits.max_plan_time,
+        )?;
         let snapshot = input.validate(&self.limits)?;
-        let plan = self
-            .run(move || {
+        // Leave a little of the request's time for the answer to travel back.
+        let remaining = deadline.saturating_duration_since(Instant::now());
+        let limit = limit.min(remaining.saturating_sub(remaining / 20));
+        let (snapshot, plan) = self
+            .run(deadline, move || {
                 let options = SolverOptions { seed, threads: 1, ..SolverOptions::default() };
                 routing::solve(&snapshot, horizon, &options, &Deadline::new(Some(limit)), &|_| {})
                     .map(|p| (snapshot, p))
             })
             .await?
             .map_err(|e| ServiceError::Internal(e.to_string()))?;
-        let (snapshot, plan) = plan;
-        Ok(RoutePlan {
-            walks: snapshot.robot_ids().iter().copied().zip(plan.walks).collect(),
-            covered: plan.covered,
-            upper_bound: plan.upper_bound,
-            status: match plan.status {
-                SolveStatus::Completed => "completed",
-                SolveStatus::TimeLimit => "time_limit",
-                SolveStatus::Cancelled => "cancelled",
-            },
-            elapsed: started.elapsed(),
-        })
+        Ok(route_plan(&snapshot, plan, started.elapsed()))
+    }
+}
+
+/// The solver's plan in the API's terms (walks keyed by robot id).
+pub(super) fn route_plan(snapshot: &Snapshot, plan: routing::Plan, elapsed: Duration) -> RoutePlan {
+    RoutePlan {
+        walks: snapshot.robot_ids().iter().copied().zip(plan.walks).collect(),
+        covered: plan.covered,
+        upper_bound: plan.upper_bound,
+        status: match plan.status {
+            SolveStatus::Completed => "completed",
+            SolveStatus::TimeLimit => "time_limit",
+            SolveStatus::Cancelled => "cancelled",
+        },
+        elapsed,
     }
 }
 

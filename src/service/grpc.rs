@@ -1,12 +1,17 @@
 //! The gRPC transport: protobuf messages to and from the internal API, and [`ServiceError`] to status
 //! codes (the one place that mapping lives).
 
+use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
-use super::api::{Planner, ServiceError, SnapshotInput};
+use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput};
+use super::jobs::JobState;
+use super::missions::{MissionEvent, MissionInfo, MissionSpec, SimulateSpec};
 use crate::core::{RobotState, Snapshot, WaypointState};
 
 /// The generated protobuf types and service traits.
@@ -26,6 +31,8 @@ impl From<ServiceError> for Status {
             ServiceError::NotFound(_) => Status::not_found(message),
             ServiceError::ResourceExhausted(_) => Status::resource_exhausted(message),
             ServiceError::Unauthenticated(_) => Status::unauthenticated(message),
+            ServiceError::DeadlineExceeded(_) => Status::deadline_exceeded(message),
+            ServiceError::Unavailable(_) => Status::unavailable(message),
             ServiceError::Internal(_) => Status::internal(message),
         }
     }
@@ -77,6 +84,87 @@ fn snapshot_input(snapshot: Option<pb::Snapshot>) -> Result<SnapshotInput, Servi
     })
 }
 
+/// The request's deadline from its `grpc-timeout` header (the server's default without one).
+fn deadline_of<T>(planner: &Planner, request: &Request<T>) -> Result<Instant, ServiceError> {
+    let Some(value) = request.metadata().get("grpc-timeout") else {
+        return Ok(planner.deadline(None));
+    };
+    let bad =
+        || ServiceError::invalid("grpc-timeout", "expected 1 to 8 digits and a unit (H, M, S, m, u, n)");
+    let text = value.to_str().map_err(|_| bad())?;
+    if text.len() < 2 || text.len() > 9 {
+        return Err(bad());
+    }
+    let (digits, unit) = text.split_at(text.len() - 1);
+    let n: u64 = digits.parse().map_err(|_| bad())?;
+    let timeout = match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return Err(bad()),
+    };
+    Ok(planner.deadline(Some(timeout)))
+}
+
+fn walks_pb(plan: &RoutePlan) -> Vec<pb::Walk> {
+    plan.walks
+        .iter()
+        .map(|(robot, waypoints)| pb::Walk { robot: *robot, waypoints: waypoints.clone() })
+        .collect()
+}
+
+fn job_pb(job: JobState) -> pb::PlanJob {
+    pb::PlanJob {
+        id: job.id,
+        status: job.status.name().to_string(),
+        best_stops: job.best_stops as u32,
+        iterations: job.iterations,
+        elapsed_ms: job.elapsed.as_secs_f64() * 1e3,
+        result: job.result.map(|plan| pb::PlanJobResult {
+            walks: walks_pb(&plan),
+            covered: plan.covered as u32,
+            upper_bound: plan.upper_bound as u32,
+        }),
+        error: job.error.unwrap_or_default(),
+    }
+}
+
+fn event_pb(e: MissionEvent) -> pb::MissionEvent {
+    pb::MissionEvent {
+        mission_id: e.mission_id,
+        step: e.step,
+        visited: e.visited as u32,
+        remaining: e.remaining as u32,
+        coverage: e.coverage,
+        robots: e.robots.into_iter().map(|(robot, waypoint)| pb::RobotPosition { robot, waypoint }).collect(),
+        newly_visited: e.newly_visited,
+        status: e.status.name().to_string(),
+    }
+}
+
+fn mission_pb(m: MissionInfo) -> pb::Mission {
+    pb::Mission {
+        id: m.id,
+        task: m.task,
+        controller: m.controller,
+        model: m.model,
+        simulated: m.simulated,
+        state: Some(event_pb(m.state)),
+    }
+}
+
+type EventStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+fn stream_of<T: Send + 'static, U: Send + 'static>(
+    rx: tokio::sync::mpsc::Receiver<T>,
+    f: fn(T) -> U,
+) -> EventStream<U> {
+    Box::pin(ReceiverStream::new(rx).map(move |item| Ok(f(item))))
+}
+
 /// The `covplan.v1.Planner` service over a shared [`Planner`].
 #[derive(Debug, Clone)]
 pub struct GrpcPlanner {
@@ -92,13 +180,17 @@ impl GrpcPlanner {
 
 #[tonic::async_trait]
 impl pb::planner_server::Planner for GrpcPlanner {
+    type WatchPlanJobStream = EventStream<pb::PlanJob>;
+    type WatchMissionStream = EventStream<pb::MissionEvent>;
+
     async fn next_actions(
         &self,
         request: Request<pb::NextActionsRequest>,
     ) -> Result<Response<pb::NextActionsResponse>, Status> {
+        let deadline = deadline_of(&self.planner, &request)?;
         let req = request.into_inner();
         let input = snapshot_input(req.snapshot)?;
-        let out = self.planner.next_actions(input, Some(&req.model)).await?;
+        let out = self.planner.next_actions(input, Some(&req.model), Some(&req.mission_id), deadline).await?;
         Ok(Response::new(pb::NextActionsResponse {
             actions: out
                 .actions
@@ -128,17 +220,97 @@ impl pb::planner_server::Planner for GrpcPlanner {
         &self,
         request: Request<pb::PlanRoutesRequest>,
     ) -> Result<Response<pb::PlanRoutesResponse>, Status> {
+        let deadline = deadline_of(&self.planner, &request)?;
         let req = request.into_inner();
         let input = snapshot_input(req.snapshot)?;
         let limit = (req.time_limit_ms > 0).then(|| Duration::from_millis(u64::from(req.time_limit_ms)));
-        let plan = self.planner.plan_routes(input, req.horizon, limit, req.seed).await?;
+        let plan = self.planner.plan_routes(input, req.horizon, limit, req.seed, deadline).await?;
         Ok(Response::new(pb::PlanRoutesResponse {
-            walks: plan.walks.into_iter().map(|(robot, waypoints)| pb::Walk { robot, waypoints }).collect(),
+            walks: walks_pb(&plan),
             covered: plan.covered as u32,
             upper_bound: plan.upper_bound as u32,
             status: plan.status.to_string(),
             elapsed_ms: plan.elapsed.as_secs_f64() * 1e3,
         }))
+    }
+
+    async fn create_plan_job(
+        &self,
+        request: Request<pb::CreatePlanJobRequest>,
+    ) -> Result<Response<pb::PlanJob>, Status> {
+        let req = request.into_inner();
+        let input = snapshot_input(req.snapshot)?;
+        let limit = (req.time_limit_ms > 0).then(|| Duration::from_millis(u64::from(req.time_limit_ms)));
+        Ok(Response::new(job_pb(self.planner.create_plan_job(input, req.horizon, limit, req.seed)?)))
+    }
+
+    async fn get_plan_job(
+        &self,
+        request: Request<pb::GetPlanJobRequest>,
+    ) -> Result<Response<pb::PlanJob>, Status> {
+        Ok(Response::new(job_pb(self.planner.get_plan_job(&request.into_inner().id)?)))
+    }
+
+    async fn watch_plan_job(
+        &self,
+        request: Request<pb::GetPlanJobRequest>,
+    ) -> Result<Response<Self::WatchPlanJobStream>, Status> {
+        let rx = self.planner.watch_plan_job(&request.into_inner().id)?;
+        Ok(Response::new(stream_of(rx, job_pb)))
+    }
+
+    async fn cancel_plan_job(
+        &self,
+        request: Request<pb::GetPlanJobRequest>,
+    ) -> Result<Response<pb::PlanJob>, Status> {
+        Ok(Response::new(job_pb(self.planner.cancel_plan_job(&request.into_inner().id).await?)))
+    }
+
+    async fn create_mission(
+        &self,
+        request: Request<pb::CreateMissionRequest>,
+    ) -> Result<Response<pb::Mission>, Status> {
+        let req = request.into_inner();
+        let spec = MissionSpec {
+            id: (!req.id.is_empty()).then_some(req.id),
+            snapshot: snapshot_input(req.snapshot)?,
+            task: req.task,
+            controller: req.controller,
+            model: req.model,
+            simulate: req.simulate.map(|s| SimulateSpec { tick_hz: s.tick_hz, horizon: s.horizon }),
+            repeat: false,
+        };
+        Ok(Response::new(mission_pb(self.planner.create_mission(spec)?)))
+    }
+
+    async fn get_mission(
+        &self,
+        request: Request<pb::GetMissionRequest>,
+    ) -> Result<Response<pb::Mission>, Status> {
+        Ok(Response::new(mission_pb(self.planner.get_mission(&request.into_inner().id)?)))
+    }
+
+    async fn list_missions(
+        &self,
+        _request: Request<pb::ListMissionsRequest>,
+    ) -> Result<Response<pb::ListMissionsResponse>, Status> {
+        let missions = self.planner.list_missions().into_iter().map(mission_pb).collect();
+        Ok(Response::new(pb::ListMissionsResponse { missions }))
+    }
+
+    async fn delete_mission(
+        &self,
+        request: Request<pb::GetMissionRequest>,
+    ) -> Result<Response<pb::Mission>, Status> {
+        Ok(Response::new(mission_pb(self.planner.delete_mission(&request.into_inner().id)?)))
+    }
+
+    async fn watch_mission(
+        &self,
+        request: Request<pb::GetMissionRequest>,
+    ) -> Result<Response<Self::WatchMissionStream>, Status> {
+        let rx = self.planner.watch_mission(&request.into_inner().id)?;
+        Ok(Response::new(stream_of(rx, event_pb)))
     }
 
     async fn list_models(

@@ -1,0 +1,267 @@
+//! Plan jobs: expert solves that outlive a request. Queued, solved on the job pool, watched through a
+//! `watch` channel (every change, then the final state), cancelled cooperatively, expired after a while.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::sync::{mpsc, watch};
+
+use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput, route_plan};
+use crate::clock::Deadline;
+use crate::routing::{self, CancelToken, SolverOptions};
+
+/// Where a plan job is in its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JobStatus {
+    /// Waiting for a job slot.
+    Queued,
+    /// Solving.
+    Running,
+    /// The solver used its iteration budget.
+    Completed,
+    /// The job's time limit stopped the solver; the result is the best plan found by then.
+    TimeLimit,
+    /// Cancelled (by a client or by shutdown); a running job keeps its best plan so far.
+    Cancelled,
+    /// The solver failed; see the error.
+    Failed,
+}
+
+impl JobStatus {
+    /// The name used on the wire.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Queued => "queued",
+            Self::Running => "running",
+            Self::Completed => "completed",
+            Self::TimeLimit => "time_limit",
+            Self::Cancelled => "cancelled",
+            Self::Failed => "failed",
+        }
+    }
+
+    /// True for the states a job never leaves.
+    pub fn is_final(self) -> bool {
+        !matches!(self, Self::Queued | Self::Running)
+    }
+}
+
+/// A plan job as clients see it.
+#[derive(Debug, Clone)]
+pub struct JobState {
+    /// The job's id.
+    pub id: String,
+    /// Its status.
+    pub status: JobStatus,
+    /// Interest waypoints routed as stops in the best plan so far.
+    pub best_stops: usize,
+    /// Search iterations so far (as of the last improvement).
+    pub iterations: u64,
+    /// Time since the job was created.
+    pub elapsed: Duration,
+    /// The plan, once the job has ended with one.
+    pub result: Option<Arc<RoutePlan>>,
+    /// Why the job failed.
+    pub error: Option<String>,
+}
+
+/// One stored job.
+#[derive(Debug)]
+pub(super) struct Job {
+    created: Instant,
+    cancel: CancelToken,
+    state: watch::Sender<JobState>,
+    /// Set when the job reached a final state, for expiry.
+    finished: std::sync::Mutex<Option<Instant>>,
+}
+
+impl Job {
+    /// Asks the job to stop: a queued job is cancelled at once, a running one at the solver's next check.
+    pub(super) fn cancel(&self) {
+        self.cancel.cancel();
+        let created = self.created;
+        let changed = self.state.send_if_modified(|s| {
+            if s.status == JobStatus::Queued {
+                s.status = JobStatus::Cancelled;
+                s.elapsed = created.elapsed();
+                true
+            } else {
+                false
+            }
+        });
+        if changed {
+            self.mark_finished();
+        }
+    }
+
+    fn snapshot(&self) -> JobState {
+        let mut s = self.state.borrow().clone();
+        if !s.status.is_final() {
+            s.elapsed = self.created.elapsed();
+        }
+        s
+    }
+
+    fn mark_finished(&self) {
+        let mut f = self.finished.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        f.get_or_insert_with(Instant::now);
+    }
+
+    fn expired(&self, ttl: Duration) -> bool {
+        let f = self.finished.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        f.is_some_and(|t| t.elapsed() >= ttl)
+    }
+}
+
+impl Planner {
+    fn job(&self, id: &str) -> Result<Arc<Job>, ServiceError> {
+        self.jobs
+            .get(id)
+            .map(|j| j.clone())
+            .ok_or_else(|| ServiceError::NotFound(format!("no plan job `{id}`")))
+    }
+
+    /// Jobs that are queued or running.
+    pub fn active_jobs(&self) -> usize {
+        self.jobs.iter().filter(|j| !j.state.borrow().status.is_final()).count()
+    }
+
+    /// Queues an expert solve of `input`; returns at once with the job queued.
+    pub fn create_plan_job(
+        self: &Arc<Self>,
+        input: SnapshotInput,
+        horizon: u32,
+        time_limit: Option<Duration>,
+        seed: u64,
+    ) -> Result<JobState, ServiceError> {
+        self.refuse_if_shutting_down()?;
+        let limit = self.check_plan_request(
+            horizon,
+            time_limit,
+            self.limits.default_job_time,
+            self.limits.max_job_time,
+        )?;
+        let snapshot = input.validate(&self.limits)?;
+        let ttl = self.limits.job_ttl;
+        self.jobs.retain(|_, j| !j.expired(ttl));
+        if self.jobs.len() >= self.limits.max_jobs {
+            return Err(ServiceError::ResourceExhausted(format!(
+                "{} plan jobs stored, the limit; finished jobs expire after {} s",
+                self.limits.max_jobs,
+                ttl.as_secs()
+            )));
+        }
+        let id = self.new_id("job");
+        let initial = JobState {
+            id: id.clone(),
+            status: JobStatus::Queued,
+            best_stops: 0,
+            iterations: 0,
+            elapsed: Duration::ZERO,
+            result: None,
+            error: None,
+        };
+        let job = Arc::new(Job {
+            created: Instant::now(),
+            cancel: CancelToken::new(),
+            state: watch::Sender::new(initial.clone()),
+            finished: std::sync::Mutex::new(None),
+        });
+        self.jobs.insert(id, job.clone());
+        let planner = self.clone();
+        tokio::spawn(async move {
+            let Ok(slot) = planner.job_slots.clone().acquire_owned().await else { return };
+            let started = job.state.send_if_modified(|s| {
+                let queued = s.status == JobStatus::Queued;
+                if queued {
+                    s.status = JobStatus::Running;
+                }
+                queued
+            });
+            if !started {
+                return; // cancelled while queued
+            }
+            let worker_job = job.clone();
+            planner.job_pool.spawn(move || {
+                let job = worker_job;
+                let quota = Deadline::new(Some(limit)).with_cancel(job.cancel.clone());
+                let options = SolverOptions { seed, threads: 1, ..SolverOptions::default() };
+                let created = job.created;
+                let progress = |p: &routing::Progress| {
+                    job.state.send_modify(|s| {
+                        s.best_stops = s.best_stops.max(p.best_stops);
+                        s.iterations = p.iterations;
+                        s.elapsed = created.elapsed();
+                    });
+                };
+                let outcome = routing::solve(&snapshot, horizon, &options, &quota, &progress);
+                job.state.send_modify(|s| {
+                    s.elapsed = created.elapsed();
+                    match outcome {
+                        Ok(plan) => {
+                            s.iterations = plan.iterations;
+                            let plan = route_plan(&snapshot, plan, created.elapsed());
+                            s.status = match plan.status {
+                                "completed" => JobStatus::Completed,
+                                "time_limit" => JobStatus::TimeLimit,
+                                _ => JobStatus::Cancelled,
+                            };
+                            s.result = Some(Arc::new(plan));
+                        }
+                        Err(e) => {
+                            s.status = JobStatus::Failed;
+                            s.error = Some(e.to_string());
+                        }
+                    }
+                });
+                job.mark_finished();
+                drop(slot);
+            });
+        });
+        Ok(initial)
+    }
+
+    /// The job's state now.
+    pub fn get_plan_job(&self, id: &str) -> Result<JobState, ServiceError> {
+        Ok(self.job(id)?.snapshot())
+    }
+
+    /// Cancels the job and waits up to a second for it to stop; returns its state then. Cancelling a
+    /// finished job changes nothing.
+    pub async fn cancel_plan_job(&self, id: &str) -> Result<JobState, ServiceError> {
+        let job = self.job(id)?;
+        if !job.state.borrow().status.is_final() {
+            job.cancel();
+            let mut rx = job.state.subscribe();
+            let _ = tokio::time::timeout(Duration::from_secs(1), rx.wait_for(|s| s.status.is_final())).await;
+        }
+        Ok(job.snapshot())
+    }
+
+    /// The job's state now, then every change until it ends (the last item is final).
+    pub fn watch_plan_job(&self, id: &str) -> Result<mpsc::Receiver<JobState>, ServiceError> {
+        let job = self.job(id)?;
+        let (tx, rx) = mpsc::channel(16);
+        let mut changes = job.state.subscribe();
+        tokio::spawn(async move {
+            loop {
+                changes.borrow_and_update();
+                let state = job.snapshot();
+                let done = state.status.is_final();
+                if tx.send(state).await.is_err() || done {
+                    break;
+                }
+                // Shutdown cancels every job, so this ends with the final state then too.
+                tokio::select! {
+                    changed = changes.changed() => {
+                        if changed.is_err() {
+                            break;
+                        }
+                    }
+                    () = tx.closed() => break,
+                }
+            }
+        });
+        Ok(rx)
+    }
+}
