@@ -70,7 +70,7 @@ log "fetching crates on the host (the build runs offline)"
 (cd "$root" && cargo fetch --locked -q)
 
 log "building $image from docker/Dockerfile"
-podman build --pull=never --network=none --format docker \
+podman build --pull=never --network=none --format docker --layers=false \
     -v "$HOME/.cargo:/usr/local/cargo:O" -v "$HOME/.rustup:/usr/local/rustup:ro" \
     --build-arg CARGO_NET_OFFLINE=true \
     -f "$root/docker/Dockerfile" -t "$image" "$root" > "$work/build.log" 2>&1 \

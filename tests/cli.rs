@@ -304,3 +304,84 @@ fn malformed_scenario_files_give_clear_errors() {
         assert!(e.contains("s.jsonl: ") && e.contains(expected), "expected `{expected}` in: {e}");
     }
 }
+
+/// A plain HTTP/1.1 GET: the status code and the body.
+fn http_get(addr: &str, path: &str, token: Option<&str>) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr).expect("connect");
+    let auth = token.map(|t| format!("Authorization: Bearer {t}\r\n")).unwrap_or_default();
+    write!(stream, "GET {path} HTTP/1.1\r\nHost: {addr}\r\n{auth}Connection: close\r\n\r\n").unwrap();
+    let mut answer = String::new();
+    stream.read_to_string(&mut answer).unwrap();
+    let code = answer.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    (code, answer.split("\r\n\r\n").nth(1).unwrap_or("").to_string())
+}
+
+#[test]
+fn serve_refuses_unsafe_or_invalid_configurations() {
+    let err = failure(&["serve", "--addr", "0.0.0.0:0"]);
+    assert!(err.contains("refusing to listen") && err.contains("--insecure"), "{err}");
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("covplan.yaml");
+    std::fs::write(&config, "addr: 127.0.0.1:0\nmax_robotz: 5\n").unwrap();
+    let err = failure(&["serve", "--config", config.to_str().unwrap()]);
+    assert!(err.contains("max_robotz"), "{err}");
+    let short = dir.path().join("token");
+    std::fs::write(&short, "short\n").unwrap();
+    let err = failure(&["serve", "--auth-token-file", short.to_str().unwrap()]);
+    assert!(err.contains("at least 16 characters"), "{err}");
+    // Nothing listens on this port: the health check fails cleanly.
+    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().to_string();
+    let err = failure(&["healthcheck", "--addr", &free, "--timeout", "1"]);
+    assert!(err.contains("cannot connect"), "{err}");
+}
+
+#[test]
+fn serve_runs_from_a_config_file_with_a_token_and_the_demo_and_stops_on_sigterm() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = "0123456789abcdef-token";
+    std::fs::write(dir.path().join("token"), format!("{token}\n")).unwrap();
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().to_string();
+    let config = dir.path().join("covplan.yaml");
+    std::fs::write(
+        &config,
+        format!(
+            "addr: {addr}\nauth_token_file: {}\ndemo: true\nmax_robots: 50\n",
+            dir.path().join("token").display()
+        ),
+    )
+    .unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_covplan"))
+        .args(["serve", "--config", config.to_str().unwrap(), "--log-format", "json"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut ready = false;
+    for _ in 0..100 {
+        if covplan(&["healthcheck", "--addr", &addr, "--timeout", "1"]).status.success() {
+            ready = true;
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    assert!(ready, "never ready");
+    assert_eq!(http_get(&addr, "/v1/missions/demo", None).0, 401);
+    let (code, body) = http_get(&addr, "/v1/missions/demo", Some(token));
+    assert_eq!(code, 200, "{body}");
+    assert!(body.contains("\"simulated\":true"), "{body}");
+    let killed = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(killed.success());
+    let started = std::time::Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(started.elapsed() < std::time::Duration::from_secs(10), "still running 10 s after SIGTERM");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    assert!(status.success(), "{status:?}");
+    let mut logs = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut logs).unwrap();
+    let first: Value = serde_json::from_str(logs.lines().next().unwrap()).expect("JSON log lines");
+    assert!(first["fields"]["message"].as_str().unwrap().contains("serving"), "{first}");
+}

@@ -521,52 +521,17 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     assert_eq!(status.code(), Code::NotFound);
 
     // Invalid missions are refused naming the field; the id is taken.
+    let base = pb::CreateMissionRequest { snapshot: Some(start_snapshot.clone()), ..Default::default() };
     let invalid: Vec<(pb::CreateMissionRequest, &str)> = vec![
+        (pb::CreateMissionRequest { id: "site-a".into(), ..base.clone() }, "id"),
+        (pb::CreateMissionRequest { id: "bad id!".into(), ..base.clone() }, "id"),
+        (pb::CreateMissionRequest { task: "mowing".into(), ..base.clone() }, "task"),
+        (pb::CreateMissionRequest { controller: "oracle".into(), ..base.clone() }, "controller"),
+        (pb::CreateMissionRequest { model: "nope".into(), ..base.clone() }, "model"),
         (
             pb::CreateMissionRequest {
-                id: "site-a".into(),
-                snapshot: Some(start_snapshot.clone()),
-                ..Default::default()
-            },
-            "id",
-        ),
-        (
-            pb::CreateMissionRequest {
-                id: "bad id!".into(),
-                snapshot: Some(start_snapshot.clone()),
-                ..Default::default()
-            },
-            "id",
-        ),
-        (
-            pb::CreateMissionRequest {
-                task: "mowing".into(),
-                snapshot: Some(start_snapshot.clone()),
-                ..Default::default()
-            },
-            "task",
-        ),
-        (
-            pb::CreateMissionRequest {
-                controller: "oracle".into(),
-                snapshot: Some(start_snapshot.clone()),
-                ..Default::default()
-            },
-            "controller",
-        ),
-        (
-            pb::CreateMissionRequest {
-                model: "nope".into(),
-                snapshot: Some(start_snapshot.clone()),
-                ..Default::default()
-            },
-            "model",
-        ),
-        (
-            pb::CreateMissionRequest {
-                snapshot: Some(start_snapshot.clone()),
                 simulate: Some(pb::Simulate { tick_hz: 0.0, horizon: 10 }),
-                ..Default::default()
+                ..base.clone()
             },
             "simulate.tick_hz",
         ),
