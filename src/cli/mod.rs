@@ -2,6 +2,7 @@
 
 mod episodes;
 mod eval;
+mod experiment;
 mod loadgen;
 mod map;
 mod map_source;
@@ -37,6 +38,8 @@ enum Command {
     Train(train::TrainCmd),
     /// Package a finished training run as a model directory with its manifest (evaluated, hashed).
     Package(package::PackageCmd),
+    /// Run a named experiment suite (resumable) and write its CSV, Markdown table and SVG plots.
+    Experiment(experiment::ExperimentCmd),
     /// Generate scenarios on a map and write them as JSON Lines.
     Scenarios(scenarios::ScenariosCmd),
     /// Load-test a running service's NextActions over gRPC: throughput, latency percentiles, errors.
@@ -58,6 +61,7 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Record(cmd) => record::run(cmd),
         Command::Train(cmd) => train::run(cmd),
         Command::Package(cmd) => package::run(cmd),
+        Command::Experiment(cmd) => experiment::run(cmd),
         Command::Scenarios(cmd) => scenarios::run(cmd),
         Command::Serve(cmd) => serve::run(cmd),
         Command::Request(cmd) => request::run(cmd),

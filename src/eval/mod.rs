@@ -2,6 +2,7 @@
 
 pub mod checker;
 pub mod controllers;
+pub mod experiment;
 pub mod plan_checker;
 pub mod runner;
 pub mod stats;

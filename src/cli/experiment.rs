@@ -1,0 +1,276 @@
+//! `covplan experiment`: runs a named suite resumably (finished points are read back, not rerun), with a
+//! progress bar, and writes the suite's CSV, a Markdown table and SVG and PNG plots.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::Args;
+use covplan::eval::experiment::{PointResult, SUITES, run_point, suite_points};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::map_source::MapArgs;
+
+/// Options of `covplan experiment`.
+#[derive(Debug, Args)]
+pub(crate) struct ExperimentCmd {
+    /// The suite.
+    #[arg(value_parser = clap::builder::PossibleValuesParser::new(SUITES))]
+    name: String,
+    /// Episodes per point.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed of the generated scenarios.
+    #[arg(long, default_value_t = 6000)]
+    seed: u64,
+    /// Output directory: `NAME.csv` (also the resume state), `NAME.md`, `NAME-TASK.svg` and `.png`.
+    #[arg(long, default_value = "docs/results")]
+    out: PathBuf,
+    /// The shared data folder.
+    #[arg(long, default_value = "../shared")]
+    shared: PathBuf,
+}
+
+/// The suite's map: the 5659-waypoint ARL map (perimeter band 12, as `arl-explorefull-100r`), or the
+/// Paris street map merged 3 x 3 (3822 waypoints, 15 m apart).
+fn suite_map(name: &str, shared: &Path) -> MapArgs {
+    let (source, perimeter, downsample) = match name {
+        "street-map" => (shared.join("maps/movingai/Paris_1_256.map"), None, 3),
+        _ => (shared.join("maps/arl/grid_slice10.npy"), Some(12.0), 1),
+    };
+    MapArgs {
+        source: source.display().to_string(),
+        cell_size: None,
+        origin: None,
+        perimeter,
+        downsample,
+        all_components: false,
+        city_seed: 0,
+        // The Paris file's header says 257 columns where every row has 256.
+        width_from_rows: true,
+        scenario_index: 0,
+    }
+}
+
+fn read_done(path: &Path) -> anyhow::Result<Vec<PointResult>> {
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let mut reader =
+        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    reader
+        .deserialize()
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{}: not a results file", path.display()))
+}
+
+fn write_rows(path: &Path, rows: &[PointResult]) -> anyhow::Result<()> {
+    let mut w = csv::Writer::from_path(path).with_context(|| format!("cannot write {}", path.display()))?;
+    for r in rows {
+        w.serialize(r)?;
+    }
+    w.flush()?;
+    Ok(())
+}
+
+pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&cmd.out).with_context(|| format!("cannot create {}", cmd.out.display()))?;
+    let map = suite_map(&cmd.name, &cmd.shared).load()?;
+    eprintln!("{}: map {} ({} waypoints)", cmd.name, map.label, map.graph.len());
+    let points = suite_points(&cmd.name, &map.graph, cmd.episodes, cmd.seed).map_err(anyhow::Error::msg)?;
+    let csv_path = cmd.out.join(format!("{}.csv", cmd.name));
+    let mut rows = read_done(&csv_path)?;
+    let total: usize = points.iter().map(|p| p.scenarios.len()).sum();
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({elapsed}, eta {eta})",
+        )?
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(cmd.name.clone());
+    for point in &points {
+        let key = point.key(&cmd.name);
+        if rows.iter().any(|r| r.key() == key && r.episodes == point.scenarios.len()) {
+            bar.inc(point.scenarios.len() as u64);
+            continue;
+        }
+        bar.set_message(format!("{} {} {}={}", point.task.name(), point.label, point.x_name, point.x));
+        let result = run_point(&cmd.name, point, || bar.inc(1))?;
+        rows.retain(|r| r.key() != key);
+        rows.push(result);
+        // Written after every point, so an interrupted run resumes where it stopped.
+        write_rows(&csv_path, &rows)?;
+    }
+    bar.finish_and_clear();
+    let order: Vec<_> = points.iter().map(|p| p.key(&cmd.name)).collect();
+    rows.retain(|r| order.contains(&r.key()));
+    rows.sort_by_key(|r| order.iter().position(|k| *k == r.key()));
+    write_rows(&csv_path, &rows)?;
+    let table = markdown(&rows);
+    std::fs::write(cmd.out.join(format!("{}.md", cmd.name)), &table)?;
+    for task in ["coverage", "exploration"] {
+        let of_task: Vec<&PointResult> = rows.iter().filter(|r| r.task == task).collect();
+        if !of_task.is_empty() {
+            let stem = cmd.out.join(format!("{}-{task}", cmd.name));
+            plot(&stem, &format!("{} ({task})", cmd.name), &of_task, cmd.name == "timing")?;
+        }
+    }
+    print!("{table}");
+    eprintln!("wrote {} and its table and plots to {}", csv_path.display(), cmd.out.display());
+    Ok(())
+}
+
+/// One table per task: a row per x, a column per controller (mean ± sem, decision time).
+fn markdown(rows: &[PointResult]) -> String {
+    let mut out = String::new();
+    for task in ["coverage", "exploration"] {
+        let of_task: Vec<&PointResult> = rows.iter().filter(|r| r.task == task).collect();
+        let Some(first) = of_task.first() else { continue };
+        let mut controllers: Vec<&str> = Vec::new();
+        for r in &of_task {
+            if !controllers.contains(&r.controller.as_str()) {
+                controllers.push(&r.controller);
+            }
+        }
+        let mut by_x: BTreeMap<i64, Vec<&PointResult>> = BTreeMap::new();
+        for r in &of_task {
+            by_x.entry(r.x as i64).or_default().push(r);
+        }
+        out.push_str(&format!("\n{task}: mean reward ± SEM (episodes; ms per step)\n\n| {} |", first.x_name));
+        for c in &controllers {
+            out.push_str(&format!(" {c} |"));
+        }
+        out.push_str(&format!("\n|---|{}\n", "---|".repeat(controllers.len())));
+        for (x, points) in &by_x {
+            out.push_str(&format!("| {x} |"));
+            for c in &controllers {
+                match points.iter().find(|r| r.controller == *c) {
+                    Some(r) => out.push_str(&format!(
+                        " {:.1} ± {:.1} ({}; {:.2} ms) |",
+                        r.mean, r.sem, r.episodes, r.decision_ms
+                    )),
+                    None => out.push_str(" |"),
+                }
+            }
+            out.push('\n');
+        }
+    }
+    out
+}
+
+/// The system font the plots' text is laid out with (plotters measures text with it in SVG too).
+const PLOT_FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
+
+/// Registers [`PLOT_FONT`] once for the process; false when it is not there.
+fn register_plot_font() -> bool {
+    static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *REGISTERED.get_or_init(|| {
+        let Ok(bytes) = std::fs::read(PLOT_FONT) else { return false };
+        // The font must live for the rest of the process.
+        let font: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, font).is_ok()
+    })
+}
+
+/// Writes the plot of `rows` as `STEM.svg` and `STEM.png`; without the font, warns and writes none.
+fn plot(stem: &Path, title: &str, rows: &[&PointResult], timing: bool) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    if !register_plot_font() {
+        eprintln!("no font at {PLOT_FONT}: plots skipped (the CSV and the table are written)");
+        return Ok(());
+    }
+    let svg = stem.with_extension("svg");
+    draw(SVGBackend::new(&svg, (720, 480)).into_drawing_area(), title, rows, timing)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", svg.display()))?;
+    let png = stem.with_extension("png");
+    draw(BitMapBackend::new(&png, (720, 480)).into_drawing_area(), title, rows, timing)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", png.display()))?;
+    Ok(())
+}
+
+/// Mean reward (or, for timing, decision time per step on a log scale) against x, one line per
+/// controller, with ± SEM bars on rewards.
+fn draw<DB: plotters::prelude::DrawingBackend>(
+    root: plotters::prelude::DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    rows: &[&PointResult],
+    timing: bool,
+) -> Result<(), String> {
+    use plotters::prelude::*;
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+    let xs: Vec<f64> = rows.iter().map(|r| r.x).collect();
+    let (x0, x1) = (xs.iter().copied().fold(f64::INFINITY, f64::min), xs.iter().copied().fold(0.0, f64::max));
+    let value = |r: &PointResult| if timing { r.decision_ms.max(1e-4) } else { r.mean };
+    let y1 = rows.iter().map(|r| value(r) + if timing { 0.0 } else { r.sem }).fold(0.0, f64::max) * 1.1;
+    root.fill(&WHITE).map_err(err)?;
+    let mut controllers: Vec<&str> = Vec::new();
+    for r in rows {
+        if !controllers.contains(&r.controller.as_str()) {
+            controllers.push(&r.controller);
+        }
+    }
+    let mut builder = ChartBuilder::on(&root);
+    builder.caption(title, ("sans-serif", 20)).margin(12).x_label_area_size(36).y_label_area_size(64);
+    let x_range = (x0 * 0.9)..(x1 * 1.05);
+    let series_of = |c: &str| {
+        let mut s: Vec<&PointResult> = rows.iter().copied().filter(|r| r.controller == c).collect();
+        s.sort_by(|a, b| a.x.total_cmp(&b.x));
+        s
+    };
+    if timing {
+        let mut chart = builder.build_cartesian_2d(x_range, (1e-4..y1.max(1.0)).log_scale()).map_err(err)?;
+        chart.configure_mesh().x_desc(rows[0].x_name.as_str()).y_desc("ms per step").draw().map_err(err)?;
+        for (i, c) in controllers.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            chart
+                .draw_series(LineSeries::new(
+                    series_of(c).iter().map(|r| (r.x, value(r))),
+                    color.stroke_width(2),
+                ))
+                .map_err(err)?
+                .label(c.to_string())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+    } else {
+        let mut chart = builder.build_cartesian_2d(x_range, 0.0..y1.max(1.0)).map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc(rows[0].x_name.as_str())
+            .y_desc("mean episode reward")
+            .draw()
+            .map_err(err)?;
+        for (i, c) in controllers.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            let series = series_of(c);
+            chart
+                .draw_series(LineSeries::new(series.iter().map(|r| (r.x, r.mean)), color.stroke_width(2)))
+                .map_err(err)?
+                .label(c.to_string())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2)));
+            chart
+                .draw_series(series.iter().map(|r| {
+                    PathElement::new(
+                        vec![(r.x, r.mean - r.sem), (r.x, r.mean + r.sem)],
+                        color.stroke_width(1),
+                    )
+                }))
+                .map_err(err)?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
