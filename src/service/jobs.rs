@@ -8,7 +8,7 @@ use tokio::sync::{mpsc, watch};
 
 use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput, route_plan};
 use crate::clock::Deadline;
-use crate::routing::{self, CancelToken, SolverOptions};
+use crate::routing::{self, CancelToken, SolveStatus, SolverOptions};
 
 /// Where a plan job is in its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -200,13 +200,12 @@ impl Planner {
                     match outcome {
                         Ok(plan) => {
                             s.iterations = plan.iterations;
-                            let plan = route_plan(&snapshot, plan, created.elapsed());
                             s.status = match plan.status {
-                                "completed" => JobStatus::Completed,
-                                "time_limit" => JobStatus::TimeLimit,
-                                _ => JobStatus::Cancelled,
+                                SolveStatus::Completed => JobStatus::Completed,
+                                SolveStatus::TimeLimit => JobStatus::TimeLimit,
+                                SolveStatus::Cancelled => JobStatus::Cancelled,
                             };
-                            s.result = Some(Arc::new(plan));
+                            s.result = Some(Arc::new(route_plan(&snapshot, plan, created.elapsed())));
                         }
                         Err(e) => {
                             s.status = JobStatus::Failed;

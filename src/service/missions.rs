@@ -258,9 +258,7 @@ struct SimState {
     task: Task,
     sim: Simulator,
     controller: Box<dyn Controller>,
-    ids: Vec<u64>,
-    robot_ids: Vec<u64>,
-    /// The mission's starting snapshot (user ids), to start over from.
+    /// The mission's starting snapshot: its waypoint and robot ids, and what to start over from.
     initial: Arc<Snapshot>,
 }
 
@@ -270,11 +268,13 @@ impl SimState {
         let snap = self.sim.snapshot();
         let targets = self.controller.next_waypoints(&snap).map_err(|e| e.to_string())?;
         self.sim.step(&targets).map_err(|e| e.to_string())?;
+        // The simulator's dense indices are the starting snapshot's, so its ids map them back.
         let robots = self
-            .robot_ids
+            .initial
+            .robot_ids()
             .iter()
             .zip(self.sim.positions())
-            .map(|(&r, &p)| (r, self.ids[p as usize]))
+            .map(|(&r, &p)| (r, self.initial.id(p)))
             .collect();
         Ok((robots, self.sim.steps_taken() >= self.sim.horizon()))
     }
@@ -400,8 +400,6 @@ impl Planner {
                     task,
                     sim,
                     controller: ctrl,
-                    ids: snapshot.ids().to_vec(),
-                    robot_ids: snapshot.robot_ids().to_vec(),
                     initial: snapshot.clone(),
                 })
             }
