@@ -133,6 +133,22 @@ pub struct SnapshotInput {
     pub robots: Vec<RobotState>,
 }
 
+/// A domain snapshot in transport terms, for clients: the demo mission and the wire conversions.
+impl From<&Snapshot> for SnapshotInput {
+    fn from(snap: &Snapshot) -> Self {
+        Self {
+            waypoints: snap.waypoint_states().collect(),
+            edges: snap.graph().edges().map(|(a, b)| (snap.id(a), snap.id(b))).collect(),
+            robots: snap
+                .robot_ids()
+                .iter()
+                .zip(snap.robot_waypoints())
+                .map(|(&id, &w)| RobotState { id, waypoint: snap.id(w) })
+                .collect(),
+        }
+    }
+}
+
 impl SnapshotInput {
     /// Checks sizes against `limits`, then every id, edge and position; errors name the field.
     pub fn validate(&self, limits: &Limits) -> Result<Snapshot, ServiceError> {

@@ -41,9 +41,11 @@ impl From<ServiceError> for Status {
 /// A domain snapshot as the protobuf message a client sends (the load generator and the tests).
 impl From<&Snapshot> for pb::Snapshot {
     fn from(snap: &Snapshot) -> Self {
+        let input = SnapshotInput::from(snap);
         pb::Snapshot {
-            waypoints: snap
-                .waypoint_states()
+            waypoints: input
+                .waypoints
+                .iter()
                 .map(|w| pb::Waypoint {
                     id: w.id,
                     x: w.position[0],
@@ -52,13 +54,8 @@ impl From<&Snapshot> for pb::Snapshot {
                     frontier: w.frontier,
                 })
                 .collect(),
-            edges: snap.graph().edges().map(|(a, b)| pb::Edge { a: snap.id(a), b: snap.id(b) }).collect(),
-            robots: snap
-                .robot_ids()
-                .iter()
-                .zip(snap.robot_waypoints())
-                .map(|(&id, &w)| pb::Robot { id, waypoint: snap.id(w) })
-                .collect(),
+            edges: input.edges.iter().map(|&(a, b)| pb::Edge { a, b }).collect(),
+            robots: input.robots.iter().map(|r| pb::Robot { id: r.id, waypoint: r.waypoint }).collect(),
         }
     }
 }

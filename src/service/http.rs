@@ -444,17 +444,13 @@ pub fn router(planner: Arc<Planner>) -> Router {
 /// A domain snapshot in the REST wire form (the `snapshot` field of a request), for clients: the
 /// `covplan request` command and the tests.
 pub fn snapshot_json(snap: &crate::core::Snapshot) -> Value {
-    let waypoints: Vec<Value> = snap
-        .waypoint_states()
+    let input = SnapshotInput::from(snap);
+    let waypoints: Vec<Value> = input
+        .waypoints
+        .iter()
         .map(|w| json!({ "id": w.id, "x": w.position[0], "y": w.position[1], "interest": w.interest, "frontier": w.frontier }))
         .collect();
-    let edges: Vec<Value> =
-        snap.graph().edges().map(|(a, b)| json!({ "a": snap.id(a), "b": snap.id(b) })).collect();
-    let robots: Vec<Value> = snap
-        .robot_ids()
-        .iter()
-        .zip(snap.robot_waypoints())
-        .map(|(&id, &w)| json!({ "id": id, "waypoint": snap.id(w) }))
-        .collect();
+    let edges: Vec<Value> = input.edges.iter().map(|&(a, b)| json!({ "a": a, "b": b })).collect();
+    let robots: Vec<Value> = input.robots.iter().map(|r| json!({ "id": r.id, "waypoint": r.waypoint })).collect();
     json!({ "waypoints": waypoints, "edges": edges, "robots": robots })
 }

@@ -586,24 +586,8 @@ pub fn demo_spec(tick_hz: f64) -> Result<MissionSpec, ServiceError> {
         .graph;
     let options = EpisodeOptions { robots: 10, horizon: 200, ..EpisodeOptions::default() };
     let scenario = generate_scenario(&graph, &options, 1, "demo".into(), "city".into()).map_err(internal)?;
-    let interest: HashSet<u32> = scenario.interest.iter().copied().collect();
-    let snapshot = SnapshotInput {
-        waypoints: (0..graph.len() as u32)
-            .map(|v| crate::core::WaypointState {
-                id: u64::from(v),
-                position: graph.position(v),
-                interest: interest.contains(&v),
-                frontier: false,
-            })
-            .collect(),
-        edges: graph.edges().map(|(a, b)| (u64::from(a), u64::from(b))).collect(),
-        robots: scenario
-            .robots
-            .iter()
-            .enumerate()
-            .map(|(i, &w)| crate::core::RobotState { id: i as u64, waypoint: u64::from(w) })
-            .collect(),
-    };
+    let start = Simulator::new(&scenario, Task::Coverage).map_err(internal)?.snapshot();
+    let snapshot = SnapshotInput::from(&start);
     Ok(MissionSpec {
         id: Some("demo".into()),
         snapshot,
