@@ -286,6 +286,18 @@ impl Controller for GnnController {
     }
 }
 
+/// The softmax of the candidate logits within each robot's candidates, per candidate.
+pub fn candidate_probabilities(graph: &ObsGraph, scores: &[f32]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(scores.len());
+    for r in 0..graph.n_robots {
+        let group = &scores[graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize];
+        let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let sum: f32 = group.iter().map(|&v| (v - max).exp()).sum();
+        out.extend(group.iter().map(|&v| (v - max).exp() / sum));
+    }
+    out
+}
+
 /// Each robot's target (a dense waypoint index) from the candidate logits, chosen so that the simulator's
 /// move rule holds nobody back.
 ///
@@ -297,15 +309,15 @@ impl Controller for GnnController {
 /// see the same state next step and ask again, and a deterministic policy then stays stuck for the rest
 /// of the episode (measured on `arl-sub-4r`: about a quarter of all moves held back).
 pub fn decode_without_conflicts(graph: &ObsGraph, scores: &[f32]) -> Vec<u32> {
+    decode_with_probabilities(graph, scores, &candidate_probabilities(graph, scores))
+}
+
+/// [`decode_without_conflicts`] for a caller that already has [`candidate_probabilities`].
+pub fn decode_with_probabilities(graph: &ObsGraph, scores: &[f32], probabilities: &[f32]) -> Vec<u32> {
     let robots = graph.n_robots;
     let range = |r: usize| graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize;
-    let confidence: Vec<f32> = (0..robots)
-        .map(|r| {
-            let group = &scores[range(r)];
-            let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            1.0 / group.iter().map(|&v| (v - max).exp()).sum::<f32>()
-        })
-        .collect();
+    let confidence: Vec<f32> =
+        (0..robots).map(|r| probabilities[range(r)].iter().fold(0.0f32, |m, &p| m.max(p))).collect();
     let mut order: Vec<usize> = (0..robots).collect();
     order.sort_by(|&a, &b| confidence[b].total_cmp(&confidence[a]).then(a.cmp(&b)));
     // A robot's own waypoint is its first candidate.

@@ -15,7 +15,9 @@ use crate::core::CoreError;
 use crate::core::sim::resolve_moves;
 use crate::core::snapshot::{RobotState, Snapshot, WaypointId, WaypointState};
 use crate::gnn::{Architecture, Kernel};
-use crate::gnn::{ObsGraph, SHIPPED_MODELS, ShippedModel, Workspace, decode_without_conflicts};
+use crate::gnn::{
+    ObsGraph, SHIPPED_MODELS, ShippedModel, Workspace, candidate_probabilities, decode_with_probabilities,
+};
 use crate::routing::{self, SolveStatus, SolverOptions};
 
 /// Why a request failed; mapped once to gRPC codes (`grpc.rs`) and once to HTTP statuses (`http.rs`).
@@ -562,7 +564,8 @@ pub(super) fn route_plan(snapshot: &Snapshot, plan: routing::Plan, elapsed: Dura
 fn actions_of(snapshot: &Snapshot, kernel: &Kernel) -> Vec<RobotAction> {
     let graph = ObsGraph::from_snapshot(snapshot);
     let scores = WORKSPACE.with(|ws| kernel.logits(&graph, &mut ws.borrow_mut()).to_vec());
-    let mut targets = decode_without_conflicts(&graph, &scores);
+    let probabilities = candidate_probabilities(&graph, &scores);
+    let mut targets = decode_with_probabilities(&graph, &scores, &probabilities);
     let current = snapshot.robot_waypoints().to_vec();
     // The decoder never asks for a conflicting move; the rule is applied anyway, so the answer holds by
     // construction of the simulator's own check.
@@ -570,17 +573,12 @@ fn actions_of(snapshot: &Snapshot, kernel: &Kernel) -> Vec<RobotAction> {
     (0..snapshot.num_robots())
         .map(|r| {
             let range = graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize;
-            let group = &scores[range.clone()];
-            let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            let sum: f32 = group.iter().map(|&v| (v - max).exp()).sum();
             let best = range.clone().fold(range.start, |b, c| if scores[c] > scores[b] { c } else { b });
             RobotAction {
                 robot: snapshot.robot_ids()[r],
                 next_waypoint: snapshot.id(targets[r]),
                 candidates: range
-                    .map(|c| {
-                        (snapshot.id(graph.candidate_waypoints[c]), scores[c], (scores[c] - max).exp() / sum)
-                    })
+                    .map(|c| (snapshot.id(graph.candidate_waypoints[c]), scores[c], probabilities[c]))
                     .collect(),
                 held_back: held_by_rule[r] || graph.candidate_waypoints[best] != targets[r],
             }

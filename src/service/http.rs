@@ -451,6 +451,7 @@ pub fn snapshot_json(snap: &crate::core::Snapshot) -> Value {
         .map(|w| json!({ "id": w.id, "x": w.position[0], "y": w.position[1], "interest": w.interest, "frontier": w.frontier }))
         .collect();
     let edges: Vec<Value> = input.edges.iter().map(|&(a, b)| json!({ "a": a, "b": b })).collect();
-    let robots: Vec<Value> = input.robots.iter().map(|r| json!({ "id": r.id, "waypoint": r.waypoint })).collect();
+    let robots: Vec<Value> =
+        input.robots.iter().map(|r| json!({ "id": r.id, "waypoint": r.waypoint })).collect();
     json!({ "waypoints": waypoints, "edges": edges, "robots": robots })
 }

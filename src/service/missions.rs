@@ -395,13 +395,7 @@ impl Planner {
                     )),
                 };
                 ctrl.reset(0, steps);
-                Some(SimState {
-                    scenario,
-                    task,
-                    sim,
-                    controller: ctrl,
-                    initial: snapshot.clone(),
-                })
+                Some(SimState { scenario, task, sim, controller: ctrl, initial: snapshot.clone() })
             }
         };
         self.expire_missions();
