@@ -9,11 +9,11 @@ use clap::Args;
 use covplan::core::Task;
 use covplan::core::scenario::parse_scenarios;
 use covplan::eval::evaluate;
+use covplan::gnn::sha256_hex;
 use covplan::gnn::{GnnController, load_kernel_dir};
 use covplan::train::bc::read_train_state;
 use covplan::train::parse_demonstrations;
 use serde_json::json;
-use sha2::{Digest, Sha256};
 
 /// Options of `covplan package`.
 #[derive(Debug, Args)]
@@ -39,10 +39,6 @@ pub(crate) struct PackageCmd {
     /// Model directory to write (e.g. `models/coverage-nl19`).
     #[arg(long)]
     out: PathBuf,
-}
-
-fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn git_commit() -> String {

@@ -217,6 +217,13 @@ impl ShippedModel {
     }
 }
 
+/// The lowercase hex sha256 of `bytes`: model manifests record it, and its first 12 digits are a model's
+/// version.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// Seeded random weights for `cfg` (uniform in +-1/sqrt(fan_in), biases too): tests and fresh training.
 pub fn random_tensors(cfg: &GnnConfig, seed: u64) -> Result<HashMap<String, Tensor>, GnnError> {
     let mut rng = seeded(seed);

@@ -268,11 +268,6 @@ impl std::fmt::Debug for Planner {
     }
 }
 
-fn sha256_prefix(bytes: &[u8]) -> String {
-    use sha2::{Digest, Sha256};
-    Sha256::digest(bytes).iter().take(6).map(|b| format!("{b:02x}")).collect()
-}
-
 impl Planner {
     /// Loads every shipped model (the default first is `default_model`, or the coverage default), with
     /// `workers` threads for inference and planning.
@@ -374,7 +369,7 @@ impl Planner {
         let cfg = kernel.config().clone();
         Ok(LoadedModel {
             name: m.name.to_string(),
-            version: sha256_prefix(m.weights()),
+            version: crate::gnn::sha256_hex(m.weights())[..12].to_string(),
             task: m.task.to_string(),
             architecture: match cfg.architecture {
                 Architecture::Linear => "linear".into(),
