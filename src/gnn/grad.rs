@@ -15,7 +15,7 @@
 use rayon::prelude::*;
 
 use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
-use super::kernel::{Cone, KERNEL_LATENTS, Kernel, Stack, axpy, matvec_add};
+use super::kernel::{Cone, KERNEL_LATENTS, Kernel, Stack, axpy};
 use super::{GnnConfig, GnnError};
 
 pub use super::FlatParams;
@@ -36,7 +36,7 @@ impl<'a> Layered<'a> {
     }
 
     fn relu_after(&self, layer: usize) -> bool {
-        layer + 1 < self.stack.layers.len() || self.stack.activate_final
+        self.stack.relu_after(layer)
     }
 }
 
@@ -119,21 +119,8 @@ impl Grads {
 
 /// A row's cache: the output of every layer of a stack, `layers * L` values.
 #[inline(always)]
-fn forward_row<const L: usize>(stack: &Stack, mut z: [f32; L], row: &mut [f32]) {
-    let n = stack.layers.len();
-    for (li, layer) in stack.layers.iter().enumerate() {
-        if li > 0 {
-            let mut next: [f32; L] = layer.b[..].try_into().expect("bias of the latent width");
-            matvec_add(&mut next, &layer.w, &z);
-            z = next;
-        }
-        if li + 1 < n || stack.activate_final {
-            for v in z.iter_mut() {
-                *v = v.max(0.0);
-            }
-        }
-        row[li * L..(li + 1) * L].copy_from_slice(&z);
-    }
+fn forward_row<const L: usize>(stack: &Stack, z: [f32; L], row: &mut [f32]) {
+    stack.finish_each(z, |li, out| row[li * L..(li + 1) * L].copy_from_slice(out));
 }
 
 /// Back from `d` (the gradient of the stack's output) through a row cached by [`forward_row`]: adds the

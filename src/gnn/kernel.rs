@@ -77,21 +77,38 @@ impl Stack {
 
     /// The rest of the stack after layer 0's pre-activation `acc` (which already holds its bias).
     #[inline(always)]
-    pub(super) fn finish<const L: usize>(&self, mut acc: [f32; L]) -> [f32; L] {
-        let n = self.layers.len();
+    pub(super) fn finish<const L: usize>(&self, acc: [f32; L]) -> [f32; L] {
+        self.finish_each(acc, |_, _| {})
+    }
+
+    /// [`Stack::finish`], handing every layer's output (after its activation) to `each`: the training
+    /// pass caches them for its backward pass.
+    #[inline(always)]
+    pub(super) fn finish_each<const L: usize>(
+        &self,
+        mut acc: [f32; L],
+        mut each: impl FnMut(usize, &[f32; L]),
+    ) -> [f32; L] {
         for (li, layer) in self.layers.iter().enumerate() {
             if li > 0 {
                 let mut next: [f32; L] = layer.b[..].try_into().expect("bias of the latent width");
                 matvec_add(&mut next, &layer.w, &acc);
                 acc = next;
             }
-            if li + 1 < n || self.activate_final {
+            if self.relu_after(li) {
                 for v in acc.iter_mut() {
                     *v = v.max(0.0);
                 }
             }
+            each(li, &acc);
         }
         acc
+    }
+
+    /// Whether layer `li` is followed by a ReLU.
+    #[inline(always)]
+    pub(super) fn relu_after(&self, li: usize) -> bool {
+        li + 1 < self.layers.len() || self.activate_final
     }
 
     #[inline(always)]
