@@ -6,12 +6,10 @@
 //! medians are printed after the timings. `GNN_BENCH_TRAINING_ONLY=1` times only the hand-written step.
 
 use std::hint::black_box;
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use covplan::core::scenario::parse_scenarios;
 use covplan::core::{Simulator, Task};
 use covplan::gnn::{
     Architecture, GnnConfig, GnnPolicy, GraphTensors, Kernel, ObsGraph, Workspace, policy_from_tensors,
@@ -20,14 +18,10 @@ use covplan::gnn::{
 use covplan::train::Sample;
 use covplan::train::bc::{batch_loss, training_step};
 
+#[path = "../tests/common/mod.rs"]
+mod common;
 fn graphs(set: &str, count: usize) -> Vec<ObsGraph> {
-    let path =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../shared/bench/scenarios/{set}.jsonl"));
-    let text =
-        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-    let lines: Vec<&str> = text.lines().take(count).collect();
-    parse_scenarios(&lines.join("\n"), set)
-        .expect("parses")
+    common::bench_scenarios(set, count)
         .iter()
         .map(|s| ObsGraph::from_snapshot(&Simulator::new(s, Task::Coverage).expect("scenario").snapshot()))
         .collect()

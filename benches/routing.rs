@@ -5,21 +5,15 @@
 //! printed before its timing. Reads `../shared/bench/scenarios`.
 
 use std::hint::black_box;
-use std::path::PathBuf;
 
-use covplan::core::scenario::parse_scenarios;
 use covplan::core::{Simulator, Snapshot, Task};
 use covplan::routing::{SolverOptions, Unlimited, solve};
 use criterion::{Criterion, criterion_group, criterion_main};
 
+#[path = "../tests/common/mod.rs"]
+mod common;
 fn snapshots(set: &str, count: usize) -> Vec<(Snapshot, u32)> {
-    let path =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../shared/bench/scenarios/{set}.jsonl"));
-    let text =
-        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
-    let lines: Vec<&str> = text.lines().take(count).collect();
-    parse_scenarios(&lines.join("\n"), set)
-        .expect("benchmark scenarios parse")
+    common::bench_scenarios(set, count)
         .iter()
         .map(|s| (Simulator::new(s, Task::Coverage).expect("scenario").snapshot(), s.horizon))
         .collect()
