@@ -6,10 +6,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
-use covplan::eval::experiment::{PointResult, SUITES, run_point, suite_points};
+use covplan::eval::experiment::{PointResult, SUITES, SuiteInputs, run_point, suite_points};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::map_source::MapArgs;
+use super::map_source::{MapArgs, load_scenarios};
 
 /// Options of `covplan experiment`.
 #[derive(Debug, Args)]
@@ -26,16 +26,22 @@ pub(crate) struct ExperimentCmd {
     /// Output directory: `NAME.csv` (also the resume state), `NAME.md`, `NAME-TASK.svg` and `.png`.
     #[arg(long, default_value = "docs/results")]
     out: PathBuf,
-    /// The shared data folder.
+    /// The shared data folder (maps; `receptive-field` runs on its `bench/scenarios/arl-sub-4r.jsonl`).
     #[arg(long, default_value = "../shared")]
     shared: PathBuf,
+    /// The sweep models of `receptive-field` and `diameter`, one directory per model named like
+    /// `coverage-nl-k7` or `exploration-linear-k19` (see docs/results.md for how they were trained).
+    #[arg(long, default_value = "docs/results/models")]
+    models: PathBuf,
 }
 
-/// The suite's map: the 5659-waypoint ARL map (perimeter band 12, as `arl-explorefull-100r`), or the
-/// Paris street map merged 3 x 3 (3822 waypoints, 15 m apart).
+/// The suite's map: the 5659-waypoint ARL map (perimeter band 12, as `arl-explorefull-100r`), the
+/// 1266-waypoint one (band 2, whose windows the sub-map scenarios are) for `diameter` and
+/// `receptive-field`, or the Paris street map merged 3 x 3 (3822 waypoints, 15 m apart).
 fn suite_map(name: &str, shared: &Path) -> MapArgs {
     let (source, perimeter, downsample) = match name {
         "street-map" => (shared.join("maps/movingai/Paris_1_256.map"), None, 3),
+        "diameter" | "receptive-field" => (shared.join("maps/arl/grid_slice10.npy"), Some(2.0), 1),
         _ => (shared.join("maps/arl/grid_slice10.npy"), Some(12.0), 1),
     };
     MapArgs {
@@ -76,8 +82,32 @@ fn write_rows(path: &Path, rows: &[PointResult]) -> anyhow::Result<()> {
 pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
     std::fs::create_dir_all(&cmd.out).with_context(|| format!("cannot create {}", cmd.out.display()))?;
     let map = suite_map(&cmd.name, &cmd.shared).load()?;
-    eprintln!("{}: map {} ({} waypoints)", cmd.name, map.label, map.graph.len());
-    let points = suite_points(&cmd.name, &map.graph, cmd.episodes, cmd.seed).map_err(anyhow::Error::msg)?;
+    let scenarios = if cmd.name == "receptive-field" {
+        load_scenarios(&cmd.shared.join("bench/scenarios/arl-sub-4r.jsonl"))?
+    } else {
+        Vec::new()
+    };
+    match scenarios.len() {
+        0 => eprintln!("{}: map {} ({} waypoints)", cmd.name, map.label, map.graph.len()),
+        n => eprintln!("{}: {n} scenarios of arl-sub-4r", cmd.name),
+    }
+    let inputs = SuiteInputs { graph: &map.graph, scenarios: &scenarios, models: &cmd.models };
+    let plan = suite_points(&cmd.name, &inputs, cmd.episodes, cmd.seed).map_err(anyhow::Error::msg)?;
+    for dir in &plan.missing_models {
+        eprintln!("warning: no model in {}: its points are left out", dir.display());
+    }
+    let points = plan.points;
+    if cmd.name == "diameter" {
+        let first = points.first().map(|p| p.task.name());
+        let mut bins: Vec<(f64, usize)> = points
+            .iter()
+            .filter(|p| Some(p.task.name()) == first)
+            .map(|p| (p.x, p.scenarios.len()))
+            .collect();
+        bins.dedup();
+        let bins: Vec<String> = bins.iter().map(|(d, n)| format!("{d} ({n})")).collect();
+        eprintln!("diameter bins (windows): {}", bins.join(", "));
+    }
     let csv_path = cmd.out.join(format!("{}.csv", cmd.name));
     let mut rows = read_done(&csv_path)?;
     let total: usize = points.iter().map(|p| p.scenarios.len()).sum();
@@ -254,6 +284,9 @@ fn draw<DB: plotters::prelude::DrawingBackend>(
                 .map_err(err)?
                 .label(c.to_string())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2)));
+            chart
+                .draw_series(series.iter().map(|r| Circle::new((r.x, r.mean), 3, color.filled())))
+                .map_err(err)?;
             chart
                 .draw_series(series.iter().map(|r| {
                     PathElement::new(

@@ -27,8 +27,9 @@ pub(crate) struct PackageCmd {
     /// How the datasets were recorded (the `covplan record` command), for the manifest.
     #[arg(long)]
     recorded_with: String,
-    /// Scenario sets to evaluate the model on (JSON Lines), each in the task given by --eval-task.
-    #[arg(long, num_args = 1.., required = true)]
+    /// Scenario sets to evaluate the model on (JSON Lines), each in the task given by --eval-task. None
+    /// for models an experiment suite evaluates (the manifest then lists no evaluation).
+    #[arg(long, num_args = 0..)]
     eval: Vec<PathBuf>,
     /// Task of the evaluations: `coverage` or `exploration` (22 m sensing).
     #[arg(long, default_value = "coverage")]

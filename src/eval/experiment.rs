@@ -1,19 +1,58 @@
 //! Experiment suites: named sweeps of (task, controller, parameter) points, each evaluated on a fixed,
 //! seeded set of generated scenarios. The CLI runs them resumably and writes CSV, tables and plots.
 
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::controllers::{ControllerSpec, build_controller};
 use super::runner::{EvalError, evaluate};
 use crate::core::Scenario;
 use crate::core::graph::WaypointGraph;
-use crate::core::rng::derive_seed;
-use crate::core::sim::{EpisodeOptions, Task, generate_scenario};
+use crate::core::map::WindowOptions;
+use crate::core::rng::{derive_seed, seeded};
+use crate::core::sim::{DEFAULT_SENSING_RADIUS, EpisodeOptions, Task, generate_scenario};
 
 /// Suites [`suite_points`] knows.
-pub const SUITES: &[&str] = &["team-size", "street-map", "timing"];
+pub const SUITES: &[&str] = &["receptive-field", "team-size", "diameter", "street-map", "timing"];
+
+/// The receptive fields (and planner horizons) the `receptive-field` suite sweeps: the paper's 3 to 19.
+pub const RECEPTIVE_FIELDS: &[u32] = &[3, 5, 7, 9, 11, 13, 15, 17, 19];
+
+/// The two receptive fields the `diameter` suite compares.
+pub const DIAMETER_FIELDS: &[u32] = &[7, 19];
+
+/// The graph-diameter bins of the `diameter` suite (hops): a window's diameter counts for the nearest.
+pub const DIAMETER_BINS: &[u32] = &[30, 40, 50, 60, 70, 80, 90, 100, 110, 120];
+
+/// The directory name of a sweep model (`covplan train` run packaged with `covplan package`) for
+/// `task`, the linear or non-linear architecture and receptive field `k`, e.g. `coverage-nl-k7`.
+pub fn sweep_model_name(task: Task, linear: bool, k: u32) -> String {
+    format!("{}-{}-k{k}", task.name(), if linear { "linear" } else { "nl" })
+}
+
+/// What the suites run on.
+#[derive(Debug, Clone, Copy)]
+pub struct SuiteInputs<'a> {
+    /// The suite's map: the 5659-waypoint ARL map for `team-size` and `timing`, the 1266-waypoint one for
+    /// `diameter` (its windows are drawn from it), the downsampled Paris street map for `street-map`.
+    pub graph: &'a WaypointGraph,
+    /// `receptive-field`: its fixed scenario set (`arl-sub-4r`); unused by the other suites.
+    pub scenarios: &'a [Scenario],
+    /// Where the sweep models are (see [`sweep_model_name`]).
+    pub models: &'a Path,
+}
+
+/// A suite's points, and the sweep models it wanted but did not find (their points are left out).
+#[derive(Debug, Clone)]
+pub struct SuitePlan {
+    /// The points to evaluate, in table order.
+    pub points: Vec<PointSpec>,
+    /// Model directories that were not there.
+    pub missing_models: Vec<PathBuf>,
+}
 
 /// One evaluated point of a suite (a CSV row).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -112,21 +151,193 @@ fn scenarios_on(
         .collect()
 }
 
-/// The points of `suite` on its map (`graph`: the 5659-waypoint ARL map for `team-size` and `timing`, the
-/// downsampled Paris street map for `street-map`), with `episodes` per point and the scenario seed `seed`.
+const EXPLORATION: Task = Task::Exploration { sensing_radius: DEFAULT_SENSING_RADIUS };
+
+/// The points of `suite` on `inputs`, with `episodes` per point (for `receptive-field`: the first
+/// `episodes` of its scenario set) and the scenario seed `seed`.
 pub fn suite_points(
+    suite: &str,
+    inputs: &SuiteInputs<'_>,
+    episodes: usize,
+    seed: u64,
+) -> Result<SuitePlan, String> {
+    let mut plan = SuitePlan { points: Vec::new(), missing_models: Vec::new() };
+    match suite {
+        "receptive-field" => receptive_field_points(inputs, episodes, &mut plan),
+        "diameter" => diameter_points(inputs, episodes, seed, &mut plan)?,
+        _ => plan.points = map_suite_points(suite, inputs.graph, episodes, seed)?,
+    }
+    Ok(plan)
+}
+
+/// A GNN point on the sweep model `name`, or a missing-model entry when it is not in `models`.
+fn sweep_gnn(models: &Path, name: &str, task: Task, plan: &mut SuitePlan) -> Option<ControllerSpec> {
+    let dir = models.join(name);
+    if !dir.join("model.safetensors").is_file() {
+        plan.missing_models.push(dir);
+        return None;
+    }
+    Some(ControllerSpec {
+        name: "gnn".into(),
+        task,
+        model: Some(dir.display().to_string()),
+        ..ControllerSpec::default()
+    })
+}
+
+/// The paper's figures 6 and 7: every controller at each receptive field / horizon K, on the fixed
+/// sub-map scenarios; at K = 19 also the shipped models (trained longer, with DAgger).
+fn receptive_field_points(inputs: &SuiteInputs<'_>, episodes: usize, plan: &mut SuitePlan) {
+    let scenarios: Vec<Scenario> = inputs.scenarios.iter().take(episodes).cloned().collect();
+    for task in [Task::Coverage, EXPLORATION] {
+        for &k in RECEPTIVE_FIELDS {
+            let mut controllers = vec![
+                (
+                    "greedy".to_string(),
+                    ControllerSpec { name: "greedy".into(), k: Some(k), task, ..Default::default() },
+                ),
+                (
+                    "greedy-claim".to_string(),
+                    ControllerSpec { name: "greedy-claim".into(), k: Some(k), task, ..Default::default() },
+                ),
+                (
+                    "expert".to_string(),
+                    ControllerSpec { name: "expert".into(), k: Some(k), task, ..Default::default() },
+                ),
+            ];
+            for (label, linear) in [("gnn-linear", true), ("gnn-nl", false)] {
+                if let Some(spec) = sweep_gnn(inputs.models, &sweep_model_name(task, linear, k), task, plan) {
+                    controllers.push((label.to_string(), spec));
+                }
+            }
+            if k == 19 {
+                let shipped: &[(&str, &str)] = match task {
+                    Task::Coverage => &[
+                        ("gnn-nl19-shipped", "coverage-nl19"),
+                        ("gnn-linear19-shipped", "coverage-linear19"),
+                    ],
+                    Task::Exploration { .. } => &[("gnn-nl19-shipped", "exploration-nl19")],
+                };
+                for &(label, model) in shipped {
+                    let spec = ControllerSpec {
+                        name: "gnn".into(),
+                        task,
+                        model: Some(model.into()),
+                        ..Default::default()
+                    };
+                    controllers.push((label.to_string(), spec));
+                }
+            }
+            for (label, controller) in controllers {
+                plan.points.push(PointSpec {
+                    task,
+                    label,
+                    controller,
+                    x_name: "K",
+                    x: f64::from(k),
+                    scenarios: scenarios.clone(),
+                });
+            }
+        }
+    }
+}
+
+/// How many windows the `diameter` suite draws per bin and wanted episode before it settles for fewer.
+const DIAMETER_DRAWS_PER_EPISODE: usize = 12;
+
+/// The sub-map scenarios of the `diameter` suite, binned: windows 1/U(1.9, 4.0) of the map wide (the
+/// paper's `eval_exp_field.py`, reference 1.4), 4 robots; each bin keeps the first `episodes` windows
+/// whose diameter is nearest to it. Bins that drew fewer than a tenth of `episodes` are left out.
+pub fn diameter_scenarios(
+    graph: &WaypointGraph,
+    episodes: usize,
+    seed: u64,
+) -> Result<Vec<(u32, Vec<Scenario>)>, String> {
+    let mut bins: Vec<(u32, Vec<Scenario>)> = DIAMETER_BINS.iter().map(|&d| (d, Vec::new())).collect();
+    let draws = episodes * DIAMETER_BINS.len() * DIAMETER_DRAWS_PER_EPISODE;
+    for i in 0..draws {
+        if bins.iter().all(|(_, s)| s.len() >= episodes) {
+            break;
+        }
+        let episode_seed = derive_seed(seed, i as u64);
+        let divisor = seeded(derive_seed(episode_seed, 1)).random_range(1.9..4.0);
+        let options = EpisodeOptions {
+            // A few hundred draws, not ten thousand: a divisor whose windows are too sparse is redrawn.
+            window: Some(WindowOptions { divisor, max_attempts: 300, ..WindowOptions::default() }),
+            ..EpisodeOptions::default()
+        };
+        let name = format!("diameter-{i:05}");
+        let scenario = match generate_scenario(graph, &options, episode_seed, name, "diameter".into()) {
+            Ok(s) => s,
+            // A small window of a sparse map may find no 200 connected waypoints: draw another.
+            Err(crate::core::CoreError::Sampling(_)) => continue,
+            Err(e) => return Err(e.to_string()),
+        };
+        let diameter = scenario.graph.diameter();
+        // Within half a bin width (the lower bin on a tie), so the end bins do not collect the tails.
+        if let Some((_, bin)) = bins.iter_mut().find(|(d, _)| d.abs_diff(diameter) <= 5)
+            && bin.len() < episodes
+        {
+            bin.push(scenario);
+        }
+    }
+    bins.retain(|(_, s)| s.len() * 10 >= episodes.max(1));
+    Ok(bins)
+}
+
+/// The paper's figure 10: reward against the sub-map's diameter, for the GNN at two receptive fields
+/// (the sweep models, and the shipped K = 19 model) and the greedy baselines.
+fn diameter_points(
+    inputs: &SuiteInputs<'_>,
+    episodes: usize,
+    seed: u64,
+    plan: &mut SuitePlan,
+) -> Result<(), String> {
+    let bins = diameter_scenarios(inputs.graph, episodes, seed)?;
+    for task in [Task::Coverage, EXPLORATION] {
+        let mut controllers = vec![
+            ("greedy".to_string(), ControllerSpec { name: "greedy".into(), task, ..Default::default() }),
+            (
+                "greedy-claim".to_string(),
+                ControllerSpec { name: "greedy-claim".into(), task, ..Default::default() },
+            ),
+        ];
+        for &k in DIAMETER_FIELDS {
+            if let Some(spec) = sweep_gnn(inputs.models, &sweep_model_name(task, false, k), task, plan) {
+                controllers.push((format!("gnn-nl-k{k}"), spec));
+            }
+        }
+        controllers.push((
+            "gnn-nl19-shipped".to_string(),
+            ControllerSpec { name: "gnn".into(), task, ..ControllerSpec::default() },
+        ));
+        for (diameter, scenarios) in &bins {
+            for (label, controller) in &controllers {
+                plan.points.push(PointSpec {
+                    task,
+                    label: label.clone(),
+                    controller: controller.clone(),
+                    x_name: "diameter",
+                    x: f64::from(*diameter),
+                    scenarios: scenarios.clone(),
+                });
+            }
+        }
+    }
+    plan.missing_models.dedup();
+    Ok(())
+}
+
+/// The suites on one map with generated scenarios: `team-size`, `street-map` and `timing`.
+fn map_suite_points(
     suite: &str,
     graph: &WaypointGraph,
     episodes: usize,
     seed: u64,
 ) -> Result<Vec<PointSpec>, String> {
     let (sizes, tasks): (&[usize], &[Task]) = match suite {
-        "team-size" => {
-            (&[10, 20, 30, 40, 50, 100], &[Task::Coverage, Task::Exploration { sensing_radius: 22.0 }])
-        }
-        "street-map" => {
-            (&[10, 20, 30, 40, 50], &[Task::Coverage, Task::Exploration { sensing_radius: 22.0 }])
-        }
+        "team-size" => (&[10, 20, 30, 40, 50, 100], &[Task::Coverage, EXPLORATION]),
+        "street-map" => (&[10, 20, 30, 40, 50], &[Task::Coverage, EXPLORATION]),
         "timing" => (&[4, 10, 30, 100], &[Task::Coverage]),
         other => return Err(format!("unknown suite `{other}` (known: {})", SUITES.join(", "))),
     };
