@@ -33,6 +33,9 @@ pub(crate) struct ExperimentCmd {
     /// `coverage-nl-k7` or `exploration-linear-k19` (see docs/results.md for how they were trained).
     #[arg(long, default_value = "docs/results/models")]
     models: PathBuf,
+    /// Published figures to draw dashed beside ours: `DIR/NAME.csv` in the suite's CSV format, when there.
+    #[arg(long, default_value = "docs/results/paper")]
+    reference: PathBuf,
 }
 
 /// The suite's map: the 5659-waypoint ARL map (perimeter band 12, as `arl-explorefull-100r`), the
@@ -139,11 +142,14 @@ pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
     write_rows(&csv_path, &rows)?;
     let table = markdown(&rows);
     std::fs::write(cmd.out.join(format!("{}.md", cmd.name)), &table)?;
+    let reference = read_done(&cmd.reference.join(format!("{}.csv", cmd.name)))?;
     for task in ["coverage", "exploration"] {
         let of_task: Vec<&PointResult> = rows.iter().filter(|r| r.task == task).collect();
+        let reference: Vec<&PointResult> = reference.iter().filter(|r| r.task == task).collect();
         if !of_task.is_empty() {
             let stem = cmd.out.join(format!("{}-{task}", cmd.name));
-            plot(&stem, &format!("{} ({task})", cmd.name), &of_task, cmd.name == "timing")?;
+            let title = format!("{} ({task})", cmd.name);
+            plot(&stem, &title, &of_task, &reference, cmd.name == "timing")?;
         }
     }
     print!("{table}");
@@ -203,28 +209,37 @@ fn register_plot_font() -> bool {
     })
 }
 
-/// Writes the plot of `rows` as `STEM.svg` and `STEM.png`; without the font, warns and writes none.
-fn plot(stem: &Path, title: &str, rows: &[&PointResult], timing: bool) -> anyhow::Result<()> {
+/// Writes the plot of `rows` (and dashed, of the published `reference` figures) as `STEM.svg` and
+/// `STEM.png`; without the font, warns and writes none.
+fn plot(
+    stem: &Path,
+    title: &str,
+    rows: &[&PointResult],
+    reference: &[&PointResult],
+    timing: bool,
+) -> anyhow::Result<()> {
     use plotters::prelude::*;
     if !register_plot_font() {
         eprintln!("no font at {PLOT_FONT}: plots skipped (the CSV and the table are written)");
         return Ok(());
     }
     let svg = stem.with_extension("svg");
-    draw(SVGBackend::new(&svg, (720, 480)).into_drawing_area(), title, rows, timing)
+    draw(SVGBackend::new(&svg, (720, 480)).into_drawing_area(), title, rows, reference, timing)
         .map_err(|e| anyhow::anyhow!("{}: {e}", svg.display()))?;
     let png = stem.with_extension("png");
-    draw(BitMapBackend::new(&png, (720, 480)).into_drawing_area(), title, rows, timing)
+    draw(BitMapBackend::new(&png, (720, 480)).into_drawing_area(), title, rows, reference, timing)
         .map_err(|e| anyhow::anyhow!("{}: {e}", png.display()))?;
     Ok(())
 }
 
 /// Mean reward (or, for timing, decision time per step on a log scale) against x, one line per
-/// controller, with ± SEM bars on rewards.
+/// controller, with ± SEM bars on rewards; `reference` rewards dashed, in the colour of our controller of
+/// the same name.
 fn draw<DB: plotters::prelude::DrawingBackend>(
     root: plotters::prelude::DrawingArea<DB, plotters::coord::Shift>,
     title: &str,
     rows: &[&PointResult],
+    reference: &[&PointResult],
     timing: bool,
 ) -> Result<(), String> {
     use plotters::prelude::*;
@@ -232,7 +247,10 @@ fn draw<DB: plotters::prelude::DrawingBackend>(
     let xs: Vec<f64> = rows.iter().map(|r| r.x).collect();
     let (x0, x1) = (xs.iter().copied().fold(f64::INFINITY, f64::min), xs.iter().copied().fold(0.0, f64::max));
     let value = |r: &PointResult| if timing { r.decision_ms.max(1e-4) } else { r.mean };
-    let y1 = rows.iter().map(|r| value(r) + if timing { 0.0 } else { r.sem }).fold(0.0, f64::max) * 1.1;
+    let reference = if timing { &[][..] } else { reference };
+    let y1 =
+        rows.iter().chain(reference).map(|r| value(r) + if timing { 0.0 } else { r.sem }).fold(0.0, f64::max)
+            * 1.1;
     root.fill(&WHITE).map_err(err)?;
     let mut controllers: Vec<&str> = Vec::new();
     for r in rows {
@@ -295,6 +313,29 @@ fn draw<DB: plotters::prelude::DrawingBackend>(
                     )
                 }))
                 .map_err(err)?;
+        }
+        let mut published: Vec<&str> = Vec::new();
+        for r in reference {
+            if !published.contains(&r.controller.as_str()) {
+                published.push(&r.controller);
+            }
+        }
+        for (j, c) in published.iter().enumerate() {
+            let index = controllers.iter().position(|o| o == c).unwrap_or(controllers.len() + j);
+            let color = Palette99::pick(index).to_rgba();
+            let mut series: Vec<&PointResult> =
+                reference.iter().copied().filter(|r| r.controller == *c).collect();
+            series.sort_by(|a, b| a.x.total_cmp(&b.x));
+            chart
+                .draw_series(DashedLineSeries::new(
+                    series.iter().map(|r| (r.x, r.mean)),
+                    6,
+                    4,
+                    color.stroke_width(1),
+                ))
+                .map_err(err)?
+                .label(format!("paper: {c}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(1)));
         }
         chart
             .configure_series_labels()
