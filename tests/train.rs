@@ -7,6 +7,7 @@ use covplan::gnn::{Architecture, GnnConfig, load_model_dir};
 use covplan::routing::{OpenLoopExpert, SolverOptions};
 mod common;
 use common::grid_graph;
+use covplan::train::bc::read_train_state;
 use covplan::train::{
     ExpertView, TrainOptions, demonstration_to_json_line, parse_demonstrations, record_episode, samples_of,
     train,
@@ -74,6 +75,8 @@ fn behaviour_cloning_learns_checkpoints_and_resumes() {
     assert_eq!(resumed.len(), 5);
     assert_eq!(resumed[..4].iter().map(|r| r.epoch).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
     assert_eq!(resumed[0].train_loss, history[0].train_loss);
+    // The state records the options of the run as a whole, for the manifest.
+    assert_eq!(read_train_state(dir.path()).unwrap().options.epochs, 5);
 
     // The same seed from scratch gives the same first epoch.
     let again_dir = tempfile::tempdir().unwrap();

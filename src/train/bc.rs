@@ -221,7 +221,9 @@ pub fn train(
         );
         let mut varmap_mut = varmap.clone();
         varmap_mut.load(ckpt.join("model.safetensors")).context("loading the checkpoint weights")?;
-        state
+        // A resume may add epochs or DAgger rounds; the state (and the manifest made from it) records what
+        // the run as a whole was asked for, not its first leg.
+        TrainState { options: options.clone(), ..state }
     } else {
         TrainState {
             options: options.clone(),
