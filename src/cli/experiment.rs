@@ -23,7 +23,9 @@ pub(crate) struct ExperimentCmd {
     /// Seed of the generated scenarios.
     #[arg(long, default_value_t = 6000)]
     seed: u64,
-    /// Output directory: `NAME.csv` (also the resume state), `NAME.md`, `NAME-TASK.svg` and `.png`.
+    /// Output directory: `NAME.csv` (also the resume state), `NAME.md`, `NAME-TASK.svg` and `.png`. A
+    /// point counts as done when the CSV has a row with its task, controller, x and episode count: delete
+    /// the CSV after changing the code, the models or the seed.
     #[arg(long, default_value = "docs/results")]
     out: PathBuf,
     /// The shared data folder (maps; `receptive-field` runs on its `bench/scenarios/arl-sub-4r.jsonl`).
