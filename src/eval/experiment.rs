@@ -2,7 +2,6 @@
 //! seeded set of generated scenarios. The CLI runs them resumably and writes CSV, tables and plots.
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -26,6 +25,10 @@ pub const DIAMETER_FIELDS: &[u32] = &[7, 19];
 
 /// The graph-diameter bins of the `diameter` suite (hops): a window's diameter counts for the nearest.
 pub const DIAMETER_BINS: &[u32] = &[30, 40, 50, 60, 70, 80, 90, 100, 110, 120];
+
+/// Ruin-and-recreate iterations per solve of the `timing` suite's expert: about 0.1 s per step for 4 to
+/// 100 robots on this 2-core machine, where its default (20 per interest waypoint) takes seconds.
+pub const TIMING_EXPERT_ITERATIONS: u64 = 10_000;
 
 /// The directory name of a sweep model (`covplan train` run packaged with `covplan package`) for
 /// `task`, the linear or non-linear architecture and receptive field `k`, e.g. `coverage-nl-k7`.
@@ -356,17 +359,21 @@ fn map_suite_points(
                 });
             }
             if suite == "timing" {
-                // The receding-horizon expert, bounded per solve so the suite finishes; its reward is then a
-                // lower bound on what the unbounded expert reaches.
+                // The receding-horizon expert, bounded per solve so the suite finishes. The bound is an
+                // iteration count, not a time limit, so its plans (and the suite's figures) do not depend
+                // on the machine's speed; its reward is a lower bound on what the unbounded expert reaches.
                 let expert = ControllerSpec {
                     name: "expert".into(),
                     task,
-                    time_limit: Some(Duration::from_millis(500)),
+                    solver: crate::routing::SolverOptions {
+                        max_iterations: Some(TIMING_EXPERT_ITERATIONS),
+                        ..Default::default()
+                    },
                     ..ControllerSpec::default()
                 };
                 points.push(PointSpec {
                     task,
-                    label: "expert-0.5s".into(),
+                    label: format!("expert-{}k-it", TIMING_EXPERT_ITERATIONS / 1000),
                     controller: expert,
                     x_name: "robots",
                     x: robots as f64,
