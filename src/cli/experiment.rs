@@ -159,18 +159,31 @@ pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The controllers of `rows`, in the order they first appear.
+fn controllers_of<'a>(rows: &[&'a PointResult]) -> Vec<&'a str> {
+    let mut out: Vec<&str> = Vec::new();
+    for r in rows {
+        if !out.contains(&r.controller.as_str()) {
+            out.push(&r.controller);
+        }
+    }
+    out
+}
+
+/// The rows of controller `c`, by x.
+fn series<'a>(rows: &[&'a PointResult], c: &str) -> Vec<&'a PointResult> {
+    let mut s: Vec<&PointResult> = rows.iter().copied().filter(|r| r.controller == c).collect();
+    s.sort_by(|a, b| a.x.total_cmp(&b.x));
+    s
+}
+
 /// One table per task: a row per x, a column per controller (mean ± sem, decision time).
 fn markdown(rows: &[PointResult]) -> String {
     let mut out = String::new();
     for task in ["coverage", "exploration"] {
         let of_task: Vec<&PointResult> = rows.iter().filter(|r| r.task == task).collect();
         let Some(first) = of_task.first() else { continue };
-        let mut controllers: Vec<&str> = Vec::new();
-        for r in &of_task {
-            if !controllers.contains(&r.controller.as_str()) {
-                controllers.push(&r.controller);
-            }
-        }
+        let controllers = controllers_of(&of_task);
         let mut by_x: BTreeMap<i64, Vec<&PointResult>> = BTreeMap::new();
         for r in &of_task {
             by_x.entry(r.x as i64).or_default().push(r);
@@ -254,20 +267,10 @@ fn draw<DB: plotters::prelude::DrawingBackend>(
         rows.iter().chain(reference).map(|r| value(r) + if timing { 0.0 } else { r.sem }).fold(0.0, f64::max)
             * 1.1;
     root.fill(&WHITE).map_err(err)?;
-    let mut controllers: Vec<&str> = Vec::new();
-    for r in rows {
-        if !controllers.contains(&r.controller.as_str()) {
-            controllers.push(&r.controller);
-        }
-    }
+    let controllers = controllers_of(rows);
     let mut builder = ChartBuilder::on(&root);
     builder.caption(title, ("sans-serif", 20)).margin(12).x_label_area_size(36).y_label_area_size(64);
     let x_range = (x0 * 0.9)..(x1 * 1.05);
-    let series_of = |c: &str| {
-        let mut s: Vec<&PointResult> = rows.iter().copied().filter(|r| r.controller == c).collect();
-        s.sort_by(|a, b| a.x.total_cmp(&b.x));
-        s
-    };
     if timing {
         let mut chart = builder.build_cartesian_2d(x_range, (1e-4..y1.max(1.0)).log_scale()).map_err(err)?;
         chart.configure_mesh().x_desc(rows[0].x_name.as_str()).y_desc("ms per step").draw().map_err(err)?;
@@ -275,7 +278,7 @@ fn draw<DB: plotters::prelude::DrawingBackend>(
             let color = Palette99::pick(i).to_rgba();
             chart
                 .draw_series(LineSeries::new(
-                    series_of(c).iter().map(|r| (r.x, value(r))),
+                    series(rows, c).iter().map(|r| (r.x, value(r))),
                     color.stroke_width(2),
                 ))
                 .map_err(err)?
@@ -298,17 +301,17 @@ fn draw<DB: plotters::prelude::DrawingBackend>(
             .map_err(err)?;
         for (i, c) in controllers.iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
-            let series = series_of(c);
+            let ours = series(rows, c);
             chart
-                .draw_series(LineSeries::new(series.iter().map(|r| (r.x, r.mean)), color.stroke_width(2)))
+                .draw_series(LineSeries::new(ours.iter().map(|r| (r.x, r.mean)), color.stroke_width(2)))
                 .map_err(err)?
                 .label(c.to_string())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2)));
             chart
-                .draw_series(series.iter().map(|r| Circle::new((r.x, r.mean), 3, color.filled())))
+                .draw_series(ours.iter().map(|r| Circle::new((r.x, r.mean), 3, color.filled())))
                 .map_err(err)?;
             chart
-                .draw_series(series.iter().map(|r| {
+                .draw_series(ours.iter().map(|r| {
                     PathElement::new(
                         vec![(r.x, r.mean - r.sem), (r.x, r.mean + r.sem)],
                         color.stroke_width(1),
@@ -316,21 +319,12 @@ fn draw<DB: plotters::prelude::DrawingBackend>(
                 }))
                 .map_err(err)?;
         }
-        let mut published: Vec<&str> = Vec::new();
-        for r in reference {
-            if !published.contains(&r.controller.as_str()) {
-                published.push(&r.controller);
-            }
-        }
-        for (j, c) in published.iter().enumerate() {
+        for (j, c) in controllers_of(reference).iter().enumerate() {
             let index = controllers.iter().position(|o| o == c).unwrap_or(controllers.len() + j);
             let color = Palette99::pick(index).to_rgba();
-            let mut series: Vec<&PointResult> =
-                reference.iter().copied().filter(|r| r.controller == *c).collect();
-            series.sort_by(|a, b| a.x.total_cmp(&b.x));
             chart
                 .draw_series(DashedLineSeries::new(
-                    series.iter().map(|r| (r.x, r.mean)),
+                    series(reference, c).iter().map(|r| (r.x, r.mean)),
                     6,
                     4,
                     color.stroke_width(1),

@@ -113,15 +113,19 @@ impl PointResult {
     }
 }
 
+/// Greedy and greedy-claim for `task`, searching `k` hops (None: unlimited).
+fn greedy_controllers(task: Task, k: Option<u32>) -> Vec<(String, ControllerSpec)> {
+    ["greedy", "greedy-claim"]
+        .into_iter()
+        .map(|name| {
+            (name.to_string(), ControllerSpec { name: name.into(), k, task, ..ControllerSpec::default() })
+        })
+        .collect()
+}
+
 /// The controllers every suite compares: greedy, greedy-claim, and the task's non-linear K = 19 GNN.
 fn baseline_controllers(task: Task) -> Vec<(String, ControllerSpec)> {
-    let mut out = vec![
-        ("greedy".to_string(), ControllerSpec { name: "greedy".into(), task, ..ControllerSpec::default() }),
-        (
-            "greedy-claim".to_string(),
-            ControllerSpec { name: "greedy-claim".into(), task, ..ControllerSpec::default() },
-        ),
-    ];
+    let mut out = greedy_controllers(task, None);
     // Two threads for the kernel: the large graphs of these suites split well.
     let solver = crate::routing::SolverOptions { threads: 2, ..Default::default() };
     out.push((
@@ -194,20 +198,11 @@ fn receptive_field_points(inputs: &SuiteInputs<'_>, episodes: usize, plan: &mut 
     let scenarios: Vec<Scenario> = inputs.scenarios.iter().take(episodes).cloned().collect();
     for task in [Task::Coverage, EXPLORATION] {
         for &k in RECEPTIVE_FIELDS {
-            let mut controllers = vec![
-                (
-                    "greedy".to_string(),
-                    ControllerSpec { name: "greedy".into(), k: Some(k), task, ..Default::default() },
-                ),
-                (
-                    "greedy-claim".to_string(),
-                    ControllerSpec { name: "greedy-claim".into(), k: Some(k), task, ..Default::default() },
-                ),
-                (
-                    "expert".to_string(),
-                    ControllerSpec { name: "expert".into(), k: Some(k), task, ..Default::default() },
-                ),
-            ];
+            let mut controllers = greedy_controllers(task, Some(k));
+            controllers.push((
+                "expert".to_string(),
+                ControllerSpec { name: "expert".into(), k: Some(k), task, ..Default::default() },
+            ));
             for (label, linear) in [("gnn-linear", true), ("gnn-nl", false)] {
                 if let Some(spec) = sweep_gnn(inputs.models, &sweep_model_name(task, linear, k), task, plan) {
                     controllers.push((label.to_string(), spec));
@@ -298,13 +293,7 @@ fn diameter_points(
 ) -> Result<(), String> {
     let bins = diameter_scenarios(inputs.graph, episodes, seed)?;
     for task in [Task::Coverage, EXPLORATION] {
-        let mut controllers = vec![
-            ("greedy".to_string(), ControllerSpec { name: "greedy".into(), task, ..Default::default() }),
-            (
-                "greedy-claim".to_string(),
-                ControllerSpec { name: "greedy-claim".into(), task, ..Default::default() },
-            ),
-        ];
+        let mut controllers = greedy_controllers(task, None);
         for &k in DIAMETER_FIELDS {
             if let Some(spec) = sweep_gnn(inputs.models, &sweep_model_name(task, false, k), task, plan) {
                 controllers.push((format!("gnn-nl-k{k}"), spec));
@@ -327,7 +316,6 @@ fn diameter_points(
             }
         }
     }
-    plan.missing_models.dedup();
     Ok(())
 }
 
