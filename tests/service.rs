@@ -4,45 +4,19 @@
 //! authentication, deadlines, health transitions, metrics, the OpenAPI document, reflection, the
 //! in-flight bound and shutdown.
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use covplan::core::sim::resolve_moves;
-use covplan::core::{Scenario, Simulator, Task};
+use covplan::core::{Simulator, Task};
+use covplan::service::Limits;
 use covplan::service::grpc::pb;
 use covplan::service::grpc::pb::planner_client::PlannerClient;
-use covplan::service::{Limits, Planner};
 use serde_json::{Value, json};
 use tonic::Code;
 
 mod common;
 
-struct Server {
-    addr: std::net::SocketAddr,
-    planner: Arc<Planner>,
-    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
-    handle: tokio::task::JoinHandle<std::io::Result<()>>,
-}
-
-async fn start_with(limits: Limits, token: Option<&str>) -> Server {
-    let planner = Arc::new(Planner::new(None, 2, limits).unwrap());
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let handle =
-        tokio::spawn(covplan::service::serve(listener, planner.clone(), token.map(str::to_string), async {
-            let _ = rx.await;
-        }));
-    Server { addr, planner, shutdown: Some(tx), handle }
-}
-
-async fn start(limits: Limits) -> Server {
-    start_with(limits, None).await
-}
-
-fn request(snapshot: &pb::Snapshot) -> pb::NextActionsRequest {
-    pb::NextActionsRequest { snapshot: Some(snapshot.clone()), ..Default::default() }
-}
+use common::server::{grpc, json_snapshot, pb_snapshot, request, start, start_with, sub_map};
 
 /// The Server-Sent Events of `response` as `(event name, JSON data)`, until the stream ends or
 /// `until` accepts one.
@@ -76,29 +50,6 @@ async fn read_sse(mut response: reqwest::Response, until: impl Fn(&Value) -> boo
         }
     }
     events
-}
-
-fn sub_map(index: usize) -> Scenario {
-    common::bench_scenarios("arl-sub-4r", index + 1).remove(index)
-}
-
-/// The scenario's start as a protobuf snapshot.
-fn pb_snapshot(s: &Scenario) -> pb::Snapshot {
-    pb::Snapshot::from(&Simulator::new(s, Task::Coverage).unwrap().snapshot())
-}
-
-fn json_snapshot(s: &pb::Snapshot) -> serde_json::Value {
-    serde_json::json!({
-        "waypoints": s.waypoints.iter().map(|w| serde_json::json!({
-            "id": w.id, "x": w.x, "y": w.y, "interest": w.interest, "frontier": w.frontier
-        })).collect::<Vec<_>>(),
-        "edges": s.edges.iter().map(|e| serde_json::json!({"a": e.a, "b": e.b})).collect::<Vec<_>>(),
-        "robots": s.robots.iter().map(|r| serde_json::json!({"id": r.id, "waypoint": r.waypoint})).collect::<Vec<_>>(),
-    })
-}
-
-async fn grpc(addr: std::net::SocketAddr) -> PlannerClient<tonic::transport::Channel> {
-    PlannerClient::connect(format!("http://{addr}")).await.unwrap()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -265,7 +216,7 @@ async fn health_readiness_reflection_and_models() {
         let response = match *method {
             "GET" => http.get(&url).send().await.unwrap(),
             "DELETE" => http.delete(&url).send().await.unwrap(),
-            _ => http.post(&url).body("{}").send().await.unwrap(),
+            _ => http.post(&url).header("content-type", "application/json").body("{}").send().await.unwrap(),
         };
         let status = response.status().as_u16();
         let body = response.text().await.unwrap();
@@ -279,7 +230,7 @@ async fn health_readiness_reflection_and_models() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn plan_routes_and_the_in_flight_bound() {
-    let server = start(Limits { max_in_flight: 1, ..Limits::default() }).await;
+    let server = start(Limits { max_plans_in_flight: 1, ..Limits::default() }).await;
     let mut client = grpc(server.addr).await;
     let snapshot = pb_snapshot(&sub_map(2));
     let plan = client
@@ -314,8 +265,9 @@ async fn plan_routes_and_the_in_flight_bound() {
     assert_eq!(status.code(), Code::InvalidArgument);
     assert!(status.message().contains("horizon"));
 
-    // With one slot, a second request while a long solve runs is refused at once, over both transports.
-    // The whole-map 100-robot instance needs more than its time limit, so the solve holds the slot.
+    // With one PlanRoutes slot, a second plan while a long solve runs is refused at once, over both
+    // transports, while NextActions, on its own pool, still answers. The whole-map 100-robot instance needs
+    // more than its time limit, so the solve holds the slot.
     let mut busy = client.clone();
     let long = pb_snapshot(&common::bench_scenarios("arl-explorefull-100r", 1).remove(0));
     let running = tokio::spawn(async move {
@@ -328,8 +280,19 @@ async fn plan_routes_and_the_in_flight_bound() {
         .await
     });
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-    let status = client.next_actions(request(&snapshot)).await.unwrap_err();
+    let status = client
+        .plan_routes(pb::PlanRoutesRequest {
+            snapshot: Some(snapshot.clone()),
+            horizon: 10,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
     assert_eq!(status.code(), Code::ResourceExhausted);
+    assert_eq!(
+        client.next_actions(request(&snapshot)).await.unwrap().into_inner().actions.len(),
+        snapshot.robots.len()
+    );
     let response = reqwest::Client::new()
         .post(format!("http://{}/v1/plans", server.addr))
         .json(&serde_json::json!({ "snapshot": json_snapshot(&snapshot), "horizon": 10 }))
@@ -337,6 +300,7 @@ async fn plan_routes_and_the_in_flight_bound() {
         .await
         .unwrap();
     assert_eq!(response.status(), 429);
+    assert_eq!(response.headers()["retry-after"], "1");
     assert!(running.await.unwrap().is_ok());
 }
 
@@ -523,7 +487,6 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     // Invalid missions are refused naming the field; the id is taken.
     let base = pb::CreateMissionRequest { snapshot: Some(start_snapshot.clone()), ..Default::default() };
     let invalid: Vec<(pb::CreateMissionRequest, &str)> = vec![
-        (pb::CreateMissionRequest { id: "site-a".into(), ..base.clone() }, "id"),
         (pb::CreateMissionRequest { id: "bad id!".into(), ..base.clone() }, "id"),
         (pb::CreateMissionRequest { task: "mowing".into(), ..base.clone() }, "task"),
         (pb::CreateMissionRequest { controller: "oracle".into(), ..base.clone() }, "controller"),
@@ -542,6 +505,11 @@ async fn missions_follow_next_actions_and_stream_every_step() {
         assert_eq!(status.code(), Code::InvalidArgument, "{field}: {}", status.message());
         assert!(status.message().contains(field), "{field}: {}", status.message());
     }
+    let taken = client
+        .create_mission(pb::CreateMissionRequest { id: "site-a".into(), ..base.clone() })
+        .await
+        .unwrap_err();
+    assert_eq!(taken.code(), Code::AlreadyExists, "{}", taken.message());
 
     // A simulated mission over REST: every step streamed as SSE until it completes.
     let http = reqwest::Client::new();
@@ -583,7 +551,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     let ids: Vec<&str> =
         list["missions"].as_array().unwrap().iter().map(|m| m["id"].as_str().unwrap()).collect();
     assert_eq!(ids, ["sim-1", "site-a"]);
-    let listed = client.list_missions(pb::ListMissionsRequest {}).await.unwrap().into_inner();
+    let listed = client.list_missions(pb::ListMissionsRequest::default()).await.unwrap().into_inner();
     assert_eq!(listed.missions.len(), 2);
 
     // Deleting ends the watchers' streams with a `deleted` event; the id is gone.
@@ -854,7 +822,7 @@ async fn a_thousand_malformed_requests_are_all_rejected_and_the_service_stays_re
                 2 => body = body.replacen("\"robots\"", "\"robotz\"", 1),
                 _ => {}
             }
-            // NaN and infinity have no JSON spelling (they serialise as null): also a rejection.
+            // NaN and infinity travel as proto3 JSON's strings and are rejected as non-finite positions.
             let response =
                 http.post(&url).header("content-type", "application/json").body(body).send().await.unwrap();
             assert_eq!(response.status(), 400, "request {i}");

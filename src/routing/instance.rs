@@ -27,7 +27,7 @@ pub(crate) struct Instance {
 }
 
 /// How many nearest keys each key remembers: the granularity of insertion and removal.
-const NEAR: usize = 40;
+pub(crate) const NEAR: usize = 40;
 
 impl Instance {
     /// Builds the instance; `None` when the quota stopped the distance computation.

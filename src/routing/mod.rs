@@ -157,6 +157,22 @@ pub struct Plan {
     pub iterations: u64,
 }
 
+/// Bytes a solve of `snapshot` needs at its peak, estimated before anything is allocated: the hop
+/// distances from every key (robot starts and interest waypoints) to every waypoint and to every other
+/// key (two bytes each), the nearest-key lists, and per-waypoint work arrays. Callers with a memory budget
+/// check this first; it grows as keys x waypoints, so a large all-interest grid is refused up front.
+pub fn memory_estimate(snapshot: &Snapshot) -> usize {
+    let n = snapshot.len();
+    let on_interest = snapshot.robot_waypoints().iter().filter(|&&w| snapshot.is_interest(w)).count();
+    let interest = snapshot.interest_flags().iter().filter(|&&f| f).count();
+    let keys = snapshot.num_robots() + interest - on_interest;
+    let tables = keys.saturating_mul(n).saturating_add(keys.saturating_mul(keys)).saturating_mul(2);
+    let near = keys.saturating_mul(instance::NEAR * 4 + 64);
+    // The BFS queue, walk expansion and search state, a few words per waypoint and key.
+    let work = n.saturating_mul(32).saturating_add(keys.saturating_mul(64));
+    tables.saturating_add(near).saturating_add(work)
+}
+
 /// Plans walks of at most `horizon` moves for every robot of `snapshot`.
 ///
 /// A snapshot without interest waypoints gives walks that stay put (status completed). `progress` is called

@@ -10,6 +10,7 @@ use dashmap::DashMap;
 use tokio::sync::{Semaphore, oneshot};
 use tokio_util::sync::CancellationToken;
 
+use super::budget::{MemoryBudget, Refusal, Reservation, mib};
 use crate::clock::Deadline;
 use crate::core::CoreError;
 use crate::core::sim::resolve_moves;
@@ -34,9 +35,18 @@ pub enum ServiceError {
     /// A named thing does not exist.
     #[error("{0}")]
     NotFound(String),
-    /// Every worker slot is busy; retry later.
+    /// A thing with that name exists already.
+    #[error("{0}")]
+    AlreadyExists(String),
+    /// A shared budget (worker slots, stored jobs, memory) is spent for now; retry later.
     #[error("{0}")]
     ResourceExhausted(String),
+    /// The request body or message is larger than the server accepts.
+    #[error("{0}")]
+    TooLarge(String),
+    /// A REST body that is not declared as JSON.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
     /// Authentication is required or failed.
     #[error("{0}")]
     Unauthenticated(String),
@@ -52,9 +62,29 @@ pub enum ServiceError {
 }
 
 impl ServiceError {
+    /// An invalid-argument error; both parts are cut to a bounded length, since either may carry
+    /// client text.
     pub(super) fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self::InvalidArgument { field: field.into(), reason: reason.into() }
+        Self::InvalidArgument { field: bounded(&field.into(), 128), reason: bounded(&reason.into(), 512) }
     }
+}
+
+/// `text` cut to at most `max` bytes (at a character boundary) with an ellipsis: error messages quote
+/// client input, and a 1 MB model name must not come back in full.
+pub fn bounded(text: &str, max: usize) -> String {
+    if text.len() <= max {
+        return text.to_string();
+    }
+    let mut end = max;
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}... ({} bytes)", &text[..end], text.len())
+}
+
+/// A client-given name as error messages quote it: at most 64 bytes.
+pub(super) fn quoted(name: &str) -> String {
+    bounded(name, 64)
 }
 
 /// Sizes the service accepts, and its concurrency bounds.
@@ -97,6 +127,21 @@ pub struct Limits {
     pub max_sim_steps: u32,
     /// Deadline of a request that carries none (`grpc-timeout` or `X-Timeout-Ms`).
     pub request_timeout: Duration,
+    /// Memory all expert solves together may hold (PlanRoutes calls and running plan jobs), by
+    /// [`routing::memory_estimate`]; a solve that alone needs more is refused.
+    pub max_plan_memory: usize,
+    /// Memory all stored missions together may hold (their snapshots, visited sets and simulations).
+    pub max_mission_memory: usize,
+    /// Most interest waypoints one mission tracks (its starting ones and those later snapshots add).
+    pub max_mission_interest: usize,
+    /// Most missions one `ListMissions` page holds.
+    pub max_page_size: usize,
+    /// Threads solving PlanRoutes calls (at low priority, so NextActions keeps its workers).
+    pub plan_workers: usize,
+    /// PlanRoutes calls solving or queued at once; more are refused at once.
+    pub max_plans_in_flight: usize,
+    /// Threads stepping simulated missions (at low priority).
+    pub sim_workers: usize,
 }
 
 impl Default for Limits {
@@ -120,6 +165,13 @@ impl Default for Limits {
             max_tick_hz: 100.0,
             max_sim_steps: 10_000,
             request_timeout: Duration::from_secs(75),
+            max_plan_memory: 4 << 30,
+            max_mission_memory: 2 << 30,
+            max_mission_interest: 100_000,
+            max_page_size: 100,
+            plan_workers: 1,
+            max_plans_in_flight: 4,
+            sim_workers: 1,
         }
     }
 }
@@ -251,6 +303,11 @@ pub struct Planner {
     pub(super) pool: Arc<rayon::ThreadPool>,
     permits: Arc<Semaphore>,
     pub(super) limits: Limits,
+    /// PlanRoutes solves, with their own admission bound.
+    plan_pool: Arc<rayon::ThreadPool>,
+    plan_permits: Arc<Semaphore>,
+    /// Simulated missions' steps.
+    pub(super) sim_pool: Arc<rayon::ThreadPool>,
     /// Long expert solves run here, so they never starve NextActions of workers.
     pub(super) job_pool: Arc<rayon::ThreadPool>,
     pub(super) job_slots: Arc<Semaphore>,
@@ -260,6 +317,12 @@ pub struct Planner {
     /// Fired once by [`Planner::shutdown`]: jobs are cancelled, simulations and event streams end.
     pub(super) shutdown: CancellationToken,
     pub(super) metrics: super::metrics::Metrics,
+    /// Fired by shutdown: running PlanRoutes solves stop and answer with their best plan so far.
+    solves: routing::CancelToken,
+    /// Held by every running solve: PlanRoutes calls and plan jobs.
+    pub(super) plan_memory: Arc<MemoryBudget>,
+    /// Held by every stored mission.
+    pub(super) mission_memory: Arc<MemoryBudget>,
 }
 
 impl std::fmt::Debug for Planner {
@@ -285,12 +348,12 @@ impl Planner {
             .thread_name(|i| format!("covplan-worker-{i}"))
             .build()
             .map_err(|e| ServiceError::Internal(e.to_string()))?;
-        let job_pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(limits.max_running_jobs.max(1))
-            .thread_name(|i| format!("covplan-job-{i}"))
-            .build()
-            .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let job_pool = background_pool("job", limits.max_running_jobs)?;
+        let plan_pool = background_pool("plan", limits.plan_workers)?;
+        let sim_pool = background_pool("sim", limits.sim_workers)?;
+        let plan_permits = Arc::new(Semaphore::new(limits.max_plans_in_flight.max(1)));
         let permits = Arc::new(Semaphore::new(limits.max_in_flight.max(1)));
+        let (max_plan_memory, max_mission_memory) = (limits.max_plan_memory, limits.max_mission_memory);
         let job_slots = Arc::new(Semaphore::new(limits.max_running_jobs.max(1)));
         Ok(Self {
             models,
@@ -298,6 +361,9 @@ impl Planner {
             pool: Arc::new(pool),
             permits,
             limits,
+            plan_pool: Arc::new(plan_pool),
+            plan_permits,
+            sim_pool: Arc::new(sim_pool),
             job_pool: Arc::new(job_pool),
             job_slots,
             jobs: DashMap::new(),
@@ -305,18 +371,34 @@ impl Planner {
             next_id: AtomicU64::new(1),
             shutdown: CancellationToken::new(),
             metrics: super::metrics::Metrics::default(),
+            solves: routing::CancelToken::new(),
+            plan_memory: MemoryBudget::new("max_plan_memory", max_plan_memory),
+            mission_memory: MemoryBudget::new("max_mission_memory", max_mission_memory),
         })
     }
 
-    /// A fresh id such as `job-000001`.
+    /// A fresh, unguessable id such as `job-5f0c...` (128 random bits): ids never repeat across
+    /// restarts, and one client cannot guess another's jobs or missions.
     pub(super) fn new_id(&self, prefix: &str) -> String {
-        format!("{prefix}-{:06}", self.next_id.fetch_add(1, Ordering::Relaxed))
+        let mut bytes = [0u8; 16];
+        let n = self.next_id.fetch_add(1, Ordering::Relaxed);
+        // The OS generator; should it fail, a counter mixed with the clock keeps ids unique if guessable.
+        if getrandom::fill(&mut bytes).is_err() {
+            let nanos = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos());
+            bytes.copy_from_slice(&(nanos ^ u128::from(n)).to_le_bytes());
+        }
+        let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+        format!("{prefix}-{hex}")
     }
 
-    /// Stops accepting jobs and missions, cancels running jobs (their watchers get the final event) and
-    /// ends simulations and event streams. In-flight NextActions and PlanRoutes calls finish.
+    /// Stops accepting jobs, missions and plans, cancels running jobs (their watchers get the final event),
+    /// stops running PlanRoutes solves (they answer with their best plan so far) and ends simulations and
+    /// event streams. In-flight NextActions calls finish.
     pub fn shutdown(&self) {
         self.shutdown.cancel();
+        self.solves.cancel();
         for job in &self.jobs {
             job.cancel();
         }
@@ -350,13 +432,21 @@ impl Planner {
         };
         self.models.iter().position(|m| m.name == name).ok_or_else(|| {
             let known: Vec<&str> = self.models.iter().map(|m| m.name.as_str()).collect();
-            ServiceError::invalid("model", format!("unknown model `{name}` (known: {})", known.join(", ")))
+            ServiceError::invalid(
+                "model",
+                format!("unknown model `{}` (known: {})", quoted(name), known.join(", ")),
+            )
         })
     }
 
     /// The metrics registry's text exposition (Prometheus format), with the gauges read now.
     pub fn metrics_text(&self) -> String {
         self.metrics.encode(self.in_flight(), self.active_jobs(), self.missions.len())
+    }
+
+    /// Counts one request refused for its missing or wrong token.
+    pub fn observe_unauthenticated(&self) {
+        self.metrics.observe_unauthenticated();
     }
 
     /// Records one finished request for the metrics.
@@ -412,20 +502,22 @@ impl Planner {
                 self.limits.max_in_flight
             ))
         })?;
-        let (tx, rx) = oneshot::channel();
-        self.pool.spawn(move || {
-            if Instant::now() < deadline {
-                let _ = tx.send(work());
-            }
-            drop(permit);
-        });
-        let expired = || ServiceError::DeadlineExceeded("the request's deadline passed".into());
-        match tokio::time::timeout_at(deadline.into(), rx).await {
-            Ok(Ok(out)) => Ok(out),
-            Ok(Err(_)) if Instant::now() >= deadline => Err(expired()),
-            Ok(Err(_)) => Err(ServiceError::Internal("a worker stopped".into())),
-            Err(_) => Err(expired()),
-        }
+        run_on(&self.pool, permit, deadline, work).await
+    }
+
+    /// [`Planner::run`] for PlanRoutes: its own pool and admission bound (`max_plans_in_flight`).
+    async fn run_plan<T: Send + 'static>(
+        &self,
+        deadline: Instant,
+        work: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        let permit = self.plan_permits.clone().try_acquire_owned().map_err(|_| {
+            ServiceError::ResourceExhausted(format!(
+                "{} PlanRoutes calls in flight, the limit (max_plans_in_flight); retry later or use a plan job",
+                self.limits.max_plans_in_flight
+            ))
+        })?;
+        run_on(&self.plan_pool, permit, deadline, work).await
     }
 
     /// The deadline of a request that arrived now with `timeout` (None: the server's default).
@@ -458,6 +550,9 @@ impl Planner {
         };
         let index = self.model_index(model, mission.as_ref().map(|m| m.model.as_str()))?;
         let snapshot = Arc::new(input.validate(&self.limits)?);
+        if let Some(mission) = &mission {
+            mission.admit(&snapshot, self.limits.max_mission_interest)?;
+        }
         let loaded = &self.models[index];
         // Shared, not cloned: a clone would copy every weight on each request.
         let kernel =
@@ -524,20 +619,101 @@ impl Planner {
             self.limits.default_plan_time,
             self.limits.max_plan_time,
         )?;
+        self.refuse_if_shutting_down()?;
         let snapshot = input.validate(&self.limits)?;
+        let reservation = self.reserve_plan_memory(&snapshot)?;
+        let cancel = self.solves.clone();
         // Leave a little of the request's time for the answer to travel back.
         let remaining = deadline.saturating_duration_since(Instant::now());
         let limit = limit.min(remaining.saturating_sub(remaining / 20));
         let (snapshot, plan) = self
-            .run(deadline, move || {
+            .run_plan(deadline, move || {
+                let _held = reservation;
                 let options = SolverOptions { seed, threads: 1, ..SolverOptions::default() };
-                routing::solve(&snapshot, horizon, &options, &Deadline::new(Some(limit)), &|_| {})
-                    .map(|p| (snapshot, p))
+                let quota = Deadline::new(Some(limit)).with_cancel(cancel);
+                routing::solve(&snapshot, horizon, &options, &quota, &|_| {}).map(|p| (snapshot, p))
             })
             .await?
             .map_err(|e| ServiceError::Internal(e.to_string()))?;
         Ok(route_plan(&snapshot, plan, started.elapsed()))
     }
+}
+
+impl Planner {
+    /// The plan memory a solve of `snapshot` needs; refuses one that alone needs more than the whole
+    /// budget (`InvalidArgument`: it can never run here).
+    pub(super) fn check_plan_memory(&self, snapshot: &Snapshot) -> Result<usize, ServiceError> {
+        let need = routing::memory_estimate(snapshot);
+        if need > self.plan_memory.limit() {
+            return Err(ServiceError::invalid(
+                "snapshot",
+                format!(
+                    "planning it needs about {} MiB (hop tables of {} waypoints), over the {} of {} MiB",
+                    mib(need),
+                    snapshot.len(),
+                    self.plan_memory.name(),
+                    mib(self.plan_memory.limit())
+                ),
+            ));
+        }
+        Ok(need)
+    }
+
+    /// Holds the plan memory a solve of `snapshot` needs, or refuses: `InvalidArgument` when it can never
+    /// fit, `ResourceExhausted` while other solves hold the budget.
+    pub(super) fn reserve_plan_memory(&self, snapshot: &Snapshot) -> Result<Reservation, ServiceError> {
+        let need = self.check_plan_memory(snapshot)?;
+        self.plan_memory.try_reserve(need).map_err(|refusal| match refusal {
+            Refusal::OverLimit | Refusal::Busy => ServiceError::ResourceExhausted(format!(
+                "other solves hold the plan memory budget ({} of {} MiB in use, this one needs {} MiB); \
+                 retry later",
+                mib(self.plan_memory.used()),
+                mib(self.plan_memory.limit()),
+                mib(need)
+            )),
+        })
+    }
+}
+
+/// Runs `work` on `pool` holding `permit`; skipped when `deadline` passed while it waited, and the caller
+/// stops waiting at the deadline.
+async fn run_on<T: Send + 'static>(
+    pool: &rayon::ThreadPool,
+    permit: tokio::sync::OwnedSemaphorePermit,
+    deadline: Instant,
+    work: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, ServiceError> {
+    let (tx, rx) = oneshot::channel();
+    pool.spawn(move || {
+        if Instant::now() < deadline {
+            let _ = tx.send(work());
+        }
+        drop(permit);
+    });
+    let expired = || ServiceError::DeadlineExceeded("the request's deadline passed".into());
+    match tokio::time::timeout_at(deadline.into(), rx).await {
+        Ok(Ok(out)) => Ok(out),
+        Ok(Err(_)) if Instant::now() >= deadline => Err(expired()),
+        Ok(Err(_)) => Err(ServiceError::Internal("a worker stopped".into())),
+        Err(_) => Err(expired()),
+    }
+}
+
+/// A pool for background work (expert solves, simulations): its threads run at the lowest scheduling
+/// priority, so that while they saturate the cores NextActions still gets a worker at once.
+fn background_pool(name: &'static str, threads: usize) -> Result<rayon::ThreadPool, ServiceError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .thread_name(move |i| format!("covplan-{name}-{i}"))
+        .start_handler(|_| {
+            // Not fatal: without it the pools still bound the work, only less strictly.
+            if let Err(e) = thread_priority::set_current_thread_priority(thread_priority::ThreadPriority::Min)
+            {
+                tracing::debug!("cannot lower a background thread's priority: {e:?}");
+            }
+        })
+        .build()
+        .map_err(|e| ServiceError::Internal(e.to_string()))
 }
 
 /// The solver's plan in the API's terms (walks keyed by robot id).

@@ -23,13 +23,44 @@ pub mod pb {
     pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("covplan_descriptor");
 }
 
+/// Every gRPC method the server answers, as `(path, metrics label)`; other paths are `unknown`.
+pub const KNOWN_RPCS: &[(&str, &str)] = &[
+    ("/covplan.v1.Planner/NextActions", "NextActions"),
+    ("/covplan.v1.Planner/PlanRoutes", "PlanRoutes"),
+    ("/covplan.v1.Planner/CreatePlanJob", "CreatePlanJob"),
+    ("/covplan.v1.Planner/GetPlanJob", "GetPlanJob"),
+    ("/covplan.v1.Planner/WatchPlanJob", "WatchPlanJob"),
+    ("/covplan.v1.Planner/CancelPlanJob", "CancelPlanJob"),
+    ("/covplan.v1.Planner/CreateMission", "CreateMission"),
+    ("/covplan.v1.Planner/GetMission", "GetMission"),
+    ("/covplan.v1.Planner/ListMissions", "ListMissions"),
+    ("/covplan.v1.Planner/DeleteMission", "DeleteMission"),
+    ("/covplan.v1.Planner/WatchMission", "WatchMission"),
+    ("/covplan.v1.Planner/ListModels", "ListModels"),
+    ("/grpc.health.v1.Health/Check", "grpc.health.v1.Health/Check"),
+    ("/grpc.health.v1.Health/Watch", "grpc.health.v1.Health/Watch"),
+    (
+        "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+        "grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+    ),
+    (
+        "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+        "grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+    ),
+];
+
 impl From<ServiceError> for Status {
     fn from(e: ServiceError) -> Self {
         let message = e.to_string();
         match e {
-            ServiceError::InvalidArgument { .. } => Status::invalid_argument(message),
+            ServiceError::InvalidArgument { .. } | ServiceError::UnsupportedMediaType(_) => {
+                Status::invalid_argument(message)
+            }
             ServiceError::NotFound(_) => Status::not_found(message),
-            ServiceError::ResourceExhausted(_) => Status::resource_exhausted(message),
+            ServiceError::AlreadyExists(_) => Status::already_exists(message),
+            ServiceError::ResourceExhausted(_) | ServiceError::TooLarge(_) => {
+                Status::resource_exhausted(message)
+            }
             ServiceError::Unauthenticated(_) => Status::unauthenticated(message),
             ServiceError::DeadlineExceeded(_) => Status::deadline_exceeded(message),
             ServiceError::Unavailable(_) => Status::unavailable(message),
@@ -289,10 +320,14 @@ impl pb::planner_server::Planner for GrpcPlanner {
 
     async fn list_missions(
         &self,
-        _request: Request<pb::ListMissionsRequest>,
+        request: Request<pb::ListMissionsRequest>,
     ) -> Result<Response<pb::ListMissionsResponse>, Status> {
-        let missions = self.planner.list_missions().into_iter().map(mission_pb).collect();
-        Ok(Response::new(pb::ListMissionsResponse { missions }))
+        let req = request.into_inner();
+        let (page, next_page_token) = self.planner.list_missions(req.page_size as usize, &req.page_token)?;
+        Ok(Response::new(pb::ListMissionsResponse {
+            missions: page.into_iter().map(mission_pb).collect(),
+            next_page_token,
+        }))
     }
 
     async fn delete_mission(
@@ -307,7 +342,9 @@ impl pb::planner_server::Planner for GrpcPlanner {
         request: Request<pb::GetMissionRequest>,
     ) -> Result<Response<Self::WatchMissionStream>, Status> {
         let rx = self.planner.watch_mission(&request.into_inner().id)?;
-        Ok(Response::new(stream_of(rx, event_pb)))
+        Ok(Response::new(Box::pin(
+            ReceiverStream::new(rx).map(|item| item.map(event_pb).map_err(Status::from)),
+        )))
     }
 
     async fn list_models(

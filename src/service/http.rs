@@ -4,14 +4,12 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use axum::body::Bytes;
 use axum::extract::{DefaultBodyLimit, Path, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use tokio_stream::StreamExt;
@@ -19,72 +17,101 @@ use tokio_stream::wrappers::ReceiverStream;
 
 use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput};
 use super::jobs::JobState;
+use super::json::{F64, JsonBody, List, Or, U32, U64, parse};
 use super::missions::{MissionEvent, MissionInfo, MissionSpec, SimulateSpec};
 use crate::core::{RobotState, WaypointState};
 
-impl IntoResponse for ServiceError {
-    fn into_response(self) -> Response {
-        let (status, code, field) = match &self {
-            ServiceError::InvalidArgument { field, .. } => {
-                (StatusCode::BAD_REQUEST, "INVALID_ARGUMENT", Some(field.clone()))
-            }
-            ServiceError::NotFound(_) => (StatusCode::NOT_FOUND, "NOT_FOUND", None),
-            ServiceError::ResourceExhausted(_) => (StatusCode::TOO_MANY_REQUESTS, "RESOURCE_EXHAUSTED", None),
-            ServiceError::Unauthenticated(_) => (StatusCode::UNAUTHORIZED, "UNAUTHENTICATED", None),
-            ServiceError::DeadlineExceeded(_) => (StatusCode::GATEWAY_TIMEOUT, "DEADLINE_EXCEEDED", None),
-            ServiceError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "UNAVAILABLE", None),
-            ServiceError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "INTERNAL", None),
-        };
-        let body = json!({ "error": { "code": code, "field": field, "message": self.to_string() } });
-        (status, Json(body)).into_response()
+/// The HTTP status, the error code and the field at fault of `e`: the one place this mapping lives.
+fn status_of(e: &ServiceError) -> (StatusCode, &'static str, Option<String>) {
+    match e {
+        ServiceError::InvalidArgument { field, .. } => {
+            (StatusCode::BAD_REQUEST, "INVALID_ARGUMENT", Some(field.clone()))
+        }
+        ServiceError::NotFound(_) => (StatusCode::NOT_FOUND, "NOT_FOUND", None),
+        ServiceError::AlreadyExists(_) => (StatusCode::CONFLICT, "ALREADY_EXISTS", None),
+        ServiceError::ResourceExhausted(_) => (StatusCode::TOO_MANY_REQUESTS, "RESOURCE_EXHAUSTED", None),
+        ServiceError::TooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "RESOURCE_EXHAUSTED", None),
+        ServiceError::UnsupportedMediaType(_) => {
+            (StatusCode::UNSUPPORTED_MEDIA_TYPE, "INVALID_ARGUMENT", Some("content-type".into()))
+        }
+        ServiceError::Unauthenticated(_) => (StatusCode::UNAUTHORIZED, "UNAUTHENTICATED", None),
+        ServiceError::DeadlineExceeded(_) => (StatusCode::GATEWAY_TIMEOUT, "DEADLINE_EXCEEDED", None),
+        ServiceError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "UNAVAILABLE", None),
+        ServiceError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "INTERNAL", None),
     }
 }
 
-/// Parses a JSON body; errors name the path of the offending field.
-fn parse<T: DeserializeOwned>(body: &Bytes) -> Result<T, ServiceError> {
-    let mut de = serde_json::Deserializer::from_slice(body);
-    serde_path_to_error::deserialize(&mut de).map_err(|e| {
-        let path = e.path().to_string();
-        ServiceError::InvalidArgument {
-            field: if path == "." { "body".into() } else { path },
-            reason: e.into_inner().to_string(),
+impl IntoResponse for ServiceError {
+    fn into_response(self) -> Response {
+        let (status, code, field) = status_of(&self);
+        let mut response = error_response(status, code, field, &self.to_string());
+        if status == StatusCode::TOO_MANY_REQUESTS {
+            // Every budget behind a 429 frees within seconds (a worker slot, a finished job's storage).
+            response.headers_mut().insert(header::RETRY_AFTER, header::HeaderValue::from_static("1"));
         }
-    })
+        response
+    }
+}
+
+/// The documented error body of `e`, as JSON (for a stream's final event).
+fn error_json(e: &ServiceError) -> Value {
+    let (_, code, field) = status_of(e);
+    json!({ "error": { "code": code, "field": field, "message": e.to_string() } })
+}
+
+/// The documented error body, `{"error": {"code", "field", "message"}}`, with `status`.
+pub(super) fn error_response(
+    status: StatusCode,
+    code: &str,
+    field: Option<String>,
+    message: &str,
+) -> Response {
+    let body = json!({ "error": { "code": code, "field": field, "message": message } });
+    (status, Json(body)).into_response()
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct WaypointJson {
-    id: u64,
-    x: f64,
-    y: f64,
     #[serde(default)]
-    interest: bool,
+    id: U64,
     #[serde(default)]
-    frontier: bool,
+    x: F64,
+    #[serde(default)]
+    y: F64,
+    #[serde(default)]
+    interest: Or<bool>,
+    #[serde(default)]
+    frontier: Or<bool>,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct EdgeJson {
-    a: u64,
-    b: u64,
+    #[serde(default)]
+    a: U64,
+    #[serde(default)]
+    b: U64,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RobotJson {
-    id: u64,
-    waypoint: u64,
+    #[serde(default)]
+    id: U64,
+    #[serde(default)]
+    waypoint: U64,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct SnapshotJson {
-    waypoints: Vec<WaypointJson>,
     #[serde(default)]
-    edges: Vec<EdgeJson>,
-    robots: Vec<RobotJson>,
+    waypoints: List<WaypointJson>,
+    #[serde(default)]
+    edges: List<EdgeJson>,
+    #[serde(default)]
+    robots: List<RobotJson>,
 }
 
 impl SnapshotJson {
@@ -92,50 +119,71 @@ impl SnapshotJson {
         SnapshotInput {
             waypoints: self
                 .waypoints
+                .0
                 .into_iter()
                 .map(|w| WaypointState {
-                    id: w.id,
-                    position: [w.x, w.y],
-                    interest: w.interest,
-                    frontier: w.frontier,
+                    id: w.id.0,
+                    position: [w.x.0, w.y.0],
+                    interest: w.interest.0,
+                    frontier: w.frontier.0,
                 })
                 .collect(),
-            edges: self.edges.into_iter().map(|e| (e.a, e.b)).collect(),
-            robots: self.robots.into_iter().map(|r| RobotState { id: r.id, waypoint: r.waypoint }).collect(),
+            edges: self.edges.0.into_iter().map(|e| (e.a.0, e.b.0)).collect(),
+            robots: self
+                .robots
+                .0
+                .into_iter()
+                .map(|r| RobotState { id: r.id.0, waypoint: r.waypoint.0 })
+                .collect(),
         }
     }
+}
+
+/// The longest list a body may hold: the largest size limit (each list is checked against its own
+/// limit after parsing).
+fn list_cap(planner: &Planner) -> usize {
+    let l = planner.limits();
+    l.max_waypoints.max(l.max_edges).max(l.max_robots)
+}
+
+/// A required message field: proto3 JSON may omit it or send `null`, and either is "missing".
+fn required(snapshot: Option<SnapshotJson>) -> Result<SnapshotInput, ServiceError> {
+    snapshot.map(SnapshotJson::input).ok_or_else(|| ServiceError::invalid("snapshot", "missing"))
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct NextActionsJson {
-    snapshot: SnapshotJson,
     #[serde(default)]
-    model: String,
+    snapshot: Option<SnapshotJson>,
     #[serde(default)]
-    mission_id: String,
+    model: Or<String>,
+    #[serde(default, alias = "missionId")]
+    mission_id: Or<String>,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct SimulateJson {
-    tick_hz: f64,
+    #[serde(default, alias = "tickHz")]
+    tick_hz: F64,
     #[serde(default)]
-    horizon: u32,
+    horizon: U32,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CreateMissionJson {
     #[serde(default)]
-    id: String,
-    snapshot: SnapshotJson,
+    id: Or<String>,
     #[serde(default)]
-    task: String,
+    snapshot: Option<SnapshotJson>,
     #[serde(default)]
-    controller: String,
+    task: Or<String>,
     #[serde(default)]
-    model: String,
+    controller: Or<String>,
+    #[serde(default)]
+    model: Or<String>,
     #[serde(default)]
     simulate: Option<SimulateJson>,
 }
@@ -236,23 +284,32 @@ struct NextActionsOut {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PlanRoutesJson {
-    snapshot: SnapshotJson,
-    horizon: u32,
     #[serde(default)]
-    time_limit_ms: u32,
+    snapshot: Option<SnapshotJson>,
     #[serde(default)]
-    seed: u64,
+    horizon: U32,
+    #[serde(default, alias = "timeLimitMs")]
+    time_limit_ms: U32,
+    #[serde(default)]
+    seed: U64,
+}
+
+impl PlanRoutesJson {
+    fn time_limit(&self) -> Option<Duration> {
+        (self.time_limit_ms.0 > 0).then(|| Duration::from_millis(u64::from(self.time_limit_ms.0)))
+    }
 }
 
 async fn next_actions(
     State(planner): State<Arc<Planner>>,
     headers: HeaderMap,
-    body: Bytes,
+    JsonBody(body): JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
-    let req: NextActionsJson = parse(&body)?;
-    let out =
-        planner.next_actions(req.snapshot.input(), Some(&req.model), Some(&req.mission_id), deadline).await?;
+    let req: NextActionsJson = parse(&body, list_cap(&planner))?;
+    let out = planner
+        .next_actions(required(req.snapshot)?, Some(&req.model.0), Some(&req.mission_id.0), deadline)
+        .await?;
     Ok(Json(NextActionsOut {
         actions: out
             .actions
@@ -278,12 +335,13 @@ async fn next_actions(
 async fn plan_routes(
     State(planner): State<Arc<Planner>>,
     headers: HeaderMap,
-    body: Bytes,
+    JsonBody(body): JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
-    let req: PlanRoutesJson = parse(&body)?;
-    let limit = (req.time_limit_ms > 0).then(|| Duration::from_millis(u64::from(req.time_limit_ms)));
-    let plan = planner.plan_routes(req.snapshot.input(), req.horizon, limit, req.seed, deadline).await?;
+    let req: PlanRoutesJson = parse(&body, list_cap(&planner))?;
+    let limit = req.time_limit();
+    let plan =
+        planner.plan_routes(required(req.snapshot)?, req.horizon.0, limit, req.seed.0, deadline).await?;
     Ok(Json(json!({
         "walks": walks_json(&plan),
         "covered": plan.covered,
@@ -294,10 +352,13 @@ async fn plan_routes(
     .into_response())
 }
 
-async fn create_plan_job(State(planner): State<Arc<Planner>>, body: Bytes) -> Result<Response, ServiceError> {
-    let req: PlanRoutesJson = parse(&body)?;
-    let limit = (req.time_limit_ms > 0).then(|| Duration::from_millis(u64::from(req.time_limit_ms)));
-    let job = planner.create_plan_job(req.snapshot.input(), req.horizon, limit, req.seed)?;
+async fn create_plan_job(
+    State(planner): State<Arc<Planner>>,
+    JsonBody(body): JsonBody,
+) -> Result<Response, ServiceError> {
+    let req: PlanRoutesJson = parse(&body, list_cap(&planner))?;
+    let limit = req.time_limit();
+    let job = planner.create_plan_job(required(req.snapshot)?, req.horizon.0, limit, req.seed.0)?;
     Ok(Json(job_json(job)).into_response())
 }
 
@@ -322,23 +383,47 @@ async fn plan_job_events(
     Ok(sse(planner.watch_plan_job(&id)?, "job", job_json))
 }
 
-async fn create_mission(State(planner): State<Arc<Planner>>, body: Bytes) -> Result<Response, ServiceError> {
-    let req: CreateMissionJson = parse(&body)?;
+async fn create_mission(
+    State(planner): State<Arc<Planner>>,
+    JsonBody(body): JsonBody,
+) -> Result<Response, ServiceError> {
+    let req: CreateMissionJson = parse(&body, list_cap(&planner))?;
     let spec = MissionSpec {
-        id: (!req.id.is_empty()).then_some(req.id),
-        snapshot: req.snapshot.input(),
-        task: req.task,
-        controller: req.controller,
-        model: req.model,
-        simulate: req.simulate.map(|s| SimulateSpec { tick_hz: s.tick_hz, horizon: s.horizon }),
+        id: (!req.id.0.is_empty()).then_some(req.id.0),
+        snapshot: required(req.snapshot)?,
+        task: req.task.0,
+        controller: req.controller.0,
+        model: req.model.0,
+        simulate: req.simulate.map(|s| SimulateSpec { tick_hz: s.tick_hz.0, horizon: s.horizon.0 }),
         repeat: false,
     };
     Ok(Json(mission_json(planner.create_mission(spec)?)).into_response())
 }
 
-async fn list_missions(State(planner): State<Arc<Planner>>) -> Response {
-    let missions: Vec<Value> = planner.list_missions().into_iter().map(mission_json).collect();
-    Json(json!({ "missions": missions })).into_response()
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ListQuery {
+    #[serde(default, alias = "pageSize")]
+    page_size: Option<String>,
+    #[serde(default, alias = "pageToken")]
+    page_token: Option<String>,
+}
+
+async fn list_missions(
+    State(planner): State<Arc<Planner>>,
+    query: Result<axum::extract::Query<ListQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ServiceError> {
+    let axum::extract::Query(query) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
+    let page_size = match query.page_size.as_deref() {
+        None | Some("") => 0,
+        Some(text) => text
+            .parse::<u32>()
+            .map_err(|_| ServiceError::invalid("page_size", "expected a whole number from 0 to 4294967295"))?
+            as usize,
+    };
+    let (page, next) = planner.list_missions(page_size, query.page_token.as_deref().unwrap_or(""))?;
+    let missions: Vec<Value> = page.into_iter().map(mission_json).collect();
+    Ok(Json(json!({ "missions": missions, "next_page_token": next })).into_response())
 }
 
 async fn get_mission(
@@ -359,12 +444,29 @@ async fn mission_events(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(sse(planner.watch_mission(&id)?, "step", event_json))
+    let rx = planner.watch_mission(&id)?;
+    // A final `error` event (the documented error body) tells a watcher why the stream ends early.
+    let stream = ReceiverStream::new(rx).map(|item| match item {
+        Ok(e) => Event::default().event("step").json_data(event_json(e)),
+        Err(e) => Event::default().event("error").json_data(error_json(&e)),
+    });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
 }
 
-async fn metrics(State(planner): State<Arc<Planner>>) -> Response {
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], planner.metrics_text())
-        .into_response()
+/// OpenMetrics for scrapers that ask for it (Prometheus does), the Prometheus text format otherwise;
+/// each labelled with its own content type.
+async fn metrics(State(planner): State<Arc<Planner>>, headers: HeaderMap) -> Response {
+    use super::metrics::{OPENMETRICS_CONTENT_TYPE, PROMETHEUS_CONTENT_TYPE, prometheus_text};
+    let wants_openmetrics = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.contains("application/openmetrics-text"));
+    let text = planner.metrics_text();
+    if wants_openmetrics {
+        ([(header::CONTENT_TYPE, OPENMETRICS_CONTENT_TYPE)], text).into_response()
+    } else {
+        ([(header::CONTENT_TYPE, PROMETHEUS_CONTENT_TYPE)], prometheus_text(&text)).into_response()
+    }
 }
 
 /// The OpenAPI 3 document of the REST API (hand-written; `tests/service.rs` checks it lists every route).
@@ -420,6 +522,24 @@ pub const ROUTES: &[(&str, &str, &str)] = &[
     ("GET", "/openapi.json", ""),
 ];
 
+/// A wrong method on a known route gets the JSON error body too (axum's 405 has an empty body); the
+/// `Allow` header stays.
+async fn json_method_not_allowed(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let method = request.method().clone();
+    let response = next.run(request).await;
+    if response.status() != StatusCode::METHOD_NOT_ALLOWED
+        || response.headers().contains_key(header::CONTENT_TYPE)
+    {
+        return response;
+    }
+    let (mut parts, _) = response.into_parts();
+    let message = format!("method {} is not allowed here", super::api::bounded(method.as_str(), 32));
+    let json = error_response(StatusCode::METHOD_NOT_ALLOWED, "METHOD_NOT_ALLOWED", None, &message);
+    let (json_parts, body) = json.into_parts();
+    parts.headers.extend(json_parts.headers);
+    Response::from_parts(parts, body)
+}
+
 /// The REST router over `planner`.
 pub fn router(planner: Arc<Planner>) -> Router {
     let limit = planner.limits().max_request_bytes;
@@ -438,6 +558,7 @@ pub fn router(planner: Arc<Planner>) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }))
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::from_fn(json_method_not_allowed))
         .with_state(planner)
 }
 

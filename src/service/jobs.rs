@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, watch};
 
-use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput, route_plan};
+use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput, quoted, route_plan};
 use crate::clock::Deadline;
 use crate::routing::{self, CancelToken, SolveStatus, SolverOptions};
 
@@ -107,6 +107,10 @@ impl Job {
         f.get_or_insert_with(Instant::now);
     }
 
+    fn finished_at(&self) -> Option<Instant> {
+        *self.finished.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
     fn expired(&self, ttl: Duration) -> bool {
         let f = self.finished.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         f.is_some_and(|t| t.elapsed() >= ttl)
@@ -118,7 +122,7 @@ impl Planner {
         self.jobs
             .get(id)
             .map(|j| j.clone())
-            .ok_or_else(|| ServiceError::NotFound(format!("no plan job `{id}`")))
+            .ok_or_else(|| ServiceError::NotFound(format!("no plan job `{}`", quoted(id))))
     }
 
     /// Jobs that are queued or running.
@@ -142,15 +146,8 @@ impl Planner {
             self.limits.max_job_time,
         )?;
         let snapshot = input.validate(&self.limits)?;
-        let ttl = self.limits.job_ttl;
-        self.jobs.retain(|_, j| !j.expired(ttl));
-        if self.jobs.len() >= self.limits.max_jobs {
-            return Err(ServiceError::ResourceExhausted(format!(
-                "{} plan jobs stored, the limit; finished jobs expire after {} s",
-                self.limits.max_jobs,
-                ttl.as_secs()
-            )));
-        }
+        let need = self.check_plan_memory(&snapshot)?;
+        self.make_room_for_a_job()?;
         let id = self.new_id("job");
         let initial = JobState {
             id: id.clone(),
@@ -171,6 +168,16 @@ impl Planner {
         let planner = self.clone();
         tokio::spawn(async move {
             let Ok(slot) = planner.job_slots.clone().acquire_owned().await else { return };
+            // A job whose solve does not fit the plan memory budget now waits, queued, until it does.
+            let reservation = loop {
+                if job.cancel.is_cancelled() {
+                    return;
+                }
+                match planner.plan_memory.try_reserve(need) {
+                    Ok(r) => break r,
+                    Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+                }
+            };
             let started = job.state.send_if_modified(|s| {
                 let queued = s.status == JobStatus::Queued;
                 if queued {
@@ -214,10 +221,38 @@ impl Planner {
                     }
                 });
                 job.mark_finished();
+                drop(reservation);
                 drop(slot);
             });
         });
         Ok(initial)
+    }
+
+    /// Drops expired jobs, then, when the store is full, the finished job that ended first; refuses only
+    /// when every stored job is queued or running.
+    fn make_room_for_a_job(&self) -> Result<(), ServiceError> {
+        let ttl = self.limits.job_ttl;
+        self.jobs.retain(|_, j| !j.expired(ttl));
+        while self.jobs.len() >= self.limits.max_jobs {
+            let oldest = self
+                .jobs
+                .iter()
+                .filter_map(|j| j.finished_at().map(|t| (t, j.key().clone())))
+                .min()
+                .map(|(_, id)| id);
+            match oldest {
+                Some(id) => {
+                    self.jobs.remove(&id);
+                }
+                None => {
+                    return Err(ServiceError::ResourceExhausted(format!(
+                        "{} plan jobs queued or running, the limit; retry when one finishes",
+                        self.limits.max_jobs
+                    )));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// The job's state now.
@@ -225,10 +260,13 @@ impl Planner {
         Ok(self.job(id)?.snapshot())
     }
 
-    /// Cancels the job and waits up to a second for it to stop; returns its state then. Cancelling a
-    /// finished job changes nothing.
+    /// Cancels the job, waits up to a second for it to stop and removes it (its storage is free at once;
+    /// watchers still get its final state); returns its state then. Afterwards the job is not found.
     pub async fn cancel_plan_job(&self, id: &str) -> Result<JobState, ServiceError> {
-        let job = self.job(id)?;
+        let (_, job) = self
+            .jobs
+            .remove(id)
+            .ok_or_else(|| ServiceError::NotFound(format!("no plan job `{}`", quoted(id))))?;
         if !job.state.borrow().status.is_final() {
             job.cancel();
             let mut rx = job.state.subscribe();

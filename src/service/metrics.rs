@@ -48,6 +48,8 @@ pub struct Metrics {
     queue_depth: Gauge,
     active_jobs: Gauge,
     missions: Gauge,
+    unauthenticated: Counter,
+    sim_steps: Counter,
 }
 
 impl Default for Metrics {
@@ -75,7 +77,25 @@ impl Default for Metrics {
         registry.register("queue_depth", "Requests computing or waiting for a worker", queue_depth.clone());
         registry.register("plan_jobs_active", "Plan jobs queued or running", active_jobs.clone());
         registry.register("missions", "Missions stored", missions.clone());
-        Self { registry, requests, latency, inference, queue_depth, active_jobs, missions }
+        let unauthenticated = Counter::default();
+        registry.register(
+            "unauthenticated_requests",
+            "Requests refused for a missing or wrong bearer token (not counted in covplan_requests)",
+            unauthenticated.clone(),
+        );
+        let sim_steps = Counter::default();
+        registry.register("simulation_steps", "Steps of simulated missions started", sim_steps.clone());
+        Self {
+            registry,
+            requests,
+            latency,
+            inference,
+            queue_depth,
+            active_jobs,
+            missions,
+            unauthenticated,
+            sim_steps,
+        }
     }
 }
 
@@ -91,6 +111,16 @@ impl Metrics {
             })
             .inc();
         self.latency.get_or_create(&LatencyLabels { operation, transport }).observe(elapsed.as_secs_f64());
+    }
+
+    /// Counts one simulated mission step.
+    pub fn observe_sim_step(&self) {
+        self.sim_steps.inc();
+    }
+
+    /// Counts one request refused by authentication.
+    pub fn observe_unauthenticated(&self) {
+        self.unauthenticated.inc();
     }
 
     /// Records one forward pass of `model`.
@@ -109,5 +139,54 @@ impl Metrics {
         // Writing to a String cannot fail.
         let _ = prometheus_client::encoding::text::encode(&mut out, &self.registry);
         out
+    }
+}
+
+/// The content type of [`Metrics::encode`]'s output (OpenMetrics 1.0).
+pub const OPENMETRICS_CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+/// The content type of [`prometheus_text`]'s output (the Prometheus text format 0.0.4).
+pub const PROMETHEUS_CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
+
+/// An OpenMetrics exposition in the older Prometheus text format, for scrapers and tools that do not ask
+/// for OpenMetrics (`promtool check metrics`, curl): counter families are named by their `_total`
+/// samples, and the `# UNIT` and `# EOF` lines go.
+pub fn prometheus_text(openmetrics: &str) -> String {
+    let counters: std::collections::HashSet<&str> =
+        openmetrics.lines().filter_map(|l| l.strip_prefix("# TYPE ")?.strip_suffix(" counter")).collect();
+    let mut out = String::with_capacity(openmetrics.len());
+    for line in openmetrics.lines() {
+        if line == "# EOF" || line.starts_with("# UNIT ") {
+            continue;
+        }
+        let renamed = ["# HELP ", "# TYPE "].iter().find_map(|prefix| {
+            let rest = line.strip_prefix(prefix)?;
+            let (name, tail) = rest.split_once(' ')?;
+            counters.contains(name).then(|| format!("{prefix}{name}_total {tail}"))
+        });
+        match renamed {
+            Some(l) => out.push_str(&l),
+            None => out.push_str(line),
+        }
+        out.push('\n');
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counters_are_named_by_their_samples_in_the_prometheus_format() {
+        let m = Metrics::default();
+        m.observe_request("NextActions", "grpc", "Ok", Duration::from_millis(2));
+        let om = m.encode(1, 0, 0);
+        assert!(om.ends_with("# EOF\n"));
+        let text = prometheus_text(&om);
+        assert!(text.contains("# TYPE covplan_requests_total counter"), "{text}");
+        assert!(text.contains("# HELP covplan_requests_total "), "{text}");
+        assert!(!text.contains("# EOF") && !text.contains("# UNIT"));
+        assert!(text.contains("covplan_queue_depth 1"));
     }
 }

@@ -13,13 +13,17 @@ use std::time::{Duration, Instant};
 use tokio::sync::{broadcast, mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
-use super::api::{Planner, ServiceError, SnapshotInput};
+use super::api::{Planner, ServiceError, SnapshotInput, quoted};
+use super::budget::{Reservation, mib};
 use crate::control::{Controller, Greedy};
 use crate::core::{Scenario, Simulator, Snapshot, Task};
 use crate::gnn::GnnController;
 
 /// Controllers a simulated mission can run.
 pub const MISSION_CONTROLLERS: &[&str] = &["gnn", "greedy", "greedy-claim"];
+
+/// Missions on a `ListMissions` page when the request gives no page size.
+pub const DEFAULT_PAGE_SIZE: usize = 50;
 
 /// Steps a simulated mission runs when the request gives none.
 pub const DEFAULT_SIM_STEPS: u32 = 200;
@@ -115,16 +119,39 @@ pub struct MissionInfo {
     pub state: MissionEvent,
 }
 
+/// Bytes one tracked interest id costs (it sits in the interest set and, once visited, the visited set).
+const BYTES_PER_INTEREST: usize = 64;
+
+/// The memory a mission holds, estimated before it is created: its tracker, and for a simulated mission
+/// the graph, the simulator and the controller's workspace (the GNN's K-hop cone can span the graph).
+fn mission_bytes(snapshot: &Snapshot, interest: usize, simulated: bool, gnn: bool) -> usize {
+    let (n, e, r) = (snapshot.len(), snapshot.graph().num_edges(), snapshot.num_robots());
+    let tracker = 1024 + r * 64 + interest * BYTES_PER_INTEREST;
+    if !simulated {
+        return tracker;
+    }
+    let graph_and_sim = n * 96 + e * 32 + r * 64;
+    // Node and edge latents (16 floats), the observation graph's features and the cone's renumbering.
+    let controller = if gnn { n * 16 * 4 * 3 + e * 2 * 16 * 4 + n * 64 + e * 32 } else { n * 16 };
+    tracker + graph_and_sim + controller
+}
+
 #[derive(Debug)]
 struct Tracker {
     interest: HashSet<u64>,
     visited: HashSet<u64>,
+    /// The robots' start waypoints: visited at step 0 without reward, so never interest afterwards.
+    starts: HashSet<u64>,
+    /// The mission's share of the mission memory budget; grows as snapshots add interest waypoints.
+    memory: Reservation,
+    /// Interest ids `memory` has room for.
+    interest_room: usize,
     last: MissionEvent,
     updated: Instant,
 }
 
 impl Tracker {
-    fn new(id: &str, snapshot: &Snapshot) -> Self {
+    fn new(id: &str, snapshot: &Snapshot, memory: Reservation) -> Self {
         let robots = robot_positions(snapshot);
         let on: HashSet<u64> = robots.iter().map(|&(_, w)| w).collect();
         // As in the simulator, start waypoints count as visited at step 0 and earn nothing.
@@ -143,7 +170,25 @@ impl Tracker {
             newly_visited: Vec::new(),
             status: if interest.is_empty() { MissionStatus::Completed } else { MissionStatus::Active },
         };
-        Self { interest, visited: HashSet::new(), last, updated: Instant::now() }
+        let interest_room = interest.len();
+        Self {
+            interest,
+            visited: HashSet::new(),
+            starts: on,
+            memory,
+            interest_room,
+            last,
+            updated: Instant::now(),
+        }
+    }
+
+    /// Interest waypoints of `snap` the mission does not track yet.
+    fn new_interest(&self, snap: &Snapshot) -> usize {
+        (0..snap.len() as u32)
+            .filter(|&v| snap.is_interest(v))
+            .map(|v| snap.id(v))
+            .filter(|id| !self.interest.contains(id) && !self.starts.contains(id))
+            .count()
     }
 
     /// Applies one step: where the robots stand now and, for a fleet snapshot, the waypoints it knows.
@@ -158,7 +203,10 @@ impl Tracker {
             for v in 0..snap.len() as u32 {
                 let id = snap.id(v);
                 if snap.is_interest(v) {
-                    if !self.visited.contains(&id) {
+                    // Admission (`Mission::admit`) reserved room for these; the cap holds even if two
+                    // updates raced past it.
+                    let room = self.interest.len() < self.memory_cap();
+                    if room && !self.visited.contains(&id) && !self.starts.contains(&id) {
                         self.interest.insert(id);
                     }
                 } else if self.interest.contains(&id) && self.visited.insert(id) {
@@ -192,6 +240,23 @@ impl Tracker {
         };
         self.updated = Instant::now();
         self.last.clone()
+    }
+}
+
+impl Tracker {
+    /// Interest ids the reservation has room for.
+    fn memory_cap(&self) -> usize {
+        self.interest_room
+    }
+
+    /// Starts the episode over from `snapshot`, keeping the mission's reservation.
+    fn restart(&mut self, snapshot: &Snapshot) {
+        let id = self.last.mission_id.clone();
+        let empty = self.memory.empty();
+        let memory = std::mem::replace(&mut self.memory, empty);
+        let room = self.interest_room;
+        *self = Self::new(&id, snapshot, memory);
+        self.interest_room = self.interest_room.max(room);
     }
 }
 
@@ -230,9 +295,70 @@ impl Mission {
         }
     }
 
+    /// The list view: the state without robot positions and the step's new visits, so that a page of
+    /// large missions stays small.
+    fn summary(&self) -> MissionInfo {
+        let state = {
+            let t = self.lock();
+            let l = &t.last;
+            MissionEvent {
+                mission_id: l.mission_id.clone(),
+                step: l.step,
+                visited: l.visited,
+                remaining: l.remaining,
+                coverage: l.coverage,
+                robots: Vec::new(),
+                newly_visited: Vec::new(),
+                status: l.status,
+            }
+        };
+        MissionInfo {
+            id: self.id.clone(),
+            task: self.task.name().to_string(),
+            controller: self.controller.clone(),
+            model: self.model.clone(),
+            simulated: self.simulated,
+            state,
+        }
+    }
+
     fn publish(&self, event: MissionEvent) {
         // No watcher is not an error.
         let _ = self.events.send(event);
+    }
+
+    /// Checks, before a NextActions call computes anything, that `snapshot` may update this mission: the
+    /// interest waypoints it adds fit the per-mission cap and the mission memory budget (which it then
+    /// holds). A refusal changes nothing.
+    pub(super) fn admit(&self, snapshot: &Snapshot, max_interest: usize) -> Result<(), ServiceError> {
+        let mut t = self.lock();
+        let new = t.new_interest(snapshot);
+        if new == 0 {
+            return Ok(());
+        }
+        let total = t.interest.len() + new;
+        if total > max_interest {
+            return Err(ServiceError::invalid(
+                "snapshot.waypoints",
+                format!(
+                    "{new} new interest waypoints would make mission `{}` track {total}, over the \
+                     max_mission_interest of {max_interest}",
+                    self.id
+                ),
+            ));
+        }
+        let room = t.memory_cap().saturating_sub(t.interest.len());
+        let more = new.saturating_sub(room);
+        if more > 0 {
+            t.memory.grow(more * BYTES_PER_INTEREST).map_err(|_| {
+                ServiceError::ResourceExhausted(
+                    "the mission memory budget (max_mission_memory) is spent; delete missions or retry later"
+                        .into(),
+                )
+            })?;
+            t.interest_room += more;
+        }
+        Ok(())
     }
 
     /// A NextActions call for this mission succeeded on `snapshot`.
@@ -302,7 +428,7 @@ impl Planner {
         self.missions
             .get(id)
             .map(|m| m.clone())
-            .ok_or_else(|| ServiceError::NotFound(format!("no mission `{id}`")))
+            .ok_or_else(|| ServiceError::NotFound(format!("no mission `{}`", quoted(id))))
     }
 
     fn expire_missions(&self) {
@@ -368,12 +494,36 @@ impl Planner {
             }
         };
         let snapshot = Arc::new(spec.snapshot.validate(&self.limits)?);
+        let mut on_robot = vec![false; snapshot.len()];
+        for &w in snapshot.robot_waypoints() {
+            on_robot[w as usize] = true;
+        }
+        let interest: Vec<u32> = (0..snapshot.len() as u32)
+            .filter(|&v| snapshot.is_interest(v) && !on_robot[v as usize])
+            .collect();
+        if interest.len() > self.limits.max_mission_interest {
+            return Err(ServiceError::invalid(
+                "snapshot.waypoints",
+                format!(
+                    "{} interest waypoints, over the max_mission_interest of {}",
+                    interest.len(),
+                    self.limits.max_mission_interest
+                ),
+            ));
+        }
+        let need = mission_bytes(&snapshot, interest.len(), sim_steps.is_some(), controller == "gnn");
+        let memory = self.mission_memory.try_reserve(need).map_err(|_| {
+            ServiceError::ResourceExhausted(format!(
+                "this mission needs about {} MiB; the mission memory budget (max_mission_memory, {} MiB) has \
+                 {} MiB left: delete missions or retry later",
+                mib(need),
+                mib(self.mission_memory.limit()),
+                mib(self.mission_memory.limit().saturating_sub(self.mission_memory.used()))
+            ))
+        })?;
         let sim = match sim_steps {
             None => None,
             Some((steps, _)) => {
-                let interest: Vec<u32> = (0..snapshot.len() as u32)
-                    .filter(|&v| snapshot.is_interest(v) && !snapshot.robot_waypoints().contains(&v))
-                    .collect();
                 let scenario = Scenario::new(
                     "mission".into(),
                     "service".into(),
@@ -417,13 +567,13 @@ impl Planner {
             model,
             simulated: sim.is_some(),
             repeat: spec.repeat && sim.is_some(),
-            tracker: Mutex::new(Tracker::new(&id, &snapshot)),
+            tracker: Mutex::new(Tracker::new(&id, &snapshot, memory)),
             events: broadcast::channel(64).0,
             stop: self.shutdown.child_token(),
         });
         match self.missions.entry(id.clone()) {
             dashmap::Entry::Occupied(_) => {
-                return Err(ServiceError::invalid("id", format!("a mission `{id}` already exists")));
+                return Err(ServiceError::AlreadyExists(format!("a mission `{id}` already exists")));
             }
             dashmap::Entry::Vacant(v) => {
                 v.insert(mission.clone());
@@ -440,18 +590,51 @@ impl Planner {
         Ok(self.mission(id)?.info())
     }
 
-    /// Every mission, by id.
-    pub fn list_missions(&self) -> Vec<MissionInfo> {
+    /// One page of missions by id, without robot positions (see [`Planner::get_mission`] for those):
+    /// at most `page_size` of them (0: [`DEFAULT_PAGE_SIZE`]; larger than `max_page_size`: that), after
+    /// the mission `page_token` names (empty: from the first). Returns the page and the next page's
+    /// token, empty after the last page.
+    pub fn list_missions(
+        &self,
+        page_size: usize,
+        page_token: &str,
+    ) -> Result<(Vec<MissionInfo>, String), ServiceError> {
+        let after = match page_token {
+            "" => None,
+            token => {
+                let id = token.strip_prefix("after:").filter(|id| check_id(id).is_ok()).ok_or_else(|| {
+                    ServiceError::invalid("page_token", "not a token from an earlier ListMissions page")
+                })?;
+                Some(id)
+            }
+        };
+        let size =
+            if page_size == 0 { DEFAULT_PAGE_SIZE } else { page_size }.min(self.limits.max_page_size).max(1);
         self.expire_missions();
-        let mut all: Vec<MissionInfo> = self.missions.iter().map(|m| m.info()).collect();
-        all.sort_by(|a, b| a.id.cmp(&b.id));
-        all
+        let mut ids: Vec<String> = self
+            .missions
+            .iter()
+            .map(|m| m.key().clone())
+            .filter(|id| after.is_none_or(|a| id.as_str() > a))
+            .collect();
+        ids.sort_unstable();
+        let more = ids.len() > size;
+        ids.truncate(size);
+        let page: Vec<MissionInfo> =
+            ids.iter().filter_map(|id| self.missions.get(id).map(|m| m.summary())).collect();
+        let next = match (more, ids.last()) {
+            (true, Some(last)) => format!("after:{last}"),
+            _ => String::new(),
+        };
+        Ok((page, next))
     }
 
     /// Removes the mission, stops its simulation and ends its watchers' streams with a `deleted` event.
     pub fn delete_mission(&self, id: &str) -> Result<MissionInfo, ServiceError> {
-        let (_, mission) =
-            self.missions.remove(id).ok_or_else(|| ServiceError::NotFound(format!("no mission `{id}`")))?;
+        let (_, mission) = self
+            .missions
+            .remove(id)
+            .ok_or_else(|| ServiceError::NotFound(format!("no mission `{}`", quoted(id))))?;
         mission.stop.cancel();
         let event = {
             let mut t = mission.lock();
@@ -465,7 +648,11 @@ impl Planner {
 
     /// The mission's state now, then one event per step, until it completes, fails or is deleted, or
     /// the server shuts down.
-    pub fn watch_mission(&self, id: &str) -> Result<mpsc::Receiver<MissionEvent>, ServiceError> {
+    /// When the server shuts down, the last item is `Unavailable`, so clients know to reconnect elsewhere.
+    pub fn watch_mission(
+        &self,
+        id: &str,
+    ) -> Result<mpsc::Receiver<Result<MissionEvent, ServiceError>>, ServiceError> {
         let mission = self.mission(id)?;
         // Subscribe before reading the state, so no step falls between the two.
         let mut events = mission.events.subscribe();
@@ -475,13 +662,17 @@ impl Planner {
         tokio::spawn(async move {
             let mut last_step = first.step;
             let mut last_status = first.status;
-            if tx.send(first).await.is_err() {
+            if tx.send(Ok(first)).await.is_err() {
                 return;
             }
             loop {
                 let event = tokio::select! {
                     e = events.recv() => e,
-                    () = shutdown.cancelled() => break,
+                    () = shutdown.cancelled() => {
+                        let why = "the server is shutting down; reconnect to another replica or retry later";
+                        let _ = tx.send(Err(ServiceError::Unavailable(why.into()))).await;
+                        break;
+                    }
                     () = tx.closed() => break,
                 };
                 match event {
@@ -497,7 +688,7 @@ impl Planner {
                         last_status = e.status;
                         let end = matches!(e.status, MissionStatus::Deleted | MissionStatus::Failed)
                             || (e.status == MissionStatus::Completed && !mission.repeat);
-                        if tx.send(e).await.is_err() || end {
+                        if tx.send(Ok(e)).await.is_err() || end {
                             break;
                         }
                     }
@@ -521,10 +712,11 @@ async fn simulate(planner: Arc<Planner>, mission: Arc<Mission>, state: SimState,
         }
         let (tx, rx) = oneshot::channel();
         let st = state.clone();
-        planner.pool.spawn(move || {
+        planner.sim_pool.spawn(move || {
             let mut s = st.lock().unwrap_or_else(PoisonError::into_inner);
             let _ = tx.send(s.step());
         });
+        planner.metrics.observe_sim_step();
         let outcome = match rx.await {
             Ok(o) => o,
             Err(_) => Err("a worker stopped".to_string()),
@@ -551,15 +743,17 @@ async fn simulate(planner: Arc<Planner>, mission: Arc<Mission>, state: SimState,
                     () = mission.stop.cancelled() => return,
                 }
                 let st = state.clone();
-                let restarted = tokio::task::spawn_blocking(move || {
+                let (tx, rx) = oneshot::channel();
+                planner.sim_pool.spawn(move || {
                     let mut s = st.lock().unwrap_or_else(PoisonError::into_inner);
-                    s.restart().map(|()| s.initial.clone())
-                })
-                .await;
-                let Ok(Ok(initial)) = restarted else { return };
-                let fresh = Tracker::new(&mission.id, &initial);
-                let first = fresh.last.clone();
-                *mission.lock() = fresh;
+                    let _ = tx.send(s.restart().map(|()| s.initial.clone()));
+                });
+                let Ok(Ok(initial)) = rx.await else { return };
+                let first = {
+                    let mut t = mission.lock();
+                    t.restart(&initial);
+                    t.last.clone()
+                };
                 mission.publish(first);
             }
             _ => return,

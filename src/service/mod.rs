@@ -2,11 +2,15 @@
 //! layers over one internal API ([`api::Planner`]), with bearer authentication and metrics around both.
 
 pub mod api;
+pub mod budget;
+mod conn;
 pub mod grpc;
 pub mod http;
 pub mod jobs;
+mod json;
 pub mod metrics;
 pub mod missions;
+mod wire;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -18,6 +22,7 @@ use axum::response::{IntoResponse, Response};
 use tokio::net::TcpListener;
 
 pub use api::{Limits, Planner, ServiceError, SnapshotInput};
+pub use conn::ConnectionLimits;
 use grpc::pb::planner_server::PlannerServer;
 use grpc::{GrpcPlanner, pb};
 
@@ -40,6 +45,13 @@ fn same_token(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
+/// The credentials of an `Authorization: Bearer <token>` header; the scheme name is case-insensitive
+/// (RFC 7235, section 2.1).
+fn bearer_credentials(value: &str) -> Option<&str> {
+    let (scheme, credentials) = value.trim_start().split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then_some(credentials)
+}
+
 #[derive(Clone)]
 struct Guard {
     planner: Arc<Planner>,
@@ -55,10 +67,11 @@ async fn authenticate(State(guard): State<Guard>, request: Request, next: Next) 
         .headers()
         .get(axum::http::header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "));
+        .and_then(bearer_credentials);
     match presented {
         Some(p) if same_token(p.trim().as_bytes(), token.as_bytes()) => next.run(request).await,
         _ => {
+            guard.planner.observe_unauthenticated();
             let why =
                 if presented.is_some() { "the bearer token is wrong" } else { "a bearer token is required" };
             let error = ServiceError::Unauthenticated(why.into());
@@ -71,17 +84,50 @@ async fn authenticate(State(guard): State<Guard>, request: Request, next: Next) 
     }
 }
 
-/// Counts every request with its latency, by operation (the RPC name or the REST route) and status.
-async fn record(State(guard): State<Guard>, request: Request, next: Next) -> Response {
+/// The operation label of a request: the RPC of a known gRPC service, or the method and route of a known
+/// REST route; anything else is `unknown`, so that clients cannot grow the label set.
+fn operation_of(request: &Request, grpc: bool) -> String {
+    if grpc {
+        let path = request.uri().path();
+        return match grpc::KNOWN_RPCS.iter().find(|(p, _)| *p == path) {
+            Some((_, name)) => (*name).to_string(),
+            None => "unknown".into(),
+        };
+    }
+    let known_method = matches!(
+        *request.method(),
+        axum::http::Method::GET | axum::http::Method::POST | axum::http::Method::DELETE
+    );
+    match request.extensions().get::<MatchedPath>() {
+        Some(path) if known_method && http::ROUTES.iter().any(|(_, p, _)| *p == path.as_str()) => {
+            format!("{} {}", request.method(), path.as_str())
+        }
+        _ => "unknown".into(),
+    }
+}
+
+/// The request's id: the client's `x-request-id` when it is short and printable, else a fresh one.
+fn request_id(request: &Request, planner: &Planner) -> String {
+    request
+        .headers()
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| !v.is_empty() && v.len() <= 128 && v.bytes().all(|b| b.is_ascii_graphic()))
+        .map_or_else(|| planner.new_id("req"), str::to_string)
+}
+
+/// Counts every authenticated request with its latency, by operation and status, and logs one line per
+/// request with its id (returned as `x-request-id`).
+async fn record(State(guard): State<Guard>, mut request: Request, next: Next) -> Response {
     let started = Instant::now();
     let grpc = is_grpc(&request);
-    let operation = if grpc {
-        request.uri().path().rsplit('/').next().unwrap_or("").to_string()
-    } else {
-        let path = request.extensions().get::<MatchedPath>().map_or("unmatched", MatchedPath::as_str);
-        format!("{} {path}", request.method())
-    };
-    let response = next.run(request).await;
+    let operation = operation_of(&request, grpc);
+    let id = request_id(&request, &guard.planner);
+    let id_value = axum::http::HeaderValue::from_str(&id).ok();
+    if let Some(v) = &id_value {
+        request.headers_mut().insert("x-request-id", v.clone());
+    }
+    let mut response = next.run(request).await;
     let code = if grpc {
         // A failed unary call answers trailers-only, with the status in the headers; otherwise the
         // status travels in the trailers after the body, and the call started well.
@@ -90,8 +136,29 @@ async fn record(State(guard): State<Guard>, request: Request, next: Next) -> Res
     } else {
         response.status().as_u16().to_string()
     };
-    guard.planner.observe_request(&operation, if grpc { "grpc" } else { "http" }, &code, started.elapsed());
+    let elapsed = started.elapsed();
+    guard.planner.observe_request(&operation, if grpc { "grpc" } else { "http" }, &code, elapsed);
+    tracing::info!(
+        request_id = %id,
+        operation = %operation,
+        transport = if grpc { "grpc" } else { "http" },
+        status = %code,
+        duration_ms = elapsed.as_secs_f64() * 1e3,
+        "request"
+    );
+    if let Some(v) = id_value {
+        response.headers_mut().insert("x-request-id", v);
+    }
     response
+}
+
+/// Unknown paths: gRPC's `UNIMPLEMENTED` for gRPC requests, the JSON 404 for everything else.
+async fn not_found(request: Request) -> Response {
+    if is_grpc(&request) {
+        return tonic::Status::unimplemented("no such gRPC method").into_http::<axum::body::Body>();
+    }
+    let message = format!("no route {}", api::bounded(request.uri().path(), 128));
+    http::error_response(axum::http::StatusCode::NOT_FOUND, "NOT_FOUND", None, &message)
 }
 
 /// The whole router: the gRPC services (routed by their `/package.Service/` paths) and the REST routes,
@@ -99,7 +166,7 @@ async fn record(State(guard): State<Guard>, request: Request, next: Next) -> Res
 /// (and the server as a whole) SERVING while the planner runs (it exists only once its models are
 /// loaded) and NOT_SERVING once it shuts down.
 pub async fn router(planner: Arc<Planner>, auth_token: Option<String>) -> Result<axum::Router, ServiceError> {
-    let max = planner.limits().max_request_bytes;
+    let max = wire::max_message_bytes(planner.limits());
     let grpc = PlannerServer::new(GrpcPlanner::new(planner.clone()))
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
@@ -111,58 +178,65 @@ pub async fn router(planner: Arc<Planner>, auth_token: Option<String>) -> Result
         reporter.set_not_serving::<PlannerServer<GrpcPlanner>>().await;
         reporter.set_service_status("", tonic_health::ServingStatus::NotServing).await;
     });
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| ServiceError::Internal(format!("reflection: {e}")))?;
-    let grpc_routes = tonic::service::Routes::new(grpc).add_service(health).add_service(reflection);
+    // v1 for current tools, v1alpha for those a user can still install (grpcurl 1.8, grpcio-reflection).
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 =
+        reflection().build_v1().map_err(|e| ServiceError::Internal(format!("reflection: {e}")))?;
+    let reflection_v1alpha =
+        reflection().build_v1alpha().map_err(|e| ServiceError::Internal(format!("reflection: {e}")))?;
+    let grpc_routes = tonic::service::Routes::new(grpc)
+        .add_service(health)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha);
     let guard = Guard { planner: planner.clone(), token: auth_token.map(Arc::from) };
+    let planner_for_wire = planner.clone();
+    // Metrics count only authenticated requests: `record` runs inside `authenticate`.
     Ok(grpc_routes
         .into_axum_router()
         .merge(http::router(planner))
-        .layer(middleware::from_fn_with_state(guard.clone(), authenticate))
-        .layer(middleware::from_fn_with_state(guard, record)))
+        .fallback(not_found)
+        .layer(middleware::from_fn_with_state(planner_for_wire, wire::precheck))
+        .layer(middleware::from_fn_with_state(guard.clone(), record))
+        .layer(middleware::from_fn_with_state(guard, authenticate)))
 }
 
 /// How long shutdown may take in all: after it, open streams and connections are dropped.
 pub const SHUTDOWN_GRACE: Duration = Duration::from_millis(4500);
 
-/// Serves `planner` on `listener` until `shutdown` completes; then stops accepting, cancels plan jobs
-/// (their watchers get the final event), ends event streams, finishes in-flight requests and returns,
-/// within [`SHUTDOWN_GRACE`].
+/// Serves `planner` on `listener` with the default [`ConnectionLimits`] until `shutdown` completes; see
+/// [`serve_with`].
 pub async fn serve(
     listener: TcpListener,
     planner: Arc<Planner>,
     auth_token: Option<String>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    use axum::serve::ListenerExt;
+    serve_with(listener, planner, auth_token, ConnectionLimits::default(), shutdown).await
+}
+
+/// Serves `planner` on `listener` until `shutdown` completes. Then readiness fails at once (health
+/// NOT_SERVING, `/readyz` 503), running solves stop with their best plan so far and answer, plan jobs are
+/// cancelled (their watchers get the final state), mission streams end with `UNAVAILABLE` (gRPC) or a
+/// final `error` event (SSE); after `drain_delay` the connections drain, and within `grace` it returns.
+pub async fn serve_with(
+    listener: TcpListener,
+    planner: Arc<Planner>,
+    auth_token: Option<String>,
+    limits: ConnectionLimits,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
     let app = router(planner.clone(), auth_token).await.map_err(std::io::Error::other)?;
-    // Without TCP_NODELAY a small HTTP/2 frame written after another waits for the peer's delayed ACK
-    // (up to 40 ms): measured, every NextActions answer took 44 ms at the median instead of under 1 ms.
-    let listener = listener.tap_io(|tcp| {
-        if let Err(e) = tcp.set_nodelay(true) {
-            tracing::warn!("cannot set TCP_NODELAY: {e}");
-        }
-    });
-    let (stopped_tx, stopped_rx) = tokio::sync::oneshot::channel::<()>();
+    let stopping = tokio_util::sync::CancellationToken::new();
+    let trigger = stopping.clone();
     let stopper = planner.clone();
-    let graceful = async move {
+    tokio::spawn(async move {
         shutdown.await;
         stopper.shutdown();
-        let _ = stopped_tx.send(());
-    };
-    let server = axum::serve(listener, app).with_graceful_shutdown(graceful).into_future();
-    tokio::pin!(server);
-    tokio::select! {
-        result = &mut server => result,
-        () = async {
-            let _ = stopped_rx.await;
-            tokio::time::sleep(SHUTDOWN_GRACE).await;
-        } => {
-            tracing::warn!("shutdown grace period over; dropping open connections");
-            Ok(())
-        }
-    }
+        trigger.cancel();
+    });
+    conn::serve_connections(listener, app, limits, stopping).await
 }

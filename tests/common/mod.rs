@@ -1,7 +1,10 @@
-//! Helpers shared by the integration tests: benchmark scenarios from `../shared` and lattice graphs.
+//! Helpers shared by the integration tests: benchmark scenarios from `../shared`, lattice graphs, and an
+//! in-process server (`server`).
 
 // Each test crate uses a subset of these helpers.
 #![allow(dead_code)]
+
+pub(crate) mod server;
 
 use std::path::PathBuf;
 

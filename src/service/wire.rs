@@ -1,0 +1,265 @@
+//! gRPC messages checked before they are decoded: a middleware reads the one frame of a unary call
+//! (refusing it past the size the limits imply with `RESOURCE_EXHAUSTED`), counts the snapshot's
+//! waypoints, edges and robots in the raw protobuf, and refuses over-limit or malformed messages before
+//! prost allocates anything; and the codec, so that protobuf that fails to decode is `INVALID_ARGUMENT`
+//! rather than tonic's `INTERNAL`.
+
+use std::marker::PhantomData;
+use std::sync::Arc;
+
+use axum::body::Body;
+use axum::extract::{Request, State};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use prost::Message;
+use tonic::Status;
+use tonic::codec::{BufferSettings, Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
+
+use super::api::{Limits, Planner, ServiceError};
+
+/// Protobuf bytes of one waypoint at most (tag and length, a 10-byte varint id, two doubles, two bools),
+/// one edge or one robot (tag and length, two 10-byte varints): the decode limit follows from the counts.
+const WAYPOINT_BYTES: usize = 2 + 11 + 9 + 9 + 2 + 2 + 4;
+const PAIR_BYTES: usize = 2 + 11 + 11 + 2;
+/// Room for the strings and scalars beside the snapshot (model and mission names, ids, options).
+const OTHER_BYTES: usize = 64 * 1024;
+
+/// The largest gRPC message `limits` can accept: a snapshot at every size limit, or `max_request_bytes`
+/// if smaller.
+pub(crate) fn max_message_bytes(limits: &Limits) -> usize {
+    let snapshot = limits
+        .max_waypoints
+        .saturating_mul(WAYPOINT_BYTES)
+        .saturating_add(limits.max_edges.saturating_add(limits.max_robots).saturating_mul(PAIR_BYTES));
+    snapshot.saturating_add(OTHER_BYTES).min(limits.max_request_bytes)
+}
+
+/// The snapshot's field number in each request that carries one.
+fn snapshot_field(path: &str) -> Option<u32> {
+    match path.rsplit('/').next()? {
+        "NextActions" | "PlanRoutes" | "CreatePlanJob" => Some(1),
+        "CreateMission" => Some(2),
+        _ => None,
+    }
+}
+
+/// Reads a varint at `*at`; `None` when the bytes end or it runs past 10 bytes.
+fn varint(bytes: &[u8], at: &mut usize) -> Option<u64> {
+    let mut value = 0u64;
+    for shift in (0..70).step_by(7) {
+        let b = *bytes.get(*at)?;
+        *at += 1;
+        value |= u64::from(b & 0x7f) << shift;
+        if b & 0x80 == 0 {
+            return Some(value);
+        }
+    }
+    None
+}
+
+/// The fields of one protobuf message, as `(field number, payload of a length-delimited field)`; errors
+/// on malformed wire data. Only what the counts need is returned: other fields are skipped.
+fn for_each_field<'a>(
+    bytes: &'a [u8],
+    mut f: impl FnMut(u32, Option<&'a [u8]>) -> Result<(), String>,
+) -> Result<(), String> {
+    let mut at = 0;
+    while at < bytes.len() {
+        let key = varint(bytes, &mut at).ok_or("a truncated field key")?;
+        let (field, wire) = ((key >> 3) as u32, key & 7);
+        if field == 0 {
+            return Err("field number 0".into());
+        }
+        match wire {
+            0 => {
+                varint(bytes, &mut at).ok_or("a truncated varint")?;
+                f(field, None)?;
+            }
+            1 | 5 => {
+                at += if wire == 1 { 8 } else { 4 };
+                if at > bytes.len() {
+                    return Err("a truncated fixed-width value".into());
+                }
+                f(field, None)?;
+            }
+            2 => {
+                let len = varint(bytes, &mut at).ok_or("a truncated length")?;
+                let end =
+                    usize::try_from(len).ok().and_then(|l| at.checked_add(l)).filter(|&e| e <= bytes.len());
+                let end = end.ok_or("a length past the end of the message")?;
+                f(field, Some(&bytes[at..end]))?;
+                at = end;
+            }
+            _ => return Err(format!("unsupported wire type {wire}")),
+        }
+    }
+    Ok(())
+}
+
+/// Checks the snapshot inside a request message against the size limits, without decoding it.
+fn check_request(message: &[u8], snapshot_field: u32, limits: &Limits) -> Result<(), ServiceError> {
+    let malformed = |why: String| ServiceError::invalid("message", format!("malformed protobuf: {why}"));
+    let mut snapshot = None;
+    for_each_field(message, |field, payload| {
+        if field == snapshot_field {
+            snapshot = payload;
+        }
+        Ok(())
+    })
+    .map_err(malformed)?;
+    let Some(snapshot) = snapshot else { return Ok(()) };
+    let mut counts = [0usize; 3];
+    for_each_field(snapshot, |field, _| {
+        if (1..=3).contains(&field) {
+            counts[field as usize - 1] += 1;
+        }
+        Ok(())
+    })
+    .map_err(malformed)?;
+    let limits_of = [
+        ("snapshot.waypoints", limits.max_waypoints),
+        ("snapshot.edges", limits.max_edges),
+        ("snapshot.robots", limits.max_robots),
+    ];
+    for ((field, max), n) in limits_of.into_iter().zip(counts) {
+        if n > max {
+            return Err(ServiceError::invalid(field, format!("{n} entries, the limit is {max}")));
+        }
+    }
+    Ok(())
+}
+
+/// Reads a unary request's body (at most one frame of [`max_message_bytes`]) and checks it before tonic
+/// decodes it. Streams and other services pass through unchanged.
+pub(super) async fn precheck(State(planner): State<Arc<Planner>>, request: Request, next: Next) -> Response {
+    let Some(field) = snapshot_field(request.uri().path()).filter(|_| super::is_grpc(&request)) else {
+        return next.run(request).await;
+    };
+    let limits = planner.limits();
+    let max = max_message_bytes(limits);
+    let (parts, body) = request.into_parts();
+    let refuse = |e: ServiceError| Status::from(e).into_http::<Body>().into_response();
+    // The frame header (5 bytes) plus one message; a larger body is refused before it is all read.
+    let Ok(bytes) = axum::body::to_bytes(body, max + 5).await else {
+        return refuse(ServiceError::TooLarge(format!(
+            "the message is over {max} bytes, the most the server's size limits allow"
+        )));
+    };
+    if bytes.len() >= 5 {
+        let (compressed, len) =
+            (bytes[0], u32::from_be_bytes([bytes[1], bytes[2], bytes[3], bytes[4]]) as usize);
+        if compressed == 0 {
+            if len > max {
+                return refuse(ServiceError::TooLarge(format!(
+                    "the message is {len} bytes, over {max}, the most the server's size limits allow"
+                )));
+            }
+            if let Some(Err(e)) = bytes.get(5..5 + len).map(|m| check_request(m, field, limits)) {
+                return refuse(e);
+            }
+        }
+    }
+    next.run(Request::from_parts(parts, Body::from(bytes))).await
+}
+
+/// `tonic_prost::ProstCodec` with decode failures reported as `INVALID_ARGUMENT`: the client sent bad
+/// bytes, the server did not fail.
+#[derive(Debug, Clone)]
+pub(crate) struct CheckedCodec<T, U>(PhantomData<(T, U)>);
+
+impl<T, U> Default for CheckedCodec<T, U> {
+    fn default() -> Self {
+        Self(PhantomData)
+    }
+}
+
+/// The decoder half of [`CheckedCodec`].
+#[derive(Debug)]
+pub(crate) struct CheckedDecoder<U>(PhantomData<U>);
+
+/// The encoder half of [`CheckedCodec`].
+#[derive(Debug)]
+pub(crate) struct CheckedEncoder<T>(PhantomData<T>);
+
+impl<T: Message + Send + 'static, U: Message + Default + Send + 'static> Codec for CheckedCodec<T, U> {
+    type Encode = T;
+    type Decode = U;
+    type Encoder = CheckedEncoder<T>;
+    type Decoder = CheckedDecoder<U>;
+
+    fn encoder(&mut self) -> Self::Encoder {
+        CheckedEncoder(PhantomData)
+    }
+
+    fn decoder(&mut self) -> Self::Decoder {
+        CheckedDecoder(PhantomData)
+    }
+}
+
+impl<T: Message> Encoder for CheckedEncoder<T> {
+    type Item = T;
+    type Error = Status;
+
+    fn encode(&mut self, item: T, buf: &mut EncodeBuf<'_>) -> Result<(), Status> {
+        item.encode(buf).map_err(|e| Status::internal(format!("encoding the answer: {e}")))
+    }
+
+    fn buffer_settings(&self) -> BufferSettings {
+        BufferSettings::default()
+    }
+}
+
+impl<U: Message + Default> Decoder for CheckedDecoder<U> {
+    type Item = U;
+    type Error = Status;
+
+    fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
+        U::decode(buf)
+            .map(Some)
+            .map_err(|e| Status::invalid_argument(format!("invalid message: malformed protobuf: {e}")))
+    }
+
+    fn buffer_settings(&self) -> BufferSettings {
+        BufferSettings::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::grpc::pb;
+
+    #[test]
+    fn counts_come_from_the_raw_bytes_and_malformed_bytes_are_refused() {
+        let limits = Limits { max_waypoints: 3, ..Limits::default() };
+        let snapshot = |n: u64| pb::Snapshot {
+            waypoints: (0..n).map(|id| pb::Waypoint { id, ..Default::default() }).collect(),
+            edges: vec![pb::Edge { a: 0, b: 1 }],
+            robots: vec![pb::Robot { id: 7, waypoint: 0 }],
+        };
+        let ok =
+            pb::NextActionsRequest { snapshot: Some(snapshot(3)), model: "m".into(), ..Default::default() };
+        check_request(&ok.encode_to_vec(), 1, &limits).unwrap();
+        let over = pb::NextActionsRequest { snapshot: Some(snapshot(4)), ..Default::default() };
+        let e = check_request(&over.encode_to_vec(), 1, &limits).unwrap_err();
+        assert!(
+            matches!(&e, ServiceError::InvalidArgument { field, .. } if field == "snapshot.waypoints"),
+            "{e}"
+        );
+        let mission =
+            pb::CreateMissionRequest { id: "x".into(), snapshot: Some(snapshot(4)), ..Default::default() };
+        assert!(check_request(&mission.encode_to_vec(), 2, &limits).is_err());
+        let mut cut = ok.encode_to_vec();
+        cut.truncate(cut.len() - 1);
+        assert!(check_request(&cut, 1, &limits).is_err());
+        assert!(check_request(&[0x0f], 1, &limits).is_err());
+    }
+
+    #[test]
+    fn the_decode_limit_follows_the_size_limits() {
+        let small = Limits { max_waypoints: 10, max_edges: 10, max_robots: 1, ..Limits::default() };
+        assert!(max_message_bytes(&small) < 128 * 1024);
+        let default = Limits::default();
+        assert!(max_message_bytes(&default) <= default.max_request_bytes);
+    }
+}
