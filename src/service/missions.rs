@@ -437,6 +437,8 @@ impl Planner {
             let keep = m.idle_for() < ttl;
             if !keep {
                 m.stop.cancel();
+                let mut t = m.lock();
+                t.memory = t.memory.empty();
             }
             keep
         });
@@ -638,6 +640,8 @@ impl Planner {
         mission.stop.cancel();
         let event = {
             let mut t = mission.lock();
+            // Free its share of the budget now, not when the last watcher or the simulation lets go.
+            t.memory = t.memory.empty();
             t.last.status = MissionStatus::Deleted;
             t.last.newly_visited.clear();
             t.last.clone()
