@@ -365,6 +365,19 @@ fn serve_runs_from_a_config_file_with_a_token_and_the_demo_and_stops_on_sigterm(
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     assert!(ready, "never ready");
+    // The container's probe finds the port the server was given: from COVPLAN_ADDR (an unspecified IP is
+    // probed on loopback) or from the config file, without COVPLAN_HEALTHCHECK_ADDR.
+    let port = addr.rsplit(':').next().unwrap();
+    let probe = |envs: &[(&str, String)], args: &[&str]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_covplan"));
+        cmd.arg("healthcheck").args(args).env_remove("COVPLAN_HEALTHCHECK_ADDR").env_remove("COVPLAN_CONFIG");
+        for (k, v) in envs {
+            cmd.env(k, v);
+        }
+        cmd.output().unwrap().status.success()
+    };
+    assert!(probe(&[("COVPLAN_ADDR", format!("0.0.0.0:{port}"))], &[]));
+    assert!(probe(&[("COVPLAN_CONFIG", config.display().to_string())], &[]));
     assert_eq!(http_get(&addr, "/v1/missions/demo", None).0, 401);
     let (code, body) = http_get(&addr, "/v1/missions/demo", Some(token));
     assert_eq!(code, 200, "{body}");
@@ -384,4 +397,13 @@ fn serve_runs_from_a_config_file_with_a_token_and_the_demo_and_stops_on_sigterm(
     std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut logs).unwrap();
     let first: Value = serde_json::from_str(logs.lines().next().unwrap()).expect("JSON log lines");
     assert!(first["fields"]["message"].as_str().unwrap().contains("serving"), "{first}");
+    // One line per authenticated request, with its id, operation, status and duration.
+    let request = logs
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .find(|l| l["fields"]["operation"] == "GET /v1/missions/{id}")
+        .expect("a request log line");
+    assert_eq!(request["fields"]["status"], "200", "{request}");
+    assert!(request["fields"]["request_id"].as_str().unwrap().starts_with("req-"), "{request}");
+    assert!(request["fields"]["duration_ms"].as_f64().is_some(), "{request}");
 }

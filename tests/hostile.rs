@@ -109,6 +109,15 @@ fn len_field(field: u8, payload: &[u8]) -> Vec<u8> {
     out
 }
 
+/// Waits until `n` PlanRoutes calls are in flight on the server.
+async fn wait_for_plans(planner: &covplan::service::Planner, n: usize) {
+    let started = Instant::now();
+    while planner.plans_in_flight() < n {
+        assert!(started.elapsed() < Duration::from_secs(30), "{n} solves never started");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
 async fn ready(addr: std::net::SocketAddr) -> u16 {
     reqwest::get(format!("http://{addr}/readyz")).await.unwrap().status().as_u16()
 }
@@ -170,7 +179,7 @@ async fn concurrent_solves_share_one_plan_memory_budget() {
             })
             .await
     });
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    wait_for_plans(&server.planner, 1).await;
     let http = reqwest::Client::new();
     let second = http
         .post(format!("http://{}/v1/plans", server.addr))
@@ -536,7 +545,7 @@ async fn shutdown_answers_running_solves_fails_readiness_first_and_ends_streams_
     let mut sse = http.get(format!("{base}/v1/missions/watched/events")).send().await.unwrap();
     // A keep-alive connection opened before the signal.
     assert_eq!(http.get(format!("{base}/readyz")).send().await.unwrap().status(), 200);
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    wait_for_plans(&server.planner, 2).await;
 
     let mut server = server;
     let started = Instant::now();

@@ -279,7 +279,11 @@ async fn plan_routes_and_the_in_flight_bound() {
         })
         .await
     });
-    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let waiting = Instant::now();
+    while server.planner.plans_in_flight() == 0 {
+        assert!(waiting.elapsed() < Duration::from_secs(20), "the long solve never started");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     let status = client
         .plan_routes(pb::PlanRoutesRequest {
             snapshot: Some(snapshot.clone()),
@@ -626,14 +630,20 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
     let base = format!("http://{}", server.addr);
     let snapshot = pb_snapshot(&sub_map(5));
     // A deadline that has passed when a worker picks the request up: DEADLINE_EXCEEDED, no answer.
-    let late = http
+    let input = covplan::service::SnapshotInput::from(
+        &Simulator::new(&sub_map(5), Task::Coverage).unwrap().snapshot(),
+    );
+    let late = server.planner.next_actions(input, None, None, Instant::now()).await.unwrap_err();
+    assert!(matches!(late, covplan::service::ServiceError::DeadlineExceeded(_)), "{late}");
+    // REST deadlines are 100 ms to an hour: shorter ones would fail on scheduling noise alone.
+    let short = http
         .post(format!("{base}/v1/next-actions"))
         .header("x-timeout-ms", "0")
         .json(&json!({ "snapshot": json_snapshot(&snapshot) }))
         .send()
         .await
         .unwrap();
-    assert_eq!(late.status(), 504);
+    assert_eq!(short.status(), 400);
     let bad = http
         .post(format!("{base}/v1/next-actions"))
         .header("x-timeout-ms", "soon")
@@ -666,7 +676,7 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
     let text = http.get(format!("{base}/metrics")).send().await.unwrap().text().await.unwrap();
     for needle in [
         "covplan_requests_total{operation=\"NextActions\",transport=\"grpc\",code=\"Ok\"} 1",
-        "covplan_requests_total{operation=\"POST /v1/next-actions\",transport=\"http\",code=\"504\"} 1",
+        "covplan_requests_total{operation=\"POST /v1/next-actions\",transport=\"http\",code=\"400\"} 2",
         "covplan_request_duration_seconds_bucket{",
         "covplan_inference_duration_seconds_count{model=\"coverage-nl19\"}",
         "covplan_queue_depth",

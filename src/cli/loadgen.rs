@@ -36,6 +36,51 @@ pub(crate) struct LoadgenCmd {
     /// A file holding the server's bearer token (when it runs with --auth-token-file).
     #[arg(long, env = "COVPLAN_AUTH_TOKEN_FILE")]
     auth_token_file: Option<PathBuf>,
+    /// The starvation benchmark: measure NextActions idle, then again while PlanRoutes calls (a 150 x 150
+    /// grid, 200 robots, 15 s each), plan jobs and simulated missions (100 steps/s) keep their own pools
+    /// saturated; prints both p99s and their ratio.
+    #[arg(long)]
+    saturate: bool,
+    /// Simulated missions the starvation benchmark starts.
+    #[arg(long, default_value_t = 40)]
+    missions: usize,
+}
+
+/// Latencies of the answered calls, and the errors.
+type Measured = (Vec<Duration>, u64);
+
+/// Percentile `p` of sorted latencies, in ms.
+fn percentile(sorted: &[Duration], p: f64) -> f64 {
+    sorted
+        .get(((sorted.len() as f64 * p).ceil() as usize).saturating_sub(1))
+        .map_or(0.0, |d| d.as_secs_f64() * 1e3)
+}
+
+/// A `side x side` lattice of interest waypoints with `robots` robots spread over it: the expert's
+/// worst case for memory and time at a size the service accepts.
+fn grid_snapshot(side: u64, robots: u64) -> pb::Snapshot {
+    let id = |x: u64, y: u64| y * side + x;
+    let mut s = pb::Snapshot::default();
+    for y in 0..side {
+        for x in 0..side {
+            s.waypoints.push(pb::Waypoint {
+                id: id(x, y),
+                x: x as f64,
+                y: y as f64,
+                interest: true,
+                frontier: false,
+            });
+            if x + 1 < side {
+                s.edges.push(pb::Edge { a: id(x, y), b: id(x + 1, y) });
+            }
+            if y + 1 < side {
+                s.edges.push(pb::Edge { a: id(x, y), b: id(x, y + 1) });
+            }
+        }
+    }
+    let n = side * side;
+    s.robots = (0..robots).map(|r| pb::Robot { id: r, waypoint: r * n / robots }).collect();
+    s
 }
 
 /// Resident memory of `pid` in KiB, from `/proc/PID/status`.
@@ -76,41 +121,13 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
                 .with_context(|| format!("cannot connect to {}", cmd.target))?;
             channels.push(channel);
         }
-        let deadline = Instant::now() + Duration::from_secs(cmd.seconds);
-        let per_task_gap = (cmd.rate > 0).then(|| Duration::from_secs_f64(cmd.concurrency as f64 / cmd.rate as f64));
-        let mut tasks = Vec::new();
-        for t in 0..cmd.concurrency.max(1) {
-            let mut client = PlannerClient::new(channels[t % channels.len()].clone())
-                .max_decoding_message_size(64 << 20)
-                .max_encoding_message_size(64 << 20);
-            let request = pb::NextActionsRequest { snapshot: Some(snapshot.clone()), ..Default::default() };
-            let auth = auth.clone();
-            tasks.push(tokio::spawn(async move {
-                let (mut latencies, mut errors) = (Vec::new(), 0u64);
-                let mut next = Instant::now();
-                while Instant::now() < deadline {
-                    if let Some(gap) = per_task_gap {
-                        tokio::time::sleep_until(next.into()).await;
-                        next += gap;
-                    }
-                    let started = Instant::now();
-                    let mut call = tonic::Request::new(request.clone());
-                    if let Some(value) = &auth {
-                        call.metadata_mut().insert("authorization", value.clone());
-                    }
-                    match client.next_actions(call).await {
-                        Ok(_) => latencies.push(started.elapsed()),
-                        Err(status) => {
-                            if errors == 0 {
-                                eprintln!("first error: {status}");
-                            }
-                            errors += 1;
-                        }
-                    }
-                }
-                (latencies, errors)
-            }));
+        let request = pb::NextActionsRequest { snapshot: Some(snapshot.clone()), ..Default::default() };
+        let load = |seconds: u64| measure(&channels, &request, auth.clone(), cmd.concurrency, cmd.rate, seconds);
+        if cmd.saturate {
+            return saturated(&cmd, &channels, &snapshot, auth.clone(), load).await;
         }
+        let deadline = Instant::now() + Duration::from_secs(cmd.seconds);
+        let tasks = load(cmd.seconds);
         let started = Instant::now();
         let sampler = cmd.server_pid.map(|pid| {
             tokio::spawn(async move {
@@ -125,17 +142,9 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
                 samples
             })
         });
-        let (mut all, mut errors) = (Vec::new(), 0u64);
-        for task in tasks {
-            let (l, e) = task.await?;
-            all.extend(l);
-            errors += e;
-        }
+        let (all, errors) = tasks.await?;
         let elapsed = started.elapsed().as_secs_f64().max(cmd.seconds as f64);
-        all.sort();
-        let pct = |p: f64| {
-            all.get(((all.len() as f64 * p).ceil() as usize).saturating_sub(1)).map_or(0.0, |d| d.as_secs_f64() * 1e3)
-        };
+        let pct = |p: f64| percentile(&all, p);
         println!(
             "{} requests in {:.1} s: {:.0} requests/s, p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms, {} errors ({} robots, {} waypoints, concurrency {})",
             all.len(),
@@ -167,4 +176,197 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+/// Starts `concurrency` tasks sending `request` for `seconds` (at `rate` per second over all, 0: as fast
+/// as answers come); resolves to the sorted latencies and the error count.
+fn measure(
+    channels: &[tonic::transport::Channel],
+    request: &pb::NextActionsRequest,
+    auth: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
+    concurrency: usize,
+    rate: u64,
+    seconds: u64,
+) -> tokio::task::JoinHandle<Measured> {
+    let deadline = Instant::now() + Duration::from_secs(seconds);
+    let per_task_gap = (rate > 0).then(|| Duration::from_secs_f64(concurrency as f64 / rate as f64));
+    let mut tasks = Vec::new();
+    for t in 0..concurrency.max(1) {
+        let mut client = PlannerClient::new(channels[t % channels.len()].clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        let request = request.clone();
+        let auth = auth.clone();
+        tasks.push(tokio::spawn(async move {
+            let (mut latencies, mut errors) = (Vec::new(), 0u64);
+            let mut next = Instant::now();
+            while Instant::now() < deadline {
+                if let Some(gap) = per_task_gap {
+                    tokio::time::sleep_until(next.into()).await;
+                    next += gap;
+                }
+                let started = Instant::now();
+                let mut call = tonic::Request::new(request.clone());
+                if let Some(value) = &auth {
+                    call.metadata_mut().insert("authorization", value.clone());
+                }
+                match client.next_actions(call).await {
+                    Ok(_) => latencies.push(started.elapsed()),
+                    Err(status) => {
+                        if errors == 0 {
+                            eprintln!("first error: {status}");
+                        }
+                        errors += 1;
+                    }
+                }
+            }
+            (latencies, errors)
+        }));
+    }
+    tokio::spawn(async move {
+        let (mut all, mut errors) = (Vec::new(), 0u64);
+        for task in tasks {
+            if let Ok((l, e)) = task.await {
+                all.extend(l);
+                errors += e;
+            }
+        }
+        all.sort();
+        (all, errors)
+    })
+}
+
+/// The starvation benchmark (see `--saturate`).
+async fn saturated(
+    cmd: &LoadgenCmd,
+    channels: &[tonic::transport::Channel],
+    snapshot: &pb::Snapshot,
+    auth: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
+    load: impl Fn(u64) -> tokio::task::JoinHandle<Measured>,
+) -> anyhow::Result<()> {
+    let report = |phase: &str, (all, errors): &Measured| {
+        println!(
+            "{phase}: {} requests, p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms, {errors} errors",
+            all.len(),
+            percentile(all, 0.5),
+            percentile(all, 0.99),
+            percentile(all, 1.0)
+        );
+    };
+    let idle = load(cmd.seconds).await?;
+    report("idle", &idle);
+    // Background work on every other pool, kept busy until the measurement ends.
+    let stop = tokio_util::sync::CancellationToken::new();
+    let mut background = Vec::new();
+    let grid = grid_snapshot(150, 200);
+    for seed in 0..2u64 {
+        let mut client = PlannerClient::new(channels[0].clone()).max_encoding_message_size(64 << 20);
+        let (grid, stop, auth) = (grid.clone(), stop.clone(), auth.clone());
+        background.push(tokio::spawn(async move {
+            let mut solves = 0u64;
+            while !stop.is_cancelled() {
+                let mut call = tonic::Request::new(pb::PlanRoutesRequest {
+                    snapshot: Some(grid.clone()),
+                    horizon: 49,
+                    time_limit_ms: 15_000,
+                    seed,
+                });
+                if let Some(v) = &auth {
+                    call.metadata_mut().insert("authorization", v.clone());
+                }
+                tokio::select! {
+                    r = client.plan_routes(call) => {
+                        if r.is_ok() { solves += 1 } else { tokio::time::sleep(Duration::from_millis(500)).await }
+                    }
+                    () = stop.cancelled() => break,
+                }
+            }
+            solves
+        }));
+    }
+    let mut client = PlannerClient::new(channels[0].clone()).max_encoding_message_size(64 << 20);
+    for seed in 0..2u64 {
+        let job = pb::CreatePlanJobRequest {
+            snapshot: Some(grid.clone()),
+            horizon: 49,
+            time_limit_ms: 600_000,
+            seed,
+        };
+        client.create_plan_job(authed(&auth, job)).await.context("creating a plan job")?;
+    }
+    let mut ids = Vec::new();
+    for m in 0..cmd.missions {
+        let mission = pb::CreateMissionRequest {
+            id: format!("starve-{m}-{}", std::process::id()),
+            snapshot: Some(snapshot.clone()),
+            simulate: Some(pb::Simulate { tick_hz: 100.0, horizon: 10_000 }),
+            ..Default::default()
+        };
+        ids.push(
+            client
+                .create_mission(authed(&auth, mission))
+                .await
+                .context("creating a mission")?
+                .into_inner()
+                .id,
+        );
+    }
+    let metrics_before = sim_steps(&cmd.target, &auth).await;
+    // Let the pools fill before measuring.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let t0 = Instant::now();
+    let busy = load(cmd.seconds).await?;
+    let steps = sim_steps(&cmd.target, &auth).await.zip(metrics_before).map(|(a, b)| a - b);
+    report("plans, jobs and simulations saturating their pools", &busy);
+    stop.cancel();
+    for id in ids {
+        let _ = client.delete_mission(authed(&auth, pb::GetMissionRequest { id })).await;
+    }
+    let mut solves = 0;
+    for b in background {
+        solves += b.await.unwrap_or(0);
+    }
+    if let Some(steps) = steps {
+        println!(
+            "background: {solves} PlanRoutes answered, {} simulation steps/s over {} missions",
+            (steps as f64 / (t0.elapsed().as_secs_f64() + 2.0)).round(),
+            cmd.missions
+        );
+    }
+    let ratio = percentile(&busy.0, 0.99) / percentile(&idle.0, 0.99).max(1e-9);
+    println!("NextActions p99 under saturation / idle p99: {ratio:.2}x");
+    Ok(())
+}
+
+/// The server's `covplan_simulation_steps_total`, from `/metrics` on the same port.
+async fn sim_steps(
+    target: &str,
+    auth: &Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
+) -> Option<u64> {
+    let authority = target.trim_start_matches("http://").trim_end_matches('/');
+    let mut stream = tokio::net::TcpStream::connect(authority).await.ok()?;
+    let header = auth
+        .as_ref()
+        .and_then(|v| v.to_str().ok())
+        .map(|v| format!("Authorization: {v}\r\n"))
+        .unwrap_or_default();
+    let ask = format!("GET /metrics HTTP/1.1\r\nHost: {authority}\r\n{header}Connection: close\r\n\r\n");
+    tokio::io::AsyncWriteExt::write_all(&mut stream, ask.as_bytes()).await.ok()?;
+    let mut body = String::new();
+    tokio::io::AsyncReadExt::read_to_string(&mut stream, &mut body).await.ok()?;
+    body.lines()
+        .find_map(|l| l.strip_prefix("covplan_simulation_steps_total ")?.trim().parse::<f64>().ok())
+        .map(|v| v as u64)
+}
+
+/// `message` as a request carrying the bearer token, if there is one.
+fn authed<T>(
+    auth: &Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
+    message: T,
+) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(message);
+    if let Some(v) = auth {
+        r.metadata_mut().insert("authorization", v.clone());
+    }
+    r
 }

@@ -62,6 +62,16 @@ pub(crate) struct ServeCmd {
     /// Missions kept at once [default: 1000].
     #[arg(long, env = "COVPLAN_MAX_MISSIONS")]
     max_missions: Option<usize>,
+    /// Memory all expert solves together may hold (PlanRoutes and running plan jobs), e.g. `4GiB`,
+    /// `512MiB` or bytes; a solve that alone needs more is refused [default: 4GiB].
+    #[arg(long, env = "COVPLAN_MAX_PLAN_MEMORY", value_parser = parse_size)]
+    max_plan_memory: Option<usize>,
+    /// Memory all stored missions together may hold (snapshots, visited sets, simulations) [default: 2GiB].
+    #[arg(long, env = "COVPLAN_MAX_MISSION_MEMORY", value_parser = parse_size)]
+    max_mission_memory: Option<usize>,
+    /// Open connections at most; more are closed at once [default: 512].
+    #[arg(long, env = "COVPLAN_MAX_CONNECTIONS")]
+    max_connections: Option<usize>,
     /// A file holding the bearer token every request except health must send (`Authorization: Bearer`).
     #[arg(long, env = "COVPLAN_AUTH_TOKEN_FILE")]
     auth_token_file: Option<PathBuf>,
@@ -92,10 +102,49 @@ struct ServeConfig {
     max_request_bytes: Option<usize>,
     request_timeout: Option<f64>,
     max_missions: Option<usize>,
+    #[serde(default, deserialize_with = "size_opt")]
+    max_plan_memory: Option<usize>,
+    #[serde(default, deserialize_with = "size_opt")]
+    max_mission_memory: Option<usize>,
+    max_connections: Option<usize>,
     auth_token_file: Option<PathBuf>,
     insecure: Option<bool>,
     demo: Option<bool>,
     log_format: Option<LogFormat>,
+}
+
+/// A byte size: a whole number of bytes, or one with a unit (`KiB`, `MiB`, `GiB`; also `K`, `M`, `G`).
+fn parse_size(text: &str) -> Result<usize, String> {
+    let text = text.trim();
+    let split = text.find(|c: char| !c.is_ascii_digit()).unwrap_or(text.len());
+    let (digits, unit) = text.split_at(split);
+    let n: usize =
+        digits.parse().map_err(|_| format!("`{text}`: expected a size such as 4GiB, 512MiB or 1048576"))?;
+    let shift = match unit.trim() {
+        "" | "B" => 0,
+        "K" | "KiB" => 10,
+        "M" | "MiB" => 20,
+        "G" | "GiB" => 30,
+        other => return Err(format!("`{text}`: unknown unit `{other}` (KiB, MiB or GiB)")),
+    };
+    n.checked_mul(1 << shift)
+        .filter(|&b| b > 0)
+        .ok_or_else(|| format!("`{text}`: must be more than 0 and fit in memory"))
+}
+
+/// A config-file size: a number of bytes or a string [`parse_size`] reads.
+fn size_opt<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<usize>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Size {
+        Bytes(usize),
+        Text(String),
+    }
+    match Option::<Size>::deserialize(d)? {
+        None => Ok(None),
+        Some(Size::Bytes(b)) => Ok(Some(b)),
+        Some(Size::Text(t)) => parse_size(&t).map(Some).map_err(serde::de::Error::custom),
+    }
 }
 
 fn read_config(path: &Path) -> anyhow::Result<ServeConfig> {
@@ -160,6 +209,11 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
             .unwrap_or(defaults.max_request_bytes),
         max_running_jobs: cmd.job_workers.or(file.job_workers).unwrap_or(defaults.max_running_jobs),
         max_missions: cmd.max_missions.or(file.max_missions).unwrap_or(defaults.max_missions),
+        max_plan_memory: cmd.max_plan_memory.or(file.max_plan_memory).unwrap_or(defaults.max_plan_memory),
+        max_mission_memory: cmd
+            .max_mission_memory
+            .or(file.max_mission_memory)
+            .unwrap_or(defaults.max_mission_memory),
         request_timeout,
         ..defaults
     };
@@ -167,6 +221,14 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
         .workers
         .or(file.workers)
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
+    let default_connections = service::ConnectionLimits::default();
+    let connections = service::ConnectionLimits {
+        max_connections: cmd
+            .max_connections
+            .or(file.max_connections)
+            .unwrap_or(default_connections.max_connections),
+        ..default_connections
+    };
     let default_model = cmd.default_model.or(file.default_model);
     let planner = Arc::new(Planner::new(default_model.as_deref(), workers, limits)?);
     let demo = cmd.demo || file.demo.unwrap_or(false);
@@ -192,7 +254,9 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
             ready_ms = started.elapsed().as_millis() as u64,
             "covplan serving gRPC and REST"
         );
-        service::serve(listener, planner, token, shutdown_signal()).await.context("server failed")?;
+        service::serve_with(listener, planner, token, connections, shutdown_signal())
+            .await
+            .context("server failed")?;
         tracing::info!("stopped");
         Ok(())
     })
@@ -224,9 +288,13 @@ async fn shutdown_signal() {
 /// Options of `covplan healthcheck`.
 #[derive(Debug, Args)]
 pub(crate) struct HealthcheckCmd {
-    /// The service's address.
-    #[arg(long, env = "COVPLAN_HEALTHCHECK_ADDR", default_value = "127.0.0.1:8080")]
-    addr: SocketAddr,
+    /// The service's address [default: the address `covplan serve` listens on, from `COVPLAN_ADDR` or
+    /// the `--config`/`COVPLAN_CONFIG` file, with an unspecified IP as loopback; else 127.0.0.1:8080].
+    #[arg(long, env = "COVPLAN_HEALTHCHECK_ADDR")]
+    addr: Option<SocketAddr>,
+    /// The server's config file, for its address.
+    #[arg(long, env = "COVPLAN_CONFIG")]
+    config: Option<PathBuf>,
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 3.0)]
     timeout: f64,
@@ -236,12 +304,13 @@ pub(crate) struct HealthcheckCmd {
 /// unless the service answers 200.
 pub(crate) fn healthcheck(cmd: HealthcheckCmd) -> anyhow::Result<()> {
     use std::io::{Read, Write};
+    let addr = probe_addr(&cmd)?;
     let timeout = Duration::from_secs_f64(cmd.timeout.clamp(0.1, 60.0));
-    let mut stream = std::net::TcpStream::connect_timeout(&cmd.addr, timeout)
-        .with_context(|| format!("cannot connect to {}", cmd.addr))?;
+    let mut stream = std::net::TcpStream::connect_timeout(&addr, timeout)
+        .with_context(|| format!("cannot connect to {addr}"))?;
     stream.set_read_timeout(Some(timeout))?;
     stream.set_write_timeout(Some(timeout))?;
-    write!(stream, "GET /readyz HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n", cmd.addr)?;
+    write!(stream, "GET /readyz HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n")?;
     let mut answer = String::new();
     stream.read_to_string(&mut answer).context("no answer from /readyz")?;
     let status = answer.lines().next().unwrap_or("");
@@ -250,4 +319,29 @@ pub(crate) fn healthcheck(cmd: HealthcheckCmd) -> anyhow::Result<()> {
     }
     println!("ready");
     Ok(())
+}
+
+/// Where the probe connects: the explicit address, else where the server was told to listen (its
+/// environment, then its config file), with an unspecified IP (`0.0.0.0`, `::`) as the loopback.
+fn probe_addr(cmd: &HealthcheckCmd) -> anyhow::Result<SocketAddr> {
+    if let Some(addr) = cmd.addr {
+        return Ok(addr);
+    }
+    let from_env = match std::env::var("COVPLAN_ADDR") {
+        Ok(text) => Some(text.parse::<SocketAddr>().with_context(|| format!("COVPLAN_ADDR={text}"))?),
+        Err(_) => None,
+    };
+    let from_file = match (&from_env, &cmd.config) {
+        (None, Some(path)) => read_config(path)?.addr,
+        _ => None,
+    };
+    let mut addr = from_env.or(from_file).unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 8080)));
+    if addr.ip().is_unspecified() {
+        addr.set_ip(if addr.is_ipv4() {
+            std::net::Ipv4Addr::LOCALHOST.into()
+        } else {
+            std::net::Ipv6Addr::LOCALHOST.into()
+        });
+    }
+    Ok(addr)
 }

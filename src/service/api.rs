@@ -483,6 +483,11 @@ impl Planner {
         (&self.models, self.default_model)
     }
 
+    /// PlanRoutes calls in flight (solving or queued for the plan pool).
+    pub fn plans_in_flight(&self) -> usize {
+        self.limits.max_plans_in_flight.max(1) - self.plan_permits.available_permits()
+    }
+
     /// Requests in flight (computing or queued for a worker).
     pub fn in_flight(&self) -> usize {
         self.limits.max_in_flight.max(1) - self.permits.available_permits()
@@ -699,17 +704,31 @@ async fn run_on<T: Send + 'static>(
     }
 }
 
-/// A pool for background work (expert solves, simulations): its threads run at the lowest scheduling
-/// priority, so that while they saturate the cores NextActions still gets a worker at once.
+/// Nice 10 on Linux (`Crossplatform(22)` maps to it): a tenth of the CPU weight of a normal thread, so a
+/// NextActions worker that wakes up preempts background work at once, while background work still gets
+/// a steady share and meets its own deadlines (at the lowest priority, nice 19, a 1 s PlanRoutes on a
+/// loaded machine missed its deadline).
+const BACKGROUND_PRIORITY: u8 = 22;
+
+/// A pool for background work (expert solves, simulations): its threads run at a low scheduling
+/// priority ([`BACKGROUND_PRIORITY`]), so that while they saturate the cores NextActions still gets a
+/// worker at once.
 fn background_pool(name: &'static str, threads: usize) -> Result<rayon::ThreadPool, ServiceError> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads.max(1))
         .thread_name(move |i| format!("covplan-{name}-{i}"))
         .start_handler(|_| {
             // Not fatal: without it the pools still bound the work, only less strictly.
-            if let Err(e) = thread_priority::set_current_thread_priority(thread_priority::ThreadPriority::Min)
-            {
-                tracing::debug!("cannot lower a background thread's priority: {e:?}");
+            let lowered = thread_priority::ThreadPriorityValue::try_from(BACKGROUND_PRIORITY)
+                .map_err(|e| format!("{e:?}"))
+                .and_then(|p| {
+                    thread_priority::set_current_thread_priority(
+                        thread_priority::ThreadPriority::Crossplatform(p),
+                    )
+                    .map_err(|e| format!("{e:?}"))
+                });
+            if let Err(e) = lowered {
+                tracing::debug!("cannot lower a background thread's priority: {e}");
             }
         })
         .build()

@@ -17,7 +17,7 @@ use tokio_stream::wrappers::ReceiverStream;
 
 use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput};
 use super::jobs::JobState;
-use super::json::{F64, JsonBody, List, Or, U32, U64, parse};
+use super::json::{F64, JsonBody, List, Obj, Or, U32, U64, parse};
 use super::missions::{MissionEvent, MissionInfo, MissionSpec, SimulateSpec};
 use crate::core::{RobotState, WaypointState};
 
@@ -107,11 +107,11 @@ struct RobotJson {
 #[serde(deny_unknown_fields)]
 struct SnapshotJson {
     #[serde(default)]
-    waypoints: List<WaypointJson>,
+    waypoints: List<Obj<WaypointJson>>,
     #[serde(default)]
-    edges: List<EdgeJson>,
+    edges: List<Obj<EdgeJson>>,
     #[serde(default)]
-    robots: List<RobotJson>,
+    robots: List<Obj<RobotJson>>,
 }
 
 impl SnapshotJson {
@@ -121,19 +121,19 @@ impl SnapshotJson {
                 .waypoints
                 .0
                 .into_iter()
-                .map(|w| WaypointState {
+                .map(|Obj(w)| WaypointState {
                     id: w.id.0,
                     position: [w.x.0, w.y.0],
                     interest: w.interest.0,
                     frontier: w.frontier.0,
                 })
                 .collect(),
-            edges: self.edges.0.into_iter().map(|e| (e.a.0, e.b.0)).collect(),
+            edges: self.edges.0.into_iter().map(|Obj(e)| (e.a.0, e.b.0)).collect(),
             robots: self
                 .robots
                 .0
                 .into_iter()
-                .map(|r| RobotState { id: r.id.0, waypoint: r.waypoint.0 })
+                .map(|Obj(r)| RobotState { id: r.id.0, waypoint: r.waypoint.0 })
                 .collect(),
         }
     }
@@ -147,15 +147,15 @@ fn list_cap(planner: &Planner) -> usize {
 }
 
 /// A required message field: proto3 JSON may omit it or send `null`, and either is "missing".
-fn required(snapshot: Option<SnapshotJson>) -> Result<SnapshotInput, ServiceError> {
-    snapshot.map(SnapshotJson::input).ok_or_else(|| ServiceError::invalid("snapshot", "missing"))
+fn required(snapshot: Option<Obj<SnapshotJson>>) -> Result<SnapshotInput, ServiceError> {
+    snapshot.map(|Obj(s)| s.input()).ok_or_else(|| ServiceError::invalid("snapshot", "missing"))
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct NextActionsJson {
     #[serde(default)]
-    snapshot: Option<SnapshotJson>,
+    snapshot: Option<Obj<SnapshotJson>>,
     #[serde(default)]
     model: Or<String>,
     #[serde(default, alias = "missionId")]
@@ -177,7 +177,7 @@ struct CreateMissionJson {
     #[serde(default)]
     id: Or<String>,
     #[serde(default)]
-    snapshot: Option<SnapshotJson>,
+    snapshot: Option<Obj<SnapshotJson>>,
     #[serde(default)]
     task: Or<String>,
     #[serde(default)]
@@ -185,20 +185,32 @@ struct CreateMissionJson {
     #[serde(default)]
     model: Or<String>,
     #[serde(default)]
-    simulate: Option<SimulateJson>,
+    simulate: Option<Obj<SimulateJson>>,
 }
+
+/// The shortest `X-Timeout-Ms`: below it a request could time out on scheduling noise alone, which a
+/// client would read as the server's failure (504).
+const MIN_TIMEOUT_MS: u64 = 100;
+
+/// The longest `X-Timeout-Ms`: an hour.
+const MAX_TIMEOUT_MS: u64 = 3_600_000;
 
 /// The request's deadline from its `X-Timeout-Ms` header (the server's default without one).
 fn deadline_of(planner: &Planner, headers: &HeaderMap) -> Result<Instant, ServiceError> {
     let Some(value) = headers.get("x-timeout-ms") else {
         return Ok(planner.deadline(None));
     };
-    let ms: u64 = value.to_str().ok().and_then(|v| v.trim().parse().ok()).ok_or_else(|| {
-        ServiceError::InvalidArgument {
-            field: "X-Timeout-Ms".into(),
-            reason: "expected a whole number of milliseconds".into(),
-        }
-    })?;
+    let ms: u64 = value
+        .to_str()
+        .ok()
+        .and_then(|v| v.trim().parse().ok())
+        .filter(|ms| (MIN_TIMEOUT_MS..=MAX_TIMEOUT_MS).contains(ms))
+        .ok_or_else(|| {
+            ServiceError::invalid(
+                "X-Timeout-Ms",
+                format!("expected a whole number of milliseconds from {MIN_TIMEOUT_MS} to {MAX_TIMEOUT_MS}"),
+            )
+        })?;
     Ok(planner.deadline(Some(Duration::from_millis(ms))))
 }
 
@@ -285,7 +297,7 @@ struct NextActionsOut {
 #[serde(deny_unknown_fields)]
 struct PlanRoutesJson {
     #[serde(default)]
-    snapshot: Option<SnapshotJson>,
+    snapshot: Option<Obj<SnapshotJson>>,
     #[serde(default)]
     horizon: U32,
     #[serde(default, alias = "timeLimitMs")]
@@ -394,7 +406,7 @@ async fn create_mission(
         task: req.task.0,
         controller: req.controller.0,
         model: req.model.0,
-        simulate: req.simulate.map(|s| SimulateSpec { tick_hz: s.tick_hz.0, horizon: s.horizon.0 }),
+        simulate: req.simulate.map(|Obj(s)| SimulateSpec { tick_hz: s.tick_hz.0, horizon: s.horizon.0 }),
         repeat: false,
     };
     Ok(Json(mission_json(planner.create_mission(spec)?)).into_response())
@@ -415,7 +427,7 @@ async fn list_missions(
 ) -> Result<Response, ServiceError> {
     let axum::extract::Query(query) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
     let page_size = match query.page_size.as_deref() {
-        None | Some("") => 0,
+        None => 0,
         Some(text) => text
             .parse::<u32>()
             .map_err(|_| ServiceError::invalid("page_size", "expected a whole number from 0 to 4294967295"))?

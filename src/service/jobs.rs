@@ -202,6 +202,10 @@ impl Planner {
                     });
                 };
                 let outcome = routing::solve(&snapshot, horizon, &options, &quota, &progress);
+                drop(reservation);
+                // Finished (evictable, expiring) before watchers hear of it, so that a client that saw the
+                // final state finds the job counted as finished.
+                job.mark_finished();
                 job.state.send_modify(|s| {
                     s.elapsed = created.elapsed();
                     match outcome {
@@ -220,8 +224,6 @@ impl Planner {
                         }
                     }
                 });
-                job.mark_finished();
-                drop(reservation);
                 drop(slot);
             });
         });

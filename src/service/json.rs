@@ -50,7 +50,7 @@ thread_local! {
     static LIST_CAP: std::cell::Cell<usize> = const { std::cell::Cell::new(usize::MAX) };
 }
 
-/// Parses a whole JSON body: trailing bytes other than whitespace are an error, no list is longer than
+/// Parses a whole JSON body, which must be an object: trailing bytes other than whitespace are an error, no list is longer than
 /// `list_cap` (so a body of empty objects cannot inflate past the size limits before validation), and
 /// errors name the path of the offending field.
 pub(super) fn parse<T: DeserializeOwned>(body: &Bytes, list_cap: usize) -> Result<T, ServiceError> {
@@ -62,14 +62,14 @@ pub(super) fn parse<T: DeserializeOwned>(body: &Bytes, list_cap: usize) -> Resul
     }
     let _reset = Reset(LIST_CAP.with(|c| c.replace(list_cap)));
     let mut de = serde_json::Deserializer::from_slice(body);
-    let value = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+    let value: Obj<T> = serde_path_to_error::deserialize(&mut de).map_err(|e| {
         let path = e.path().to_string();
         ServiceError::invalid(if path == "." { "body".into() } else { path }, e.into_inner().to_string())
     })?;
     de.end().map_err(|e| {
         ServiceError::invalid("body", format!("trailing characters after the JSON value: {e}"))
     })?;
-    Ok(value)
+    Ok(value.0)
 }
 
 /// An unsigned integer of at most `max`: a JSON number, a decimal string (proto3 JSON writes 64-bit
@@ -232,5 +232,30 @@ impl<'de, T: Deserialize<'de>> Visitor<'de> for ListVisitor<T> {
 impl<'de, T: Deserialize<'de>> Deserialize<'de> for List<T> {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         d.deserialize_any(ListVisitor(std::marker::PhantomData))
+    }
+}
+
+/// A message field: only a JSON object (or `null`, read as absent by the `Option` around it). serde's
+/// derived structs also take a list of field values, which proto3 JSON does not allow.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct Obj<T>(pub(super) T);
+
+struct ObjVisitor<T>(std::marker::PhantomData<T>);
+
+impl<'de, T: Deserialize<'de>> Visitor<'de> for ObjVisitor<T> {
+    type Value = Obj<T>;
+
+    fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("a JSON object")
+    }
+
+    fn visit_map<A: de::MapAccess<'de>>(self, map: A) -> Result<Obj<T>, A::Error> {
+        T::deserialize(de::value::MapAccessDeserializer::new(map)).map(Obj)
+    }
+}
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for Obj<T> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        d.deserialize_map(ObjVisitor(std::marker::PhantomData))
     }
 }
