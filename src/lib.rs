@@ -9,6 +9,7 @@
 //! - [`eval`]: runs controllers on scenarios and checks every episode and plan independently.
 //! - [`service`]: the planning service (gRPC and REST over one internal API).
 //! - [`train`]: expert demonstrations and behaviour cloning of the GNN.
+//! - [`decoders`]: every decoder of outside data as one never-panicking function, for fuzzing.
 //! - `cli` (in the binary): argument parsing, file I/O, progress bars.
 //!
 //! ```
@@ -31,6 +32,7 @@
 pub mod clock;
 pub mod control;
 pub mod core;
+pub mod decoders;
 pub mod eval;
 pub mod gnn;
 pub mod routing;

@@ -226,6 +226,29 @@ async fn grpc_messages_are_checked_before_they_are_decoded() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_being_decoded_share_one_memory_budget() {
+    // 2 MiB for every body and decoded snapshot in flight: a sub-map fits, a 100 x 100 grid does not.
+    let server = start(Limits { max_decode_memory: 2 << 20, ..Limits::default() }).await;
+    let mut client = grpc(server.addr).await;
+    let small = pb_snapshot(&sub_map(0));
+    assert!(client.next_actions(request(&small)).await.is_ok());
+    let big = grid(100);
+    let status = client.next_actions(request(&big)).await.unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted, "{}", status.message());
+    assert!(status.message().contains("max_decode_memory"), "{}", status.message());
+    let http = reqwest::Client::new();
+    let refused = http
+        .post(format!("http://{}/v1/next-actions", server.addr))
+        .json(&json!({ "snapshot": json_snapshot(&big) }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(refused.status(), 429);
+    // Nothing stays held once the answers are out.
+    assert!(client.next_actions(request(&small)).await.is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn metric_labels_stay_bounded_whatever_the_paths_and_methods() {
     let token = "0123456789abcdef-token";
     let server = start_with(Limits::default(), Some(token)).await;

@@ -14,6 +14,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("eval", 4),
     ("service", 4),
     ("train", 5),
+    ("decoders", 5),
     ("cli", 6),
 ];
 

@@ -8,17 +8,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use clap::{Args, ValueEnum};
+use clap::Args;
+use covplan::service::config::{LogFormat, ServeConfig, parse_config, parse_size};
 use covplan::service::{self, Limits, Planner, missions};
-use serde::Deserialize;
-
-/// Log line format.
-#[derive(Debug, Clone, Copy, ValueEnum, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub(crate) enum LogFormat {
-    Text,
-    Json,
-}
 
 /// Options of `covplan serve`. Each is also read from a `COVPLAN_*` environment variable and from the
 /// config file (`--config`, YAML, the same names with `_`): a flag beats the environment, which beats
@@ -87,69 +79,9 @@ pub(crate) struct ServeCmd {
     log_format: Option<LogFormat>,
 }
 
-/// The config file: the same options as the flags.
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ServeConfig {
-    addr: Option<SocketAddr>,
-    workers: Option<usize>,
-    job_workers: Option<usize>,
-    default_model: Option<String>,
-    max_in_flight: Option<usize>,
-    max_waypoints: Option<usize>,
-    max_robots: Option<usize>,
-    max_edges: Option<usize>,
-    max_request_bytes: Option<usize>,
-    request_timeout: Option<f64>,
-    max_missions: Option<usize>,
-    #[serde(default, deserialize_with = "size_opt")]
-    max_plan_memory: Option<usize>,
-    #[serde(default, deserialize_with = "size_opt")]
-    max_mission_memory: Option<usize>,
-    max_connections: Option<usize>,
-    auth_token_file: Option<PathBuf>,
-    insecure: Option<bool>,
-    demo: Option<bool>,
-    log_format: Option<LogFormat>,
-}
-
-/// A byte size: a whole number of bytes, or one with a unit (`KiB`, `MiB`, `GiB`; also `K`, `M`, `G`).
-fn parse_size(text: &str) -> Result<usize, String> {
-    let text = text.trim();
-    let split = text.find(|c: char| !c.is_ascii_digit()).unwrap_or(text.len());
-    let (digits, unit) = text.split_at(split);
-    let n: usize =
-        digits.parse().map_err(|_| format!("`{text}`: expected a size such as 4GiB, 512MiB or 1048576"))?;
-    let shift = match unit.trim() {
-        "" | "B" => 0,
-        "K" | "KiB" => 10,
-        "M" | "MiB" => 20,
-        "G" | "GiB" => 30,
-        other => return Err(format!("`{text}`: unknown unit `{other}` (KiB, MiB or GiB)")),
-    };
-    n.checked_mul(1 << shift)
-        .filter(|&b| b > 0)
-        .ok_or_else(|| format!("`{text}`: must be more than 0 and fit in memory"))
-}
-
-/// A config-file size: a number of bytes or a string [`parse_size`] reads.
-fn size_opt<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<usize>, D::Error> {
-    #[derive(Deserialize)]
-    #[serde(untagged)]
-    enum Size {
-        Bytes(usize),
-        Text(String),
-    }
-    match Option::<Size>::deserialize(d)? {
-        None => Ok(None),
-        Some(Size::Bytes(b)) => Ok(Some(b)),
-        Some(Size::Text(t)) => parse_size(&t).map(Some).map_err(serde::de::Error::custom),
-    }
-}
-
 fn read_config(path: &Path) -> anyhow::Result<ServeConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_norway::from_str(&text).with_context(|| format!("{}: invalid config", path.display()))
+    parse_config(&text).map_err(|e| anyhow::anyhow!("{}: invalid config: {e}", path.display()))
 }
 
 fn read_token(path: &Path) -> anyhow::Result<String> {

@@ -127,6 +127,23 @@ pub fn load_kernel_dir(dir: &Path) -> Result<Kernel, GnnError> {
     Kernel::from_tensors(&cfg, &tensors)
 }
 
+/// A model's `config.json` text and `model.safetensors` bytes as the inference kernel, checked as a
+/// model directory is (for callers that hold the bytes, and the fuzz target).
+pub fn kernel_from_bytes(config: &str, weights: &[u8]) -> Result<Kernel, GnnError> {
+    kernel_from_files(config, "config.json", weights, "model.safetensors")
+}
+
+fn kernel_from_files(
+    config: &str,
+    config_file: &str,
+    weights: &[u8],
+    weights_file: &str,
+) -> Result<Kernel, GnnError> {
+    let (cfg, tensors, file) = parse_model(config, config_file, weights, weights_file)?;
+    check_tensors(&cfg, &tensors, &file)?;
+    Kernel::from_tensors(&cfg, &tensors)
+}
+
 /// Reads a model directory: its config, its weight tensors and the weight file's name.
 fn load_model_tensors(dir: &Path) -> Result<(GnnConfig, HashMap<String, Tensor>, String), GnnError> {
     let config_path = dir.join("config.json");
@@ -204,11 +221,12 @@ impl ShippedModel {
 
     /// The embedded weights as the inference kernel (checked like a file).
     pub fn kernel(&self) -> Result<Kernel, GnnError> {
-        let file = format!("models/{}/model.safetensors", self.name);
-        let (cfg, tensors, file) =
-            parse_model(self.config, &format!("models/{}/config.json", self.name), self.weights, &file)?;
-        check_tensors(&cfg, &tensors, &file)?;
-        Kernel::from_tensors(&cfg, &tensors)
+        kernel_from_files(
+            self.config,
+            &format!("models/{}/config.json", self.name),
+            self.weights,
+            &format!("models/{}/model.safetensors", self.name),
+        )
     }
 
     /// The embedded weights' bytes.

@@ -134,6 +134,9 @@ pub struct Limits {
     pub max_mission_memory: usize,
     /// Most interest waypoints one mission tracks (its starting ones and those later snapshots add).
     pub max_mission_interest: usize,
+    /// Memory all requests being decoded and served together may hold for their bodies and decoded
+    /// snapshots (estimated from the body size and, for gRPC, the counts in the raw message).
+    pub max_decode_memory: usize,
     /// Most missions one `ListMissions` page holds.
     pub max_page_size: usize,
     /// Threads solving PlanRoutes calls (at low priority, so NextActions keeps its workers).
@@ -168,6 +171,7 @@ impl Default for Limits {
             max_plan_memory: 4 << 30,
             max_mission_memory: 2 << 30,
             max_mission_interest: 100_000,
+            max_decode_memory: 1 << 30,
             max_page_size: 100,
             plan_workers: 1,
             max_plans_in_flight: 4,
@@ -323,6 +327,8 @@ pub struct Planner {
     pub(super) plan_memory: Arc<MemoryBudget>,
     /// Held by every stored mission.
     pub(super) mission_memory: Arc<MemoryBudget>,
+    /// Held by every request with a snapshot while it is decoded and served.
+    pub(super) decode_memory: Arc<MemoryBudget>,
 }
 
 impl std::fmt::Debug for Planner {
@@ -354,6 +360,7 @@ impl Planner {
         let plan_permits = Arc::new(Semaphore::new(limits.max_plans_in_flight.max(1)));
         let permits = Arc::new(Semaphore::new(limits.max_in_flight.max(1)));
         let (max_plan_memory, max_mission_memory) = (limits.max_plan_memory, limits.max_mission_memory);
+        let max_decode_memory = limits.max_decode_memory;
         let job_slots = Arc::new(Semaphore::new(limits.max_running_jobs.max(1)));
         Ok(Self {
             models,
@@ -374,6 +381,7 @@ impl Planner {
             solves: routing::CancelToken::new(),
             plan_memory: MemoryBudget::new("max_plan_memory", max_plan_memory),
             mission_memory: MemoryBudget::new("max_mission_memory", max_mission_memory),
+            decode_memory: MemoryBudget::new("max_decode_memory", max_decode_memory),
         })
     }
 
@@ -645,6 +653,18 @@ impl Planner {
 }
 
 impl Planner {
+    /// Holds `bytes` of the decode memory budget for a request's body and decoded snapshot, or refuses
+    /// with `RESOURCE_EXHAUSTED` (429, retry soon) while other requests hold it.
+    pub(super) fn reserve_decode_memory(&self, bytes: usize) -> Result<Reservation, ServiceError> {
+        self.decode_memory.try_reserve(bytes).map_err(|_| {
+            ServiceError::ResourceExhausted(format!(
+                "requests being decoded hold the max_decode_memory of {} MiB (this one needs {} MiB); retry later",
+                mib(self.decode_memory.limit()),
+                mib(bytes)
+            ))
+        })
+    }
+
     /// The plan memory a solve of `snapshot` needs; refuses one that alone needs more than the whole
     /// budget (`InvalidArgument`: it can never run here).
     pub(super) fn check_plan_memory(&self, snapshot: &Snapshot) -> Result<usize, ServiceError> {

@@ -370,3 +370,12 @@ impl pb::planner_server::Planner for GrpcPlanner {
         }))
     }
 }
+
+/// A `NextActions` message counted in the raw bytes, decoded and its snapshot validated, as the service
+/// does before any work: for the fuzz target of the protobuf decoder.
+pub fn decode_next_actions(message: &[u8], limits: &super::Limits) -> Result<Snapshot, ServiceError> {
+    let _ = super::wire::check_request(message, 1, limits)?;
+    let req = <pb::NextActionsRequest as prost::Message>::decode(message)
+        .map_err(|e| ServiceError::invalid("message", format!("malformed protobuf: {e}")))?;
+    snapshot_input(req.snapshot)?.validate(limits)
+}

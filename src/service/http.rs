@@ -315,7 +315,7 @@ impl PlanRoutesJson {
 async fn next_actions(
     State(planner): State<Arc<Planner>>,
     headers: HeaderMap,
-    JsonBody(body): JsonBody,
+    JsonBody(body, _held): JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
     let req: NextActionsJson = parse(&body, list_cap(&planner))?;
@@ -347,7 +347,7 @@ async fn next_actions(
 async fn plan_routes(
     State(planner): State<Arc<Planner>>,
     headers: HeaderMap,
-    JsonBody(body): JsonBody,
+    JsonBody(body, _held): JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
     let req: PlanRoutesJson = parse(&body, list_cap(&planner))?;
@@ -366,7 +366,7 @@ async fn plan_routes(
 
 async fn create_plan_job(
     State(planner): State<Arc<Planner>>,
-    JsonBody(body): JsonBody,
+    JsonBody(body, _held): JsonBody,
 ) -> Result<Response, ServiceError> {
     let req: PlanRoutesJson = parse(&body, list_cap(&planner))?;
     let limit = req.time_limit();
@@ -397,7 +397,7 @@ async fn plan_job_events(
 
 async fn create_mission(
     State(planner): State<Arc<Planner>>,
-    JsonBody(body): JsonBody,
+    JsonBody(body, _held): JsonBody,
 ) -> Result<Response, ServiceError> {
     let req: CreateMissionJson = parse(&body, list_cap(&planner))?;
     let spec = MissionSpec {
@@ -587,4 +587,16 @@ pub fn snapshot_json(snap: &crate::core::Snapshot) -> Value {
     let robots: Vec<Value> =
         input.robots.iter().map(|r| json!({ "id": r.id, "waypoint": r.waypoint })).collect();
     json!({ "waypoints": waypoints, "edges": edges, "robots": robots })
+}
+
+/// A `POST /v1/next-actions` body parsed and its snapshot validated, as the route does before any work:
+/// for the fuzz target of the REST decoder.
+pub fn decode_next_actions_json(
+    body: &[u8],
+    limits: &super::Limits,
+) -> Result<crate::core::Snapshot, ServiceError> {
+    let l = limits;
+    let cap = l.max_waypoints.max(l.max_edges).max(l.max_robots);
+    let req: NextActionsJson = parse(&axum::body::Bytes::copy_from_slice(body), cap)?;
+    required(req.snapshot)?.validate(limits)
 }

@@ -13,10 +13,20 @@ use serde::Deserialize;
 use serde::de::{self, DeserializeOwned, Deserializer, Visitor};
 
 use super::api::{Planner, ServiceError};
+use super::budget::Reservation;
 
-/// A request body that declared `application/json` (or a `+json` type) and fits `max_request_bytes`.
+/// A request body that declared `application/json` (or a `+json` type) and fits `max_request_bytes`,
+/// with its share of the decode memory budget, held while the request is served.
 #[derive(Debug)]
-pub(super) struct JsonBody(pub(super) Bytes);
+pub(super) struct JsonBody(pub(super) Bytes, pub(super) Reservation);
+
+/// Memory a JSON body of `n` bytes may hold once parsed and validated: the body, and per list entry
+/// (at least 3 bytes, `{},`) at most 48 bytes parsed and 96 in the snapshot; no list is longer than
+/// `list_cap` and a body has three.
+fn parsed_bytes(n: usize, list_cap: usize) -> usize {
+    let entries = (n / 3).min(list_cap.saturating_mul(3));
+    n.saturating_add(entries.saturating_mul(48 + 96))
+}
 
 impl FromRequest<Arc<Planner>> for JsonBody {
     type Rejection = ServiceError;
@@ -33,7 +43,12 @@ impl FromRequest<Arc<Planner>> for JsonBody {
             }));
         }
         match Bytes::from_request(request, planner).await {
-            Ok(bytes) => Ok(Self(bytes)),
+            Ok(bytes) => {
+                let l = planner.limits();
+                let cap = l.max_waypoints.max(l.max_edges).max(l.max_robots);
+                let held = planner.reserve_decode_memory(parsed_bytes(bytes.len(), cap))?;
+                Ok(Self(bytes, held))
+            }
             Err(rejection) if rejection.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE => {
                 Err(ServiceError::TooLarge(format!(
                     "the request body is over {} bytes, the limit (max_request_bytes)",

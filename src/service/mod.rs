@@ -3,6 +3,7 @@
 
 pub mod api;
 pub mod budget;
+pub mod config;
 mod conn;
 pub mod grpc;
 pub mod http;

@@ -96,8 +96,19 @@ fn for_each_field<'a>(
     Ok(())
 }
 
-/// Checks the snapshot inside a request message against the size limits, without decoding it.
-fn check_request(message: &[u8], snapshot_field: u32, limits: &Limits) -> Result<(), ServiceError> {
+/// Bytes a request holds while it is served, from its message size and counts: the message, its prost
+/// structs, the snapshot input and the validated snapshot (a few words per waypoint, edge and robot).
+fn decoded_bytes(message_len: usize, [waypoints, edges, robots]: [usize; 3]) -> usize {
+    message_len + waypoints * (48 + 40 + 96) + (edges + robots) * (24 + 16 + 32)
+}
+
+/// Checks the snapshot inside a request message against the size limits, without decoding it; returns
+/// the memory serving it will hold.
+pub(super) fn check_request(
+    message: &[u8],
+    snapshot_field: u32,
+    limits: &Limits,
+) -> Result<usize, ServiceError> {
     let malformed = |why: String| ServiceError::invalid("message", format!("malformed protobuf: {why}"));
     let mut snapshot = None;
     for_each_field(message, |field, payload| {
@@ -107,7 +118,7 @@ fn check_request(message: &[u8], snapshot_field: u32, limits: &Limits) -> Result
         Ok(())
     })
     .map_err(malformed)?;
-    let Some(snapshot) = snapshot else { return Ok(()) };
+    let Some(snapshot) = snapshot else { return Ok(decoded_bytes(message.len(), [0; 3])) };
     let mut counts = [0usize; 3];
     for_each_field(snapshot, |field, _| {
         if (1..=3).contains(&field) {
@@ -126,7 +137,7 @@ fn check_request(message: &[u8], snapshot_field: u32, limits: &Limits) -> Result
             return Err(ServiceError::invalid(field, format!("{n} entries, the limit is {max}")));
         }
     }
-    Ok(())
+    Ok(decoded_bytes(message.len(), counts))
 }
 
 /// Reads a unary request's body (at most one frame of [`max_message_bytes`]) and checks it before tonic
@@ -154,8 +165,17 @@ pub(super) async fn precheck(State(planner): State<Arc<Planner>>, request: Reque
                     "the message is {len} bytes, over {max}, the most the server's size limits allow"
                 )));
             }
-            if let Some(Err(e)) = bytes.get(5..5 + len).map(|m| check_request(m, field, limits)) {
-                return refuse(e);
+            match bytes.get(5..5 + len).map(|m| check_request(m, field, limits)) {
+                Some(Err(e)) => return refuse(e),
+                Some(Ok(need)) => {
+                    // Held until the answer is ready: bounds what concurrent decodes hold together.
+                    let _held = match planner.reserve_decode_memory(need) {
+                        Ok(r) => r,
+                        Err(e) => return refuse(e),
+                    };
+                    return next.run(Request::from_parts(parts, Body::from(bytes))).await;
+                }
+                None => {}
             }
         }
     }

@@ -64,7 +64,8 @@ pub fn parse_movingai(
     let first_width = grid_lines[0].1.chars().count();
     let uniform = grid_lines.iter().all(|(_, l)| l.chars().count() == first_width);
     let cols = if width_from_rows && uniform && first_width > 0 { first_width } else { header_cols };
-    let mut blocked = Vec::with_capacity(rows * cols);
+    // The header's width is not trusted for the allocation: every cell is a character of the text.
+    let mut blocked = Vec::with_capacity(rows.saturating_mul(cols).min(text.len()));
     for (r, &(line_no, line)) in grid_lines.iter().enumerate() {
         if line.chars().count() != cols {
             let hint = if uniform && !width_from_rows {

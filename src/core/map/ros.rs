@@ -66,12 +66,28 @@ pub fn parse_ros_yaml(text: &str, file: &str) -> Result<RosMapMeta> {
     Ok(meta)
 }
 
+/// The widest and tallest map image read: 16384 pixels, at 5 cm a pixel an 800 m site.
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+
+/// The most memory decoding a map image may take.
+pub const MAX_IMAGE_BYTES: u64 = 512 << 20;
+
 /// Decodes the image of a map_server map. A pixel is free when its occupancy probability is below
 /// `free_thresh`; occupied and unknown pixels are both blocked (robots plan only through known space).
 pub fn ros_grid(meta: &RosMapMeta, image_bytes: &[u8], image_file: &str) -> Result<OccupancyGrid> {
-    let img = image::load_from_memory(image_bytes)
-        .map_err(|e| CoreError::format(image_file, "image", format!("cannot decode as PGM or PNG: {e}")))?
-        .to_luma8();
+    let bad = |e: image::ImageError| {
+        CoreError::format(image_file, "image", format!("cannot decode as PGM or PNG: {e}"))
+    };
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(image_bytes))
+        .with_guessed_format()
+        .map_err(|e| CoreError::format(image_file, "image", e.to_string()))?;
+    // A few bytes of PNG can declare a picture of gigabytes: bound what decoding may allocate.
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_IMAGE_BYTES);
+    reader.limits(limits);
+    let img = reader.decode().map_err(bad)?.to_luma8();
     let (cols, rows) = (img.width() as usize, img.height() as usize);
     let blocked = img
         .pixels()
