@@ -19,27 +19,7 @@ use common::server::{grpc, json_snapshot, pb_snapshot, request, start, start_ful
 
 /// A `side x side` lattice, every waypoint of interest, one robot in a corner.
 fn grid(side: u64) -> pb::Snapshot {
-    let id = |x: u64, y: u64| y * side + x;
-    let mut snapshot = pb::Snapshot::default();
-    for y in 0..side {
-        for x in 0..side {
-            snapshot.waypoints.push(pb::Waypoint {
-                id: id(x, y),
-                x: x as f64,
-                y: y as f64,
-                interest: true,
-                frontier: false,
-            });
-            if x + 1 < side {
-                snapshot.edges.push(pb::Edge { a: id(x, y), b: id(x + 1, y) });
-            }
-            if y + 1 < side {
-                snapshot.edges.push(pb::Edge { a: id(x, y), b: id(x, y + 1) });
-            }
-        }
-    }
-    snapshot.robots.push(pb::Robot { id: 1, waypoint: 0 });
-    snapshot
+    pb::Snapshot::from(&covplan::core::Snapshot::lattice(side, 1).unwrap())
 }
 
 /// Sends raw bytes as a gRPC message, for messages no generated client would write.

@@ -56,33 +56,6 @@ fn percentile(sorted: &[Duration], p: f64) -> f64 {
         .map_or(0.0, |d| d.as_secs_f64() * 1e3)
 }
 
-/// A `side x side` lattice of interest waypoints with `robots` robots spread over it: the expert's
-/// worst case for memory and time at a size the service accepts.
-fn grid_snapshot(side: u64, robots: u64) -> pb::Snapshot {
-    let id = |x: u64, y: u64| y * side + x;
-    let mut s = pb::Snapshot::default();
-    for y in 0..side {
-        for x in 0..side {
-            s.waypoints.push(pb::Waypoint {
-                id: id(x, y),
-                x: x as f64,
-                y: y as f64,
-                interest: true,
-                frontier: false,
-            });
-            if x + 1 < side {
-                s.edges.push(pb::Edge { a: id(x, y), b: id(x + 1, y) });
-            }
-            if y + 1 < side {
-                s.edges.push(pb::Edge { a: id(x, y), b: id(x, y + 1) });
-            }
-        }
-    }
-    let n = side * side;
-    s.robots = (0..robots).map(|r| pb::Robot { id: r, waypoint: r * n / robots }).collect();
-    s
-}
-
 /// Resident memory of `pid` in KiB, from `/proc/PID/status`.
 fn rss_kib(pid: u32) -> Option<u64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
@@ -258,7 +231,7 @@ async fn saturated(
     // Background work on every other pool, kept busy until the measurement ends.
     let stop = tokio_util::sync::CancellationToken::new();
     let mut background = Vec::new();
-    let grid = grid_snapshot(150, 200);
+    let grid = pb::Snapshot::from(&covplan::core::Snapshot::lattice(150, 200)?);
     for seed in 0..2u64 {
         let mut client = PlannerClient::new(channels[0].clone()).max_encoding_message_size(64 << 20);
         let (grid, stop, auth) = (grid.clone(), stop.clone(), auth.clone());

@@ -49,6 +49,36 @@ pub struct Snapshot {
 }
 
 impl Snapshot {
+    /// A `side x side` lattice (1 m apart, 4-neighbour edges) with every waypoint of interest and
+    /// `robots` robots spread evenly over it (at least one, at most one per waypoint): the expert's worst
+    /// case for memory and time at a given size, for benchmarks and tests.
+    pub fn lattice(side: u64, robots: u64) -> Result<Self> {
+        let id = |x: u64, y: u64| y * side + x;
+        let mut waypoints = Vec::new();
+        let mut edges = Vec::new();
+        for y in 0..side {
+            for x in 0..side {
+                waypoints.push(WaypointState {
+                    id: id(x, y),
+                    position: [x as f64, y as f64],
+                    interest: true,
+                    frontier: false,
+                });
+                if x + 1 < side {
+                    edges.push((id(x, y), id(x + 1, y)));
+                }
+                if y + 1 < side {
+                    edges.push((id(x, y), id(x, y + 1)));
+                }
+            }
+        }
+        let n = side * side;
+        let robots = robots.clamp(1, n.max(1));
+        let robots: Vec<RobotState> =
+            (0..robots).map(|r| RobotState { id: r + 1, waypoint: r * n / robots }).collect();
+        Self::new(&waypoints, &edges, &robots)
+    }
+
     /// Validates client input and builds the snapshot. Waypoints may come in any order.
     pub fn new(
         waypoints: &[WaypointState],

@@ -285,14 +285,8 @@ impl Mission {
     }
 
     fn info(&self) -> MissionInfo {
-        MissionInfo {
-            id: self.id.clone(),
-            task: self.task.name().to_string(),
-            controller: self.controller.clone(),
-            model: self.model.clone(),
-            simulated: self.simulated,
-            state: self.lock().last.clone(),
-        }
+        let state = self.lock().last.clone();
+        self.info_with(state)
     }
 
     /// The list view: the state without robot positions and the step's new visits, so that a page of
@@ -300,18 +294,17 @@ impl Mission {
     fn summary(&self) -> MissionInfo {
         let state = {
             let t = self.lock();
-            let l = &t.last;
             MissionEvent {
-                mission_id: l.mission_id.clone(),
-                step: l.step,
-                visited: l.visited,
-                remaining: l.remaining,
-                coverage: l.coverage,
                 robots: Vec::new(),
                 newly_visited: Vec::new(),
-                status: l.status,
+                mission_id: t.last.mission_id.clone(),
+                ..t.last
             }
         };
+        self.info_with(state)
+    }
+
+    fn info_with(&self, state: MissionEvent) -> MissionInfo {
         MissionInfo {
             id: self.id.clone(),
             task: self.task.name().to_string(),
