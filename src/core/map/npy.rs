@@ -5,8 +5,28 @@ use npyz::{DType, NpyFile, Order, TypeChar};
 use super::grid::{GridFrame, OccupancyGrid};
 use crate::core::error::{CoreError, Result};
 
+/// Refuses a header whose declared length runs past the end of the file: the reader would allocate that
+/// many bytes (up to 4 GiB from a version 2 header) before finding out.
+fn check_header_length(bytes: &[u8], file: &str) -> Result<()> {
+    let (start, len) = match (bytes.get(6), bytes.get(8..12)) {
+        (Some(1), Some(b)) => (10, usize::from(u16::from_le_bytes([b[0], b[1]]))),
+        (Some(2 | 3), Some(b)) => (12, u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize),
+        // Not a header this check understands: the reader reports it.
+        _ => return Ok(()),
+    };
+    if start + len > bytes.len() {
+        return Err(CoreError::format(
+            file,
+            "header",
+            format!("the header claims {len} bytes, past the end of the {}-byte file", bytes.len()),
+        ));
+    }
+    Ok(())
+}
+
 /// Parses a 2-D `.npy` array where a non-zero cell is blocked.
 pub fn parse_npy_grid(bytes: &[u8], file: &str, frame: GridFrame) -> Result<OccupancyGrid> {
+    check_header_length(bytes, file)?;
     let npy = NpyFile::new(bytes).map_err(|e| CoreError::format(file, "header", e.to_string()))?;
     let shape = npy.shape().to_vec();
     if shape.len() != 2 {
