@@ -93,7 +93,8 @@ impl OccupancyGrid {
         if rows == 0 || cols == 0 {
             return Err(CoreError::invalid("grid", format!("empty grid ({rows} x {cols})")));
         }
-        if blocked.len() != rows * cols {
+        // Checked: a file's header can name dimensions whose product wraps around to the cell count.
+        if rows.checked_mul(cols) != Some(blocked.len()) {
             return Err(CoreError::invalid(
                 "grid",
                 format!("{} cells given for a {rows} x {cols} grid", blocked.len()),
