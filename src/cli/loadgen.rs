@@ -258,6 +258,7 @@ async fn saturated(
         }));
     }
     let mut client = PlannerClient::new(channels[0].clone()).max_encoding_message_size(64 << 20);
+    let mut jobs = Vec::new();
     for seed in 0..2u64 {
         let job = pb::CreatePlanJobRequest {
             snapshot: Some(grid.clone()),
@@ -265,7 +266,9 @@ async fn saturated(
             time_limit_ms: 600_000,
             seed,
         };
-        client.create_plan_job(authed(&auth, job)).await.context("creating a plan job")?;
+        jobs.push(
+            client.create_plan_job(authed(&auth, job)).await.context("creating a plan job")?.into_inner().id,
+        );
     }
     let mut ids = Vec::new();
     for m in 0..cmd.missions {
@@ -294,6 +297,9 @@ async fn saturated(
     stop.cancel();
     for id in ids {
         let _ = client.delete_mission(authed(&auth, pb::GetMissionRequest { id })).await;
+    }
+    for id in jobs {
+        let _ = client.cancel_plan_job(authed(&auth, pb::GetPlanJobRequest { id })).await;
     }
     let mut solves = 0;
     for b in background {
