@@ -667,9 +667,21 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
     let outcome = client.plan_routes(req).await;
     match outcome {
         Ok(plan) => assert_eq!(plan.into_inner().status, "time_limit"),
-        Err(status) => assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}"),
+        // The server's answer, or, on a loaded machine where the low-priority solve answers a little
+        // late, the client's own timer; either way the call ends at its deadline.
+        Err(status) => assert!(
+            status.code() == Code::DeadlineExceeded
+                || (status.code() == Code::Cancelled && status.message().contains("Timeout")),
+            "{status:?}"
+        ),
     }
     assert!(started.elapsed() < Duration::from_secs(10), "the deadline was ignored");
+    // And the server stopped solving then, instead of running the 20 s it was asked for.
+    let stopping = Instant::now();
+    while server.planner.plans_in_flight() > 0 {
+        assert!(stopping.elapsed() < Duration::from_secs(5), "the solve outlived its deadline");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
 
     // Metrics count what was answered.
     client.next_actions(request(&snapshot)).await.unwrap();
