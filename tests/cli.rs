@@ -318,6 +318,20 @@ fn http_get(addr: &str, path: &str, token: Option<&str>) -> (u16, String) {
 }
 
 #[test]
+fn generation_options_beside_a_scenario_file_are_an_error() {
+    // Each scenario carries its own team and horizon: --episodes 10 would otherwise run all 100 silently.
+    let set = shared().join("bench/scenarios/arl-sub-4r.jsonl");
+    for extra in [["--episodes", "10"], ["--robots", "8"], ["--horizon", "20"], ["--seed", "3"]] {
+        let mut args = vec!["eval", "--controller", "greedy", "--scenarios", set.to_str().unwrap()];
+        args.extend(extra);
+        let out = covplan(&args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains("cannot be used with") && stderr.contains(extra[0]), "{stderr}");
+    }
+}
+
+#[test]
 fn serve_refuses_unsafe_or_invalid_configurations() {
     let err = failure(&["serve", "--addr", "0.0.0.0:0"]);
     assert!(err.contains("refusing to listen") && err.contains("--insecure"), "{err}");

@@ -69,8 +69,15 @@ impl EpisodeArgs {
 /// Scenarios from a file, or generated on a map.
 #[derive(Debug, Clone, Args)]
 pub(crate) struct ScenarioSource {
-    /// Scenario file (JSON Lines). Without it, episodes are generated on the map given by --source.
-    #[arg(long)]
+    /// Scenario file (JSON Lines). Without it, episodes are generated on the map given by --source. Each
+    /// scenario carries its own team, horizon and interest waypoints, so the generation options are an
+    /// error beside it (instead of being silently ignored).
+    #[arg(
+        long,
+        conflicts_with_all = [
+            "episodes", "seed", "robots", "horizon", "interest_fraction", "window", "min_waypoints", "spread_starts",
+        ]
+    )]
     pub(crate) scenarios: Option<PathBuf>,
     #[command(flatten)]
     pub(crate) map: MapArgs,
