@@ -10,7 +10,7 @@ use dashmap::DashMap;
 use tokio::sync::{Semaphore, oneshot};
 use tokio_util::sync::CancellationToken;
 
-use super::budget::{MemoryBudget, Refusal, Reservation, mib};
+use super::budget::{MemoryBudget, Reservation, mib};
 use crate::clock::Deadline;
 use crate::core::CoreError;
 use crate::core::sim::resolve_moves;
@@ -145,6 +145,14 @@ pub struct Limits {
     pub max_plans_in_flight: usize,
     /// Threads stepping simulated missions (at low priority).
     pub sim_workers: usize,
+}
+
+impl Limits {
+    /// The longest list any snapshot may hold: the largest of the three size limits. JSON parsing stops a
+    /// longer list while reading it; each list is then checked against its own limit.
+    pub fn max_list_len(&self) -> usize {
+        self.max_waypoints.max(self.max_edges).max(self.max_robots)
+    }
 }
 
 impl Default for Limits {
@@ -359,8 +367,9 @@ impl Planner {
         let sim_pool = background_pool("sim", limits.sim_workers)?;
         let plan_permits = Arc::new(Semaphore::new(limits.max_plans_in_flight.max(1)));
         let permits = Arc::new(Semaphore::new(limits.max_in_flight.max(1)));
-        let (max_plan_memory, max_mission_memory) = (limits.max_plan_memory, limits.max_mission_memory);
-        let max_decode_memory = limits.max_decode_memory;
+        let plan_memory = MemoryBudget::new("max_plan_memory", limits.max_plan_memory);
+        let mission_memory = MemoryBudget::new("max_mission_memory", limits.max_mission_memory);
+        let decode_memory = MemoryBudget::new("max_decode_memory", limits.max_decode_memory);
         let job_slots = Arc::new(Semaphore::new(limits.max_running_jobs.max(1)));
         Ok(Self {
             models,
@@ -379,9 +388,9 @@ impl Planner {
             shutdown: CancellationToken::new(),
             metrics: super::metrics::Metrics::default(),
             solves: routing::CancelToken::new(),
-            plan_memory: MemoryBudget::new("max_plan_memory", max_plan_memory),
-            mission_memory: MemoryBudget::new("max_mission_memory", max_mission_memory),
-            decode_memory: MemoryBudget::new("max_decode_memory", max_decode_memory),
+            plan_memory,
+            mission_memory,
+            decode_memory,
         })
     }
 
@@ -688,14 +697,15 @@ impl Planner {
     /// fit, `ResourceExhausted` while other solves hold the budget.
     pub(super) fn reserve_plan_memory(&self, snapshot: &Snapshot) -> Result<Reservation, ServiceError> {
         let need = self.check_plan_memory(snapshot)?;
-        self.plan_memory.try_reserve(need).map_err(|refusal| match refusal {
-            Refusal::OverLimit | Refusal::Busy => ServiceError::ResourceExhausted(format!(
+        // `check_plan_memory` refused what can never fit, so a refusal here is the budget in use.
+        self.plan_memory.try_reserve(need).map_err(|_| {
+            ServiceError::ResourceExhausted(format!(
                 "other solves hold the plan memory budget ({} of {} MiB in use, this one needs {} MiB); \
                  retry later",
                 mib(self.plan_memory.used()),
                 mib(self.plan_memory.limit()),
                 mib(need)
-            )),
+            ))
         })
     }
 }

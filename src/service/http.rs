@@ -139,13 +139,6 @@ impl SnapshotJson {
     }
 }
 
-/// The longest list a body may hold: the largest size limit (each list is checked against its own
-/// limit after parsing).
-fn list_cap(planner: &Planner) -> usize {
-    let l = planner.limits();
-    l.max_waypoints.max(l.max_edges).max(l.max_robots)
-}
-
 /// A required message field: proto3 JSON may omit it or send `null`, and either is "missing".
 fn required(snapshot: Option<Obj<SnapshotJson>>) -> Result<SnapshotInput, ServiceError> {
     snapshot.map(|Obj(s)| s.input()).ok_or_else(|| ServiceError::invalid("snapshot", "missing"))
@@ -318,7 +311,7 @@ async fn next_actions(
     JsonBody(body, _held): JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
-    let req: NextActionsJson = parse(&body, list_cap(&planner))?;
+    let req: NextActionsJson = parse(&body, planner.limits().max_list_len())?;
     let out = planner
         .next_actions(required(req.snapshot)?, Some(&req.model.0), Some(&req.mission_id.0), deadline)
         .await?;
@@ -350,7 +343,7 @@ async fn plan_routes(
     JsonBody(body, _held): JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
-    let req: PlanRoutesJson = parse(&body, list_cap(&planner))?;
+    let req: PlanRoutesJson = parse(&body, planner.limits().max_list_len())?;
     let limit = req.time_limit();
     let plan =
         planner.plan_routes(required(req.snapshot)?, req.horizon.0, limit, req.seed.0, deadline).await?;
@@ -368,7 +361,7 @@ async fn create_plan_job(
     State(planner): State<Arc<Planner>>,
     JsonBody(body, _held): JsonBody,
 ) -> Result<Response, ServiceError> {
-    let req: PlanRoutesJson = parse(&body, list_cap(&planner))?;
+    let req: PlanRoutesJson = parse(&body, planner.limits().max_list_len())?;
     let limit = req.time_limit();
     let job = planner.create_plan_job(required(req.snapshot)?, req.horizon.0, limit, req.seed.0)?;
     Ok(Json(job_json(job)).into_response())
@@ -399,7 +392,7 @@ async fn create_mission(
     State(planner): State<Arc<Planner>>,
     JsonBody(body, _held): JsonBody,
 ) -> Result<Response, ServiceError> {
-    let req: CreateMissionJson = parse(&body, list_cap(&planner))?;
+    let req: CreateMissionJson = parse(&body, planner.limits().max_list_len())?;
     let spec = MissionSpec {
         id: (!req.id.0.is_empty()).then_some(req.id.0),
         snapshot: required(req.snapshot)?,
@@ -595,8 +588,6 @@ pub fn decode_next_actions_json(
     body: &[u8],
     limits: &super::Limits,
 ) -> Result<crate::core::Snapshot, ServiceError> {
-    let l = limits;
-    let cap = l.max_waypoints.max(l.max_edges).max(l.max_robots);
-    let req: NextActionsJson = parse(&axum::body::Bytes::copy_from_slice(body), cap)?;
+    let req: NextActionsJson = parse(&axum::body::Bytes::copy_from_slice(body), limits.max_list_len())?;
     required(req.snapshot)?.validate(limits)
 }

@@ -44,8 +44,7 @@ impl FromRequest<Arc<Planner>> for JsonBody {
         }
         match Bytes::from_request(request, planner).await {
             Ok(bytes) => {
-                let l = planner.limits();
-                let cap = l.max_waypoints.max(l.max_edges).max(l.max_robots);
+                let cap = planner.limits().max_list_len();
                 let held = planner.reserve_decode_memory(parsed_bytes(bytes.len(), cap))?;
                 Ok(Self(bytes, held))
             }

@@ -205,7 +205,7 @@ impl Tracker {
                 if snap.is_interest(v) {
                     // Admission (`Mission::admit`) reserved room for these; the cap holds even if two
                     // updates raced past it.
-                    let room = self.interest.len() < self.memory_cap();
+                    let room = self.interest.len() < self.interest_room;
                     if room && !self.visited.contains(&id) && !self.starts.contains(&id) {
                         self.interest.insert(id);
                     }
@@ -244,11 +244,6 @@ impl Tracker {
 }
 
 impl Tracker {
-    /// Interest ids the reservation has room for.
-    fn memory_cap(&self) -> usize {
-        self.interest_room
-    }
-
     /// Starts the episode over from `snapshot`, keeping the mission's reservation.
     fn restart(&mut self, snapshot: &Snapshot) {
         let id = self.last.mission_id.clone();
@@ -340,7 +335,7 @@ impl Mission {
                 ),
             ));
         }
-        let room = t.memory_cap().saturating_sub(t.interest.len());
+        let room = t.interest_room.saturating_sub(t.interest.len());
         let more = new.saturating_sub(room);
         if more > 0 {
             t.memory.grow(more * BYTES_PER_INTEREST).map_err(|_| {
