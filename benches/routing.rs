@@ -15,7 +15,7 @@ mod common;
 fn snapshots(set: &str, count: usize) -> Vec<(Snapshot, u32)> {
     common::bench_scenarios(set, count)
         .iter()
-        .map(|s| (Simulator::new(s, Task::Coverage).expect("scenario").snapshot(), s.horizon))
+        .map(|s| (Simulator::new(s, Task::Coverage).expect("scenario").snapshot(), s.horizon()))
         .collect()
 }
 
@@ -28,7 +28,12 @@ fn bench_routing(c: &mut Criterion) {
         group.sample_size(10);
         for &iterations in budgets {
             for threads in [1, 2] {
-                let options = SolverOptions { seed: 0, threads, max_iterations: Some(iterations) };
+                let options = SolverOptions {
+                    seed: 0,
+                    threads,
+                    max_iterations: Some(iterations),
+                    until_stopped: false,
+                };
                 let covered: usize = cases
                     .iter()
                     .map(|(snap, h)| solve(snap, *h, &options, &Unlimited, &|_| {}).expect("plan").covered)

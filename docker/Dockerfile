@@ -10,6 +10,7 @@ COPY proto proto
 COPY src src
 COPY benches benches
 COPY models models
+COPY assets assets
 # CARGO_NET_OFFLINE lets the build run without a network when the crate cache is mounted in.
 ARG CARGO_NET_OFFLINE=false
 RUN CARGO_NET_OFFLINE=${CARGO_NET_OFFLINE} cargo build --release --locked --bin covplan \

@@ -75,7 +75,7 @@ pub fn snapshot_protobuf(data: &[u8]) {
 /// The service's config YAML.
 pub fn config_yaml(data: &[u8]) {
     let Ok(text) = std::str::from_utf8(data) else { return };
-    let _ = crate::service::config::parse_config(text);
+    let _ = crate::service::settings::parse_config(text);
 }
 
 /// A model directory's two files, as one input: two bytes of `config.json` length (little-endian), the

@@ -6,6 +6,7 @@
 //! - [`routing`]: the expert planner (team routing plans) and the expert controllers.
 //! - [`gnn`]: the learned policy (observation graphs, the two GNN architectures, weights, controller).
 //! - [`clock`]: wall-clock deadlines for the planner.
+//! - [`registry`]: every controller by its kind and options, for evaluation and the service.
 //! - [`eval`]: runs controllers on scenarios and checks every episode and plan independently.
 //! - [`service`]: the planning service (gRPC and REST over one internal API).
 //! - [`train`]: expert demonstrations and behaviour cloning of the GNN.
@@ -35,6 +36,7 @@ pub mod core;
 pub mod decoders;
 pub mod eval;
 pub mod gnn;
+pub mod registry;
 pub mod routing;
 pub mod service;
 pub mod train;

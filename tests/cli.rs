@@ -69,11 +69,11 @@ fn arl_map_positions_match_the_benchmark_scenarios_exactly() {
         let scenario = parse_scenarios(first, set).unwrap().remove(0);
         let built =
             grid.to_graph(&GridOptions { perimeter: Some(perimeter), largest_component: true }).unwrap();
-        assert_eq!(built.graph.len(), scenario.graph.len());
-        for (a, b) in built.graph.positions().iter().zip(scenario.graph.positions()) {
+        assert_eq!(built.graph.len(), scenario.graph().len());
+        for (a, b) in built.graph.positions().iter().zip(scenario.graph().positions()) {
             assert!((a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6, "{a:?} vs {b:?}");
         }
-        assert!(built.graph.edges().eq(scenario.graph.edges()), "edge lists differ for {set}");
+        assert!(built.graph.edges().eq(scenario.graph().edges()), "edge lists differ for {set}");
     }
 }
 
@@ -420,4 +420,29 @@ fn serve_runs_from_a_config_file_with_a_token_and_the_demo_and_stops_on_sigterm(
     assert_eq!(request["fields"]["status"], "200", "{request}");
     assert!(request["fields"]["request_id"].as_str().unwrap().starts_with("req-"), "{request}");
     assert!(request["fields"]["duration_ms"].as_f64().is_some(), "{request}");
+}
+
+#[test]
+fn print_config_shows_every_setting_with_where_it_came_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("covplan.yaml");
+    std::fs::write(&config, "max_robots: 50\nmax_edges: 70\njob_ttl: 30\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_covplan"))
+        .args(["serve", "--config", config.to_str().unwrap(), "--print-config", "--max-edges", "80"])
+        .env("COVPLAN_MAX_MISSIONS", "9")
+        .env_remove("COVPLAN_ADDR")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    let line = |key: &str| text.lines().find(|l| l.starts_with(&format!("{key}:"))).unwrap_or("").to_string();
+    assert_eq!(line("max_robots"), format!("max_robots: 50  # file {}", config.display()));
+    assert_eq!(line("max_edges"), "max_edges: 80  # flag --max-edges");
+    assert_eq!(line("max_missions"), "max_missions: 9  # env COVPLAN_MAX_MISSIONS");
+    assert_eq!(line("addr"), "addr: 127.0.0.1:8080  # default");
+    assert_eq!(line("job_ttl"), format!("job_ttl: 30  # file {}", config.display()));
+    // Every limit is a setting: the job and mission limits too.
+    for key in ["max_jobs", "job_ttl", "mission_ttl", "max_sim_steps", "max_page_size", "max_decode_memory"] {
+        assert!(!line(key).is_empty(), "{key} missing from\n{text}");
+    }
 }

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use covplan::core::Task;
 use covplan::eval::experiment::{
-    DIAMETER_BINS, RECEPTIVE_FIELDS, SUITES, SuiteInputs, diameter_scenarios, run_point, suite_points,
+    DIAMETER_BINS, RECEPTIVE_FIELDS, Suite, SuiteInputs, diameter_scenarios, run_point, suite_points,
     sweep_model_name,
 };
 
@@ -17,7 +17,7 @@ fn on_map(graph: &covplan::core::graph::WaypointGraph) -> SuiteInputs<'_> {
 #[test]
 fn suites_sweep_their_points_and_points_reproduce() {
     let graph = common::grid_graph(14, 14, |_, _| false);
-    let points = |seed| suite_points("team-size", &on_map(&graph), 3, seed).unwrap().points;
+    let points = |seed| suite_points(Suite::TeamSize, &on_map(&graph), 3, seed).unwrap().points;
     let points_11 = points(11);
     let points = &points_11;
     // Two tasks, six team sizes, three controllers.
@@ -27,29 +27,30 @@ fn suites_sweep_their_points_and_points_reproduce() {
         points.iter().filter(|p| p.label == "greedy" && p.task.name() == "coverage").map(|p| p.x).collect();
     assert_eq!(sizes, [10.0, 20.0, 30.0, 40.0, 50.0, 100.0]);
     for p in points {
-        assert!(p.scenarios.iter().all(|s| s.robots.len() == p.x as usize));
+        assert!(p.scenarios.iter().all(|s| s.robots().len() == p.x as usize));
     }
     // The same seed gives the same scenarios; another seed others.
-    let again = suite_points("team-size", &on_map(&graph), 3, 11).unwrap().points;
+    let again = suite_points(Suite::TeamSize, &on_map(&graph), 3, 11).unwrap().points;
     assert_eq!(points[0].scenarios, again[0].scenarios);
     assert_ne!(
         points[0].scenarios,
-        suite_points("team-size", &on_map(&graph), 3, 12).unwrap().points[0].scenarios
+        suite_points(Suite::TeamSize, &on_map(&graph), 3, 12).unwrap().points[0].scenarios
     );
 
     let greedy = points.iter().find(|p| p.label == "greedy-claim" && p.x == 20.0).unwrap();
     let mut episodes = 0;
-    let first = run_point("team-size", greedy, || episodes += 1).unwrap();
+    let first = run_point(Suite::TeamSize, greedy, || episodes += 1).unwrap();
     assert_eq!(episodes, 3);
     // Everything but the measured decision time reproduces.
-    let second = run_point("team-size", greedy, || {}).unwrap();
+    let second = run_point(Suite::TeamSize, greedy, || {}).unwrap();
     assert_eq!((first.mean, first.std, first.sem), (second.mean, second.std, second.sem));
     assert!(first.mean > 0.0 && first.episodes == 3);
 
-    assert!(suite_points("no-such-suite", &on_map(&graph), 1, 0).is_err());
-    for suite in ["team-size", "street-map", "timing"] {
-        assert!(SUITES.contains(&suite));
-        assert!(!suite_points(suite, &on_map(&graph), 1, 0).unwrap().points.is_empty(), "{suite}");
+    assert!(Suite::parse("no-such-suite").is_none());
+    for name in ["team-size", "street-map", "timing"] {
+        let suite = Suite::parse(name).unwrap();
+        assert_eq!(suite.name(), name);
+        assert!(!suite_points(suite, &on_map(&graph), 1, 0).unwrap().points.is_empty(), "{name}");
     }
 }
 
@@ -66,7 +67,7 @@ fn receptive_field_sweeps_every_k_and_reports_the_sweep_models_it_lacks() {
         std::fs::copy(shipped.join(file), dir.join(file)).unwrap();
     }
     let inputs = SuiteInputs { graph: &graph, scenarios: &scenarios, models: &models };
-    let plan = suite_points("receptive-field", &inputs, 1, 0).unwrap();
+    let plan = suite_points(Suite::ReceptiveField, &inputs, 1, 0).unwrap();
     // Every other sweep model (2 architectures x 9 K x 2 tasks, less the one present) is reported missing.
     assert_eq!(plan.missing_models.len(), 2 * RECEPTIVE_FIELDS.len() * 2 - 1);
     assert!(!plan.missing_models.contains(&dir));
@@ -77,7 +78,7 @@ fn receptive_field_sweeps_every_k_and_reports_the_sweep_models_it_lacks() {
                 .points
                 .iter()
                 .filter(|p| p.task.name() == task && p.label == label)
-                .map(|p| p.controller.k.unwrap())
+                .map(|p| p.controller.greedy_radius.or(p.controller.lookahead).unwrap())
                 .collect();
             assert_eq!(ks, RECEPTIVE_FIELDS, "{task} {label}");
         }
@@ -90,10 +91,10 @@ fn receptive_field_sweeps_every_k_and_reports_the_sweep_models_it_lacks() {
     assert_eq!(shipped, [19.0, 19.0, 19.0]);
 
     // The sweep model runs, and it is the shipped model's policy under another name.
-    let sweep = run_point("receptive-field", gnn[0], || {}).unwrap();
+    let sweep = run_point(Suite::ReceptiveField, gnn[0], || {}).unwrap();
     let same =
         plan.points.iter().find(|p| p.label == "gnn-nl19-shipped" && p.task.name() == "coverage").unwrap();
-    assert_eq!(sweep.mean, run_point("receptive-field", same, || {}).unwrap().mean);
+    assert_eq!(sweep.mean, run_point(Suite::ReceptiveField, same, || {}).unwrap().mean);
     std::fs::remove_dir_all(&models).unwrap();
 }
 
@@ -107,15 +108,19 @@ fn diameter_bins_hold_windows_of_their_diameter_and_reproduce() {
         assert!(DIAMETER_BINS.contains(diameter));
         assert!(!scenarios.is_empty() && scenarios.len() <= 2);
         for s in scenarios {
-            assert!(s.graph.diameter().abs_diff(*diameter) <= 5, "{} in bin {diameter}", s.graph.diameter());
-            assert!(s.graph.len() >= 200 && s.robots.len() == 4);
+            assert!(
+                s.graph().diameter().abs_diff(*diameter) <= 5,
+                "{} in bin {diameter}",
+                s.graph().diameter()
+            );
+            assert!(s.graph().len() >= 200 && s.robots().len() == 4);
         }
     }
     assert_eq!(bins.iter().map(|(d, _)| *d).collect::<Vec<_>>(), [30, 40]);
     assert_eq!(bins, diameter_scenarios(&graph, 2, 3).unwrap());
     assert_ne!(bins, diameter_scenarios(&graph, 2, 4).unwrap());
 
-    let plan = suite_points("diameter", &on_map(&graph), 2, 3).unwrap();
+    let plan = suite_points(Suite::Diameter, &on_map(&graph), 2, 3).unwrap();
     // No sweep models here: greedy, greedy-claim and the shipped model per bin and task.
     assert_eq!(plan.missing_models.len(), 4);
     assert_eq!(plan.points.len(), 2 * bins.len() * 3);

@@ -320,16 +320,17 @@ fn hand_written_gradients_match_candle_autograd() {
 
 #[test]
 fn shipped_models_load_and_match_their_manifests() {
+    use covplan::core::TaskKind;
     use covplan::gnn::{SHIPPED_MODELS, ShippedModel};
     use sha2::{Digest, Sha256};
-    assert_eq!(ShippedModel::default_for("coverage").name, "coverage-nl19");
-    assert_eq!(ShippedModel::default_for("exploration").name, "exploration-nl19");
+    assert_eq!(ShippedModel::default_for(TaskKind::Coverage).name, "coverage-nl19");
+    assert_eq!(ShippedModel::default_for(TaskKind::Exploration).name, "exploration-nl19");
     for m in SHIPPED_MODELS {
         let kernel = m.kernel().unwrap();
         let manifest: serde_json::Value = serde_json::from_str(m.manifest).unwrap();
         let sha: String = Sha256::digest(m.weights()).iter().map(|b| format!("{b:02x}")).collect();
         assert_eq!(manifest["sha256"]["model.safetensors"], sha.as_str(), "{}", m.name);
-        assert_eq!(manifest["task"], m.task, "{}", m.name);
+        assert_eq!(manifest["task"], m.task.name(), "{}", m.name);
         assert_eq!(manifest["k"], kernel.config().k, "{}", m.name);
         assert!(manifest["training"]["seconds"].as_f64().unwrap() > 0.0, "{}", m.name);
         assert!(!manifest["evaluation"].as_array().unwrap().is_empty(), "{}", m.name);

@@ -154,8 +154,9 @@ async fn concurrent_solves_share_one_plan_memory_budget() {
             .plan_routes(pb::PlanRoutesRequest {
                 snapshot: Some(snapshot),
                 horizon: 49,
-                time_limit_ms: 2000,
+                time_limit_ms: Some(2000),
                 seed: 1,
+                max_iterations: None,
             })
             .await
     });
@@ -163,7 +164,7 @@ async fn concurrent_solves_share_one_plan_memory_budget() {
     let http = reqwest::Client::new();
     let second = http
         .post(format!("http://{}/v1/plans", server.addr))
-        .json(&json!({ "snapshot": json_snapshot(&long), "horizon": 49, "time_limit_ms": 100 }))
+        .json(&json!({ "snapshot": json_snapshot(&long), "horizon": 49, "timeLimitMs": 100 }))
         .send()
         .await
         .unwrap();
@@ -175,7 +176,13 @@ async fn concurrent_solves_share_one_plan_memory_budget() {
     // Freed once the first solve answered.
     let mut client = grpc(server.addr).await;
     let ok = client
-        .plan_routes(pb::PlanRoutesRequest { snapshot: Some(long), horizon: 49, time_limit_ms: 100, seed: 2 })
+        .plan_routes(pb::PlanRoutesRequest {
+            snapshot: Some(long),
+            horizon: 49,
+            time_limit_ms: Some(100),
+            seed: 2,
+            max_iterations: None,
+        })
         .await;
     assert!(ok.is_ok(), "{ok:?}");
 }
@@ -295,7 +302,7 @@ async fn mission_lists_are_paginated_and_leave_robots_out() {
     for i in 0..120 {
         client
             .create_mission(pb::CreateMissionRequest {
-                id: format!("m-{i:03}"),
+                id: Some(format!("m-{i:03}")),
                 snapshot: Some(small_site()),
                 ..Default::default()
             })
@@ -331,11 +338,11 @@ async fn mission_lists_are_paginated_and_leave_robots_out() {
     let page: Value =
         http.get(format!("{base}/v1/missions?page_size=1000")).send().await.unwrap().json().await.unwrap();
     assert_eq!(page["missions"].as_array().unwrap().len(), 100);
-    let next = page["next_page_token"].as_str().unwrap();
+    let next = page["nextPageToken"].as_str().unwrap();
     let rest: Value =
         http.get(format!("{base}/v1/missions?pageToken={next}")).send().await.unwrap().json().await.unwrap();
     assert_eq!(rest["missions"].as_array().unwrap().len(), 20);
-    assert_eq!(rest["next_page_token"], "");
+    assert_eq!(rest["nextPageToken"], "");
     let bad = http.get(format!("{base}/v1/missions?page_token=zzz")).send().await.unwrap();
     assert_eq!(bad.status(), 400);
     assert_eq!(bad.json::<Value>().await.unwrap()["error"]["field"], "page_token");
@@ -351,7 +358,7 @@ async fn a_mission_interest_set_is_capped_and_missions_share_a_memory_budget() {
     let site = small_site();
     client
         .create_mission(pb::CreateMissionRequest {
-            id: "grow".into(),
+            id: Some("grow".into()),
             snapshot: Some(site.clone()),
             ..Default::default()
         })
@@ -363,7 +370,7 @@ async fn a_mission_interest_set_is_capped_and_missions_share_a_memory_budget() {
     let before = before.state.unwrap();
     assert_eq!((before.visited, before.remaining), (0, 2));
     client
-        .next_actions(pb::NextActionsRequest { mission_id: "grow".into(), ..request(&site) })
+        .next_actions(pb::NextActionsRequest { mission_id: Some("grow".into()), ..request(&site) })
         .await
         .unwrap();
     let after = client.get_mission(pb::GetMissionRequest { id: "grow".into() }).await.unwrap().into_inner();
@@ -377,7 +384,7 @@ async fn a_mission_interest_set_is_capped_and_missions_share_a_memory_budget() {
         bigger.edges.push(pb::Edge { a: id - 1, b: id });
     }
     let status = client
-        .next_actions(pb::NextActionsRequest { mission_id: "grow".into(), ..request(&bigger) })
+        .next_actions(pb::NextActionsRequest { mission_id: Some("grow".into()), ..request(&bigger) })
         .await
         .unwrap_err();
     assert_eq!(status.code(), Code::InvalidArgument);
@@ -391,9 +398,9 @@ async fn a_mission_interest_set_is_capped_and_missions_share_a_memory_budget() {
     let budget_server = start(Limits { max_mission_memory: 4 << 20, ..Limits::default() }).await;
     let mut client = grpc(budget_server.addr).await;
     let sim = |id: &str| pb::CreateMissionRequest {
-        id: id.into(),
+        id: Some(id.into()),
         snapshot: Some(start_snapshot.clone()),
-        simulate: Some(pb::Simulate { tick_hz: 1.0, horizon: 10 }),
+        simulate: Some(pb::Simulate { tick_hz: 1.0, horizon: Some(10) }),
         ..Default::default()
     };
     let mut created = 0;
@@ -420,8 +427,9 @@ async fn finished_jobs_make_room_deleted_jobs_are_gone_and_429_says_when_to_retr
     let job = |time_limit_ms| pb::CreatePlanJobRequest {
         snapshot: Some(snapshot.clone()),
         horizon: 20,
-        time_limit_ms,
+        time_limit_ms: Some(time_limit_ms),
         seed: 1,
+        max_iterations: None,
     };
     let mut ids = Vec::new();
     for _ in 0..3 {
@@ -447,7 +455,7 @@ async fn finished_jobs_make_room_deleted_jobs_are_gone_and_429_says_when_to_retr
     let base = format!("http://{}", server.addr);
     let deleted: Value =
         http.delete(format!("{base}/v1/plan-jobs/{fresh}")).send().await.unwrap().json().await.unwrap();
-    assert_eq!(deleted["status"], "cancelled");
+    assert_eq!(deleted["status"], "JOB_STATUS_CANCELLED");
     assert_eq!(http.get(format!("{base}/v1/plan-jobs/{fresh}")).send().await.unwrap().status(), 404);
     // Every slot held by a live job: 429 with Retry-After.
     for _ in 0..3 {
@@ -524,8 +532,9 @@ async fn shutdown_answers_running_solves_fails_readiness_first_and_ends_streams_
                 .plan_routes(pb::PlanRoutesRequest {
                     snapshot: Some(snapshot),
                     horizon: 49,
-                    time_limit_ms: 20_000,
+                    time_limit_ms: Some(20_000),
                     seed,
+                    max_iterations: None,
                 })
                 .await
         }));
@@ -534,7 +543,7 @@ async fn shutdown_answers_running_solves_fails_readiness_first_and_ends_streams_
     let mut client = grpc(server.addr).await;
     client
         .create_mission(pb::CreateMissionRequest {
-            id: "watched".into(),
+            id: Some("watched".into()),
             snapshot: Some(small_site()),
             ..Default::default()
         })
@@ -559,7 +568,7 @@ async fn shutdown_answers_running_solves_fails_readiness_first_and_ends_streams_
     for solve in solves {
         let plan = solve.await.unwrap().expect("a running solve answers with its best plan");
         let plan = plan.into_inner();
-        assert_eq!(plan.status, "cancelled");
+        assert_eq!(plan.status(), pb::PlanStatus::Cancelled);
         assert_eq!(plan.walks.len(), long.robots.len());
     }
     assert!(started.elapsed() < Duration::from_secs(4), "solves answered in {:?}", started.elapsed());
@@ -635,7 +644,6 @@ async fn rest_errors_are_json_for_every_status_and_bodies_follow_the_proto3_mapp
             "edges": snapshot.edges.iter().map(|e| json!({ "a": e.a.to_string(), "b": e.b.to_string() })).collect::<Vec<_>>(),
             "robots": snapshot.robots.iter().map(|r| json!({ "id": r.id.to_string(), "waypoint": r.waypoint.to_string() })).collect::<Vec<_>>(),
         },
-        "missionId": ""
     });
     let plain: Value = http
         .post(format!("{base}/v1/next-actions"))
@@ -680,7 +688,7 @@ async fn grpc_codes_bounded_messages_bearer_case_request_ids_and_reflection_v1al
     // A lower-case scheme is accepted (RFC 7235); a 1 MB model name does not come back in full.
     let snapshot = pb_snapshot(&sub_map(2));
     let status = client
-        .next_actions(pb::NextActionsRequest { model: "m".repeat(1 << 20), ..request(&snapshot) })
+        .next_actions(pb::NextActionsRequest { model: Some("m".repeat(1 << 20)), ..request(&snapshot) })
         .await
         .unwrap_err();
     assert_eq!(status.code(), Code::InvalidArgument);

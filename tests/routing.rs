@@ -22,7 +22,7 @@ fn snapshot_of(scenario: &Scenario) -> Snapshot {
 }
 
 fn options(seed: u64, threads: usize, iterations: u64) -> SolverOptions {
-    SolverOptions { seed, threads, max_iterations: Some(iterations) }
+    SolverOptions { seed, threads, max_iterations: Some(iterations), until_stopped: false }
 }
 
 proptest! {
@@ -50,11 +50,11 @@ fn same_seed_and_threads_give_the_same_plan() {
     for scenario in bench_scenarios("arl-sub-4r", 3).iter().chain(&bench_scenarios("arl-full-10r", 1)) {
         let snapshot = snapshot_of(scenario);
         for threads in [1, 2] {
-            let a =
-                solve(&snapshot, scenario.horizon, &options(7, threads, 1500), &Unlimited, &|_| {}).unwrap();
-            let b =
-                solve(&snapshot, scenario.horizon, &options(7, threads, 1500), &Unlimited, &|_| {}).unwrap();
-            assert_eq!(a, b, "{} with {threads} threads", scenario.name);
+            let a = solve(&snapshot, scenario.horizon(), &options(7, threads, 1500), &Unlimited, &|_| {})
+                .unwrap();
+            let b = solve(&snapshot, scenario.horizon(), &options(7, threads, 1500), &Unlimited, &|_| {})
+                .unwrap();
+            assert_eq!(a, b, "{} with {threads} threads", scenario.name());
         }
     }
 }
@@ -68,8 +68,8 @@ fn plans_beat_greedy_and_the_reference_on_benchmark_scenarios() {
     let mut greedy = 0;
     for (i, scenario) in scenarios.iter().enumerate() {
         let snapshot = snapshot_of(scenario);
-        let plan = solve(&snapshot, scenario.horizon, &options(1, 1, 1000), &Unlimited, &|_| {}).unwrap();
-        planned += check_plan(&snapshot, scenario.horizon, &plan.walks).unwrap();
+        let plan = solve(&snapshot, scenario.horizon(), &options(1, 1, 1000), &Unlimited, &|_| {}).unwrap();
+        planned += check_plan(&snapshot, scenario.horizon(), &plan.walks).unwrap();
         let mut expert = OpenLoopExpert::new(options(1, 1, 1000));
         let trace = run_episode(scenario, Task::Coverage, &mut expert, i as u64).unwrap();
         executed += check_episode(scenario, Task::Coverage, &trace.trajectory).unwrap().reward as usize;

@@ -87,8 +87,8 @@ async fn next_actions_over_grpc_and_rest_agree_and_are_conflict_free() {
             .unwrap();
         let rest_actions = rest["actions"].as_array().unwrap();
         for (a, b) in reply.actions.iter().zip(rest_actions) {
-            assert_eq!(b["next_waypoint"].as_u64().unwrap(), a.next_waypoint);
-            assert_eq!(b["held_back"].as_bool().unwrap(), a.held_back);
+            assert_eq!(b["nextWaypoint"], a.next_waypoint.to_string());
+            assert_eq!(b["heldBack"].as_bool().unwrap(), a.held_back);
             for (x, y) in a.candidates.iter().zip(b["candidates"].as_array().unwrap()) {
                 assert_eq!(y["score"].as_f64().unwrap() as f32, x.score);
             }
@@ -118,7 +118,7 @@ async fn bad_requests_are_rejected_naming_the_field() {
     let mut nan = good.clone();
     nan.waypoints[2].x = f64::NAN;
     cases.push((request(&nan), "snapshot"));
-    cases.push((pb::NextActionsRequest { model: "no-such-model".into(), ..request(&good) }, "model"));
+    cases.push((pb::NextActionsRequest { model: Some("no-such-model".into()), ..request(&good) }, "model"));
     // Four robots, over this server's limit of three.
     cases.push((request(&four), "snapshot.robots"));
     let mut empty = good.clone();
@@ -209,11 +209,12 @@ async fn health_readiness_reflection_and_models() {
         let response = http.get(format!("http://{}{path}", server.addr)).send().await.unwrap();
         assert_eq!(response.status(), 200, "{path}");
     }
-    for (method, path, _) in covplan::service::http::ROUTES {
+    for route in covplan::service::http::routes() {
+        let (method, path) = (route.verb.name(), route.path);
         // Every documented route exists: a wrong method or path is 405 or an empty 404 before any handler
         // runs, whereas an unknown id is a 404 with a JSON error body.
         let url = format!("http://{}{}", server.addr, path.replace("{id}", "no-such-id"));
-        let response = match *method {
+        let response = match method {
             "GET" => http.get(&url).send().await.unwrap(),
             "DELETE" => http.delete(&url).send().await.unwrap(),
             _ => http.post(&url).header("content-type", "application/json").body("{}").send().await.unwrap(),
@@ -237,8 +238,9 @@ async fn plan_routes_and_the_in_flight_bound() {
         .plan_routes(pb::PlanRoutesRequest {
             snapshot: Some(snapshot.clone()),
             horizon: 49,
-            time_limit_ms: 300,
+            time_limit_ms: Some(300),
             seed: 1,
+            max_iterations: None,
         })
         .await
         .unwrap()
@@ -250,15 +252,16 @@ async fn plan_routes_and_the_in_flight_bound() {
         assert!(walk.waypoints.len() <= 50);
     }
     assert!(plan.covered > 0 && plan.covered <= plan.upper_bound);
-    assert!(plan.status == "completed" || plan.status == "time_limit");
+    assert!(plan.status() == pb::PlanStatus::Completed || plan.status() == pb::PlanStatus::TimeLimit);
 
     // A horizon of zero is refused before any work.
     let status = client
         .plan_routes(pb::PlanRoutesRequest {
             snapshot: Some(snapshot.clone()),
             horizon: 0,
-            time_limit_ms: 0,
+            time_limit_ms: None,
             seed: 0,
+            max_iterations: None,
         })
         .await
         .unwrap_err();
@@ -274,8 +277,9 @@ async fn plan_routes_and_the_in_flight_bound() {
         busy.plan_routes(pb::PlanRoutesRequest {
             snapshot: Some(long),
             horizon: 49,
-            time_limit_ms: 1500,
+            time_limit_ms: Some(1500),
             seed: 2,
+            max_iterations: None,
         })
         .await
     });
@@ -317,13 +321,18 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
         .create_plan_job(pb::CreatePlanJobRequest {
             snapshot: Some(snapshot.clone()),
             horizon: 49,
-            time_limit_ms: 2000,
+            time_limit_ms: Some(2000),
             seed: 4,
+            max_iterations: None,
         })
         .await
         .unwrap()
         .into_inner();
-    assert!(job.status == "queued" || job.status == "running", "{}", job.status);
+    assert!(
+        job.status() == pb::JobStatus::Queued || job.status() == pb::JobStatus::Running,
+        "{}",
+        job.status
+    );
     let mut stream =
         client.watch_plan_job(pb::GetPlanJobRequest { id: job.id.clone() }).await.unwrap().into_inner();
     let mut seen = Vec::new();
@@ -331,26 +340,35 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
         seen.push(event);
     }
     let last = seen.last().unwrap();
-    assert!(last.status == "completed" || last.status == "time_limit", "{}", last.status);
-    assert!(seen[..seen.len() - 1].iter().all(|e| e.status == "queued" || e.status == "running"));
+    assert!(
+        last.status() == pb::JobStatus::Completed || last.status() == pb::JobStatus::TimeLimit,
+        "{}",
+        last.status
+    );
+    assert!(
+        seen[..seen.len() - 1]
+            .iter()
+            .all(|e| e.status() == pb::JobStatus::Queued || e.status() == pb::JobStatus::Running)
+    );
     let result = last.result.as_ref().unwrap();
     assert_eq!(result.walks.len(), snapshot.robots.len());
     assert!(result.covered > 0 && result.covered <= result.upper_bound);
     // Same snapshot, horizon and seed through the synchronous call: the same plan when neither was cut short.
     let got = client.get_plan_job(pb::GetPlanJobRequest { id: job.id.clone() }).await.unwrap().into_inner();
     assert_eq!(got.result, last.result);
-    if last.status == "completed" {
+    if last.status() == pb::JobStatus::Completed {
         let plan = client
             .plan_routes(pb::PlanRoutesRequest {
                 snapshot: Some(snapshot.clone()),
                 horizon: 49,
-                time_limit_ms: 10_000,
+                time_limit_ms: Some(10_000),
                 seed: 4,
+                max_iterations: None,
             })
             .await
             .unwrap()
             .into_inner();
-        if plan.status == "completed" {
+        if plan.status() == pb::PlanStatus::Completed {
             assert_eq!(plan.walks, result.walks);
         }
     }
@@ -361,8 +379,9 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
         .create_plan_job(pb::CreatePlanJobRequest {
             snapshot: Some(long),
             horizon: 49,
-            time_limit_ms: 60_000,
+            time_limit_ms: Some(60_000),
             seed: 1,
+            max_iterations: None,
         })
         .await
         .unwrap()
@@ -374,19 +393,18 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
     tokio::time::sleep(Duration::from_millis(300)).await;
     let cancelled =
         client.cancel_plan_job(pb::GetPlanJobRequest { id: job.id.clone() }).await.unwrap().into_inner();
-    assert_eq!(cancelled.status, "cancelled");
+    assert_eq!(cancelled.status(), pb::JobStatus::Cancelled);
     let mut last = first;
     while let Some(event) = stream.message().await.unwrap() {
         last = event;
     }
-    assert_eq!(last.status, "cancelled");
+    assert_eq!(last.status(), pb::JobStatus::Cancelled);
     assert!(last.result.is_some());
 
     // The REST mirror: create, read, events to the end, cancel a finished job (no change), unknown ids.
     let http = reqwest::Client::new();
     let base = format!("http://{}", server.addr);
-    let body =
-        json!({ "snapshot": json_snapshot(&snapshot), "horizon": 20, "time_limit_ms": 500, "seed": 2 });
+    let body = json!({ "snapshot": json_snapshot(&snapshot), "horizon": 20, "timeLimitMs": 500, "seed": 2 });
     let job: Value =
         http.post(format!("{base}/v1/plan-jobs")).json(&body).send().await.unwrap().json().await.unwrap();
     let id = job["id"].as_str().unwrap().to_string();
@@ -395,7 +413,7 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
     let events = read_sse(events, |_| false).await;
     let (name, last) = events.last().unwrap();
     assert_eq!(name, "job");
-    assert!(last["status"] == "completed" || last["status"] == "time_limit", "{last}");
+    assert!(last["status"] == "JOB_STATUS_COMPLETED" || last["status"] == "JOB_STATUS_TIME_LIMIT", "{last}");
     assert_eq!(last["result"]["walks"].as_array().unwrap().len(), snapshot.robots.len());
     let got: Value =
         http.get(format!("{base}/v1/plan-jobs/{id}")).send().await.unwrap().json().await.unwrap();
@@ -411,8 +429,9 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
         .create_plan_job(pb::CreatePlanJobRequest {
             snapshot: Some(snapshot),
             horizon: 0,
-            time_limit_ms: 0,
+            time_limit_ms: None,
             seed: 0,
+            max_iterations: None,
         })
         .await
         .unwrap_err();
@@ -428,7 +447,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     let start_snapshot = pb::Snapshot::from(&sim.snapshot());
     let mission = client
         .create_mission(pb::CreateMissionRequest {
-            id: "site-a".into(),
+            id: Some("site-a".into()),
             snapshot: Some(start_snapshot.clone()),
             ..Default::default()
         })
@@ -438,7 +457,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     assert_eq!(mission.id, "site-a");
     assert_eq!(mission.model, "coverage-nl19");
     let state = mission.state.unwrap();
-    assert_eq!((state.step, state.visited, state.status.as_str()), (0, 0, "active"));
+    assert_eq!((state.step, state.visited, state.status()), (0, 0, pb::MissionStatus::Active));
     let mut watch =
         client.watch_mission(pb::GetMissionRequest { id: "site-a".into() }).await.unwrap().into_inner();
     assert_eq!(watch.message().await.unwrap().unwrap().step, 0);
@@ -448,7 +467,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     for step in 1..=3u32 {
         let snapshot = pb::Snapshot::from(&sim.snapshot());
         let reply = client
-            .next_actions(pb::NextActionsRequest { mission_id: "site-a".into(), ..request(&snapshot) })
+            .next_actions(pb::NextActionsRequest { mission_id: Some("site-a".into()), ..request(&snapshot) })
             .await
             .unwrap()
             .into_inner();
@@ -467,7 +486,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     let mut bad = start_snapshot.clone();
     bad.robots[0].waypoint = 987_654_321;
     let status = client
-        .next_actions(pb::NextActionsRequest { mission_id: "site-a".into(), ..request(&bad) })
+        .next_actions(pb::NextActionsRequest { mission_id: Some("site-a".into()), ..request(&bad) })
         .await
         .unwrap_err();
     assert_eq!(status.code(), Code::InvalidArgument);
@@ -483,7 +502,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
         3
     );
     let status = client
-        .next_actions(pb::NextActionsRequest { mission_id: "nope".into(), ..request(&start_snapshot) })
+        .next_actions(pb::NextActionsRequest { mission_id: Some("nope".into()), ..request(&start_snapshot) })
         .await
         .unwrap_err();
     assert_eq!(status.code(), Code::NotFound);
@@ -491,13 +510,13 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     // Invalid missions are refused naming the field; the id is taken.
     let base = pb::CreateMissionRequest { snapshot: Some(start_snapshot.clone()), ..Default::default() };
     let invalid: Vec<(pb::CreateMissionRequest, &str)> = vec![
-        (pb::CreateMissionRequest { id: "bad id!".into(), ..base.clone() }, "id"),
-        (pb::CreateMissionRequest { task: "mowing".into(), ..base.clone() }, "task"),
-        (pb::CreateMissionRequest { controller: "oracle".into(), ..base.clone() }, "controller"),
-        (pb::CreateMissionRequest { model: "nope".into(), ..base.clone() }, "model"),
+        (pb::CreateMissionRequest { id: Some("bad id!".into()), ..base.clone() }, "id"),
+        (pb::CreateMissionRequest { task: 9, ..base.clone() }, "task"),
+        (pb::CreateMissionRequest { controller: 9, ..base.clone() }, "controller"),
+        (pb::CreateMissionRequest { model: Some("nope".into()), ..base.clone() }, "model"),
         (
             pb::CreateMissionRequest {
-                simulate: Some(pb::Simulate { tick_hz: 0.0, horizon: 10 }),
+                simulate: Some(pb::Simulate { tick_hz: 0.0, horizon: Some(10) }),
                 ..base.clone()
             },
             "simulate.tick_hz",
@@ -510,7 +529,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
         assert!(status.message().contains(field), "{field}: {}", status.message());
     }
     let taken = client
-        .create_mission(pb::CreateMissionRequest { id: "site-a".into(), ..base.clone() })
+        .create_mission(pb::CreateMissionRequest { id: Some("site-a".into()), ..base.clone() })
         .await
         .unwrap_err();
     assert_eq!(taken.code(), Code::AlreadyExists, "{}", taken.message());
@@ -521,17 +540,17 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     let body = json!({
         "id": "sim-1",
         "snapshot": json_snapshot(&start_snapshot),
-        "controller": "greedy",
-        "simulate": { "tick_hz": 50.0, "horizon": 12 },
+        "controller": "CONTROLLER_GREEDY",
+        "simulate": { "tickHz": 50.0, "horizon": 12 },
     });
     let created = http.post(format!("{base}/v1/missions")).json(&body).send().await.unwrap();
     assert_eq!(created.status(), 200);
     let events = read_sse(http.get(format!("{base}/v1/missions/sim-1/events")).send().await.unwrap(), |e| {
-        e["status"] != "active"
+        e["status"] != "MISSION_STATUS_ACTIVE"
     })
     .await;
     let last = &events.last().unwrap().1;
-    assert_eq!(last["status"], "completed");
+    assert_eq!(last["status"], "MISSION_STATUS_COMPLETED");
     assert_eq!(last["step"], 12);
     let steps: Vec<u64> = events.iter().map(|(_, e)| e["step"].as_u64().unwrap()).collect();
     assert!(steps.windows(2).all(|w| w[1] == w[0] + 1), "{steps:?}");
@@ -546,7 +565,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     }
     assert_eq!(last["visited"].as_u64().unwrap(), u64::from(own.total_reward()));
     let status = client
-        .next_actions(pb::NextActionsRequest { mission_id: "sim-1".into(), ..request(&start_snapshot) })
+        .next_actions(pb::NextActionsRequest { mission_id: Some("sim-1".into()), ..request(&start_snapshot) })
         .await
         .unwrap_err();
     assert_eq!(status.code(), Code::InvalidArgument);
@@ -561,12 +580,12 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     // Deleting ends the watchers' streams with a `deleted` event; the id is gone.
     let deleted =
         client.delete_mission(pb::GetMissionRequest { id: "site-a".into() }).await.unwrap().into_inner();
-    assert_eq!(deleted.state.unwrap().status, "deleted");
+    assert_eq!(deleted.state.unwrap().status(), pb::MissionStatus::Deleted);
     let mut last = None;
     while let Some(event) = watch.message().await.unwrap() {
         last = Some(event);
     }
-    assert_eq!(last.unwrap().status, "deleted");
+    assert_eq!(last.unwrap().status(), pb::MissionStatus::Deleted);
     let gone = http.get(format!("{base}/v1/missions/site-a")).send().await.unwrap();
     assert_eq!(gone.status(), 404);
     let gone = http.delete(format!("{base}/v1/missions/sim-1")).send().await.unwrap();
@@ -576,7 +595,11 @@ async fn missions_follow_next_actions_and_stream_every_step() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_demo_mission_streams_progress_on_the_built_in_map() {
     let server = start(Limits::default()).await;
-    server.planner.create_mission(covplan::service::missions::demo_spec(50.0).unwrap()).unwrap();
+    server
+        .planner
+        .create_mission(covplan::service::missions::demo_spec(50.0).unwrap(), server.planner.deadline(None))
+        .await
+        .unwrap();
     let response = reqwest::get(format!("http://{}/v1/missions/demo/events", server.addr)).await.unwrap();
     let events = read_sse(response, |e| e["step"].as_u64().unwrap() >= 5).await;
     assert_eq!(events[0].1["step"], 0);
@@ -633,7 +656,8 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
     let input = covplan::service::SnapshotInput::from(
         &Simulator::new(&sub_map(5), Task::Coverage).unwrap().snapshot(),
     );
-    let late = server.planner.next_actions(input, None, None, Instant::now()).await.unwrap_err();
+    let spec = covplan::service::api::NextActionsSpec { snapshot: input, ..Default::default() };
+    let late = server.planner.next_actions(spec, Instant::now()).await.unwrap_err();
     assert!(matches!(late, covplan::service::ServiceError::DeadlineExceeded(_)), "{late}");
     // REST deadlines are 100 ms to an hour: shorter ones would fail on scheduling noise alone.
     let short = http
@@ -659,14 +683,15 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
     let mut req = tonic::Request::new(pb::PlanRoutesRequest {
         snapshot: Some(long),
         horizon: 49,
-        time_limit_ms: 20_000,
+        time_limit_ms: Some(20_000),
         seed: 0,
+        max_iterations: None,
     });
     req.set_timeout(Duration::from_secs(1));
     let started = Instant::now();
     let outcome = client.plan_routes(req).await;
     match outcome {
-        Ok(plan) => assert_eq!(plan.into_inner().status, "time_limit"),
+        Ok(plan) => assert_eq!(plan.into_inner().status(), pb::PlanStatus::TimeLimit),
         // The server's answer, or, on a loaded machine where the low-priority solve answers a little
         // late, the client's own timer; either way the call ends at its deadline.
         Err(status) => assert!(
@@ -698,27 +723,10 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
         assert!(text.contains(needle), "{needle} missing from\n{text}");
     }
 
-    // The OpenAPI document lists every route, and every RPC of the proto has a route.
+    // The served OpenAPI document is the one generated from the proto and the route table (whose
+    // coverage of the proto `tests/contract.rs` checks).
     let doc: Value = http.get(format!("{base}/openapi.json")).send().await.unwrap().json().await.unwrap();
-    let routes = covplan::service::http::ROUTES;
-    for (method, path, _) in routes {
-        assert!(
-            doc["paths"][path][method.to_lowercase()].is_object(),
-            "{method} {path} not in /openapi.json"
-        );
-    }
-    let documented: usize =
-        doc["paths"].as_object().unwrap().values().map(|p| p.as_object().unwrap().len()).sum();
-    assert_eq!(documented, routes.len(), "/openapi.json has operations that are not routes");
-    let proto =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/covplan/v1/planner.proto"))
-            .unwrap();
-    let rpcs: Vec<&str> =
-        proto.lines().filter_map(|l| l.trim().strip_prefix("rpc ")?.split('(').next()).collect();
-    assert!(rpcs.len() >= 12, "{rpcs:?}");
-    for rpc in rpcs {
-        assert!(routes.iter().any(|r| r.2 == rpc), "RPC {rpc} has no REST route");
-    }
+    assert_eq!(doc, covplan::service::http::openapi_document().unwrap());
 
     // Health: SERVING now, NOT_SERVING (and /readyz 503) once the planner shuts down.
     let channel = tonic::transport::Channel::from_shared(base.clone()).unwrap().connect().await.unwrap();
@@ -742,8 +750,9 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
         .create_plan_job(pb::CreatePlanJobRequest {
             snapshot: Some(snapshot),
             horizon: 5,
-            time_limit_ms: 0,
+            time_limit_ms: None,
             seed: 0,
+            max_iterations: None,
         })
         .await
         .unwrap_err();
@@ -759,8 +768,9 @@ async fn shutdown_cancels_jobs_with_a_final_event_and_returns_in_time() {
         .create_plan_job(pb::CreatePlanJobRequest {
             snapshot: Some(long),
             horizon: 49,
-            time_limit_ms: 120_000,
+            time_limit_ms: Some(120_000),
             seed: 0,
+            max_iterations: None,
         })
         .await
         .unwrap()
@@ -773,7 +783,7 @@ async fn shutdown_cancels_jobs_with_a_final_event_and_returns_in_time() {
     while let Ok(Some(event)) = stream.message().await {
         last = Some(event);
     }
-    assert_eq!(last.unwrap().status, "cancelled");
+    assert_eq!(last.unwrap().status(), pb::JobStatus::Cancelled);
     tokio::time::timeout(Duration::from_secs(6), &mut server.handle)
         .await
         .expect("serve returned")

@@ -78,18 +78,18 @@ proptest! {
         for task in tasks() {
             for mut controller in controllers(seed) {
                 let mut sim = Simulator::new(&scenario, task).unwrap();
-                controller.reset(seed, scenario.horizon);
-                let interest: HashSet<u32> = scenario.interest.iter().copied().collect();
-                let mut visited: HashSet<u32> = scenario.robots.iter().copied().collect();
+                controller.reset(seed, scenario.horizon());
+                let interest: HashSet<u32> = scenario.interest().iter().copied().collect();
+                let mut visited: HashSet<u32> = scenario.robots().iter().copied().collect();
                 while !sim.done() {
                     let before = sim.positions().to_vec();
                     let targets = controller.next_waypoints(&sim.snapshot()).unwrap();
                     let outcome = sim.step(&targets).unwrap();
                     let after = sim.positions().to_vec();
-                    let n = scenario.graph.len() as u32;
+                    let n = scenario.graph().len() as u32;
                     for (&a, &b) in before.iter().zip(&after) {
                         prop_assert!(b < n);
-                        prop_assert!(a == b || scenario.graph.has_edge(a, b));
+                        prop_assert!(a == b || scenario.graph().has_edge(a, b));
                     }
                     let distinct: HashSet<u32> = after.iter().copied().collect();
                     prop_assert_eq!(distinct.len(), after.len(), "shared waypoint");
@@ -119,8 +119,8 @@ proptest! {
                 prop_assert_eq!(checked.reward, ta.simulated_reward);
             }
         }
-        let graph = scenario.graph.as_ref();
-        let options = EpisodeOptions { robots: scenario.robots.len(), ..EpisodeOptions::default() };
+        let graph = scenario.graph().as_ref();
+        let options = EpisodeOptions { robots: scenario.robots().len(), ..EpisodeOptions::default() };
         let again = generate_scenario(graph, &options, seed, "p".into(), "prop".into());
         let twice = generate_scenario(graph, &options, seed, "p".into(), "prop".into());
         prop_assert_eq!(again, twice);
@@ -137,11 +137,11 @@ proptest! {
         loop {
             let snapshot: Snapshot = sim.snapshot();
             for &id in snapshot.ids() {
-                let p = scenario.graph.position(id as u32);
-                let sensed = seen_positions.iter().any(|&r| r as u64 == id || distance(scenario.graph.position(r), p) <= radius);
+                let p = scenario.graph().position(id as u32);
+                let sensed = seen_positions.iter().any(|&r| r as u64 == id || distance(scenario.graph().position(r), p) <= radius);
                 prop_assert!(sensed, "waypoint {} revealed without being sensed", id);
             }
-            for v in 0..scenario.graph.len() as u32 {
+            for v in 0..scenario.graph().len() as u32 {
                 prop_assert_eq!(sim.is_discovered(v), snapshot.index_of(u64::from(v)).is_some());
             }
             if sim.done() {

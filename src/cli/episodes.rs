@@ -2,8 +2,9 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, ValueEnum};
+use clap::Args;
 use covplan::core::Scenario;
+use covplan::core::TaskKind;
 use covplan::core::map::WindowOptions;
 use covplan::core::rng::derive_seed;
 use covplan::core::sim::{DEFAULT_SENSING_RADIUS, Task};
@@ -95,18 +96,12 @@ impl ScenarioSource {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub(crate) enum TaskName {
-    Coverage,
-    Exploration,
-}
-
 /// The task and its parameters.
 #[derive(Debug, Clone, Args)]
 pub(crate) struct TaskArgs {
-    /// Task to run.
-    #[arg(long, value_enum, default_value_t = TaskName::Coverage)]
-    pub(crate) task: TaskName,
+    /// Task to run: coverage or exploration.
+    #[arg(long, default_value = "coverage", value_parser = super::parse_task)]
+    pub(crate) task: TaskKind,
     /// Exploration sensing radius in metres.
     #[arg(long, default_value_t = DEFAULT_SENSING_RADIUS)]
     pub(crate) sensing_radius: f64,
@@ -116,8 +111,8 @@ impl TaskArgs {
     /// The task the flags describe.
     pub(crate) fn task(&self) -> Task {
         match self.task {
-            TaskName::Coverage => Task::Coverage,
-            TaskName::Exploration => Task::Exploration { sensing_radius: self.sensing_radius },
+            TaskKind::Coverage => Task::Coverage,
+            TaskKind::Exploration => Task::Exploration { sensing_radius: self.sensing_radius },
         }
     }
 }

@@ -5,7 +5,8 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Args;
-use covplan::eval::{CONTROLLER_NAMES, ControllerSpec, build_controller, evaluate};
+use covplan::control::ControllerKind;
+use covplan::eval::{ControllerSpec, build_controller, evaluate};
 use covplan::routing::SolverOptions;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -14,9 +15,9 @@ use super::episodes::{ScenarioSource, TaskArgs};
 /// Options of `covplan eval`.
 #[derive(Debug, Args)]
 pub(crate) struct EvalCmd {
-    /// Controller to run.
-    #[arg(long, default_value = "greedy", value_parser = clap::builder::PossibleValuesParser::new(CONTROLLER_NAMES))]
-    controller: String,
+    /// Controller to run: greedy, greedy-claim, random, expert, expert-open-loop or gnn.
+    #[arg(long, default_value = "greedy", value_parser = super::parse_controller)]
+    controller: ControllerKind,
     /// Receptive field in hops: greedy's search radius (unlimited when absent), the expert's lookahead H
     /// (19 when absent).
     #[arg(long)]
@@ -56,8 +57,10 @@ pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
     let scenarios = cmd.source.load()?;
     let task = cmd.task.task();
     let spec = ControllerSpec {
-        name: cmd.controller.clone(),
-        k: cmd.k,
+        kind: cmd.controller,
+        // `--k` is the controller's receptive field: a radius for greedy, a lookahead for the expert.
+        greedy_radius: cmd.k,
+        lookahead: cmd.k,
         seed: cmd.controller_seed,
         solver: SolverOptions {
             threads: cmd.threads,
@@ -66,6 +69,7 @@ pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
         },
         time_limit: cmd.time_limit_ms.map(Duration::from_millis),
         model: cmd.model.clone(),
+        kernel: None,
         task,
     };
     let mut controller = build_controller(&spec).map_err(anyhow::Error::msg)?;

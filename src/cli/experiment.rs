@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
-use covplan::eval::experiment::{PointResult, SUITES, SuiteInputs, run_point, suite_points};
+use covplan::eval::experiment::{PointResult, Suite, SuiteInputs, run_point, suite_points};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::map_source::{MapArgs, load_scenarios};
@@ -14,9 +14,9 @@ use super::map_source::{MapArgs, load_scenarios};
 /// Options of `covplan experiment`.
 #[derive(Debug, Args)]
 pub(crate) struct ExperimentCmd {
-    /// The suite.
-    #[arg(value_parser = clap::builder::PossibleValuesParser::new(SUITES))]
-    name: String,
+    /// The suite: receptive-field, team-size, diameter, street-map or timing.
+    #[arg(value_parser = parse_suite)]
+    suite: Suite,
     /// Episodes per point.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
@@ -43,11 +43,11 @@ pub(crate) struct ExperimentCmd {
 /// The suite's map: the 5659-waypoint ARL map (perimeter band 12, as `arl-explorefull-100r`), the
 /// 1266-waypoint one (band 2, whose windows the sub-map scenarios are) for `diameter` and
 /// `receptive-field`, or the Paris street map merged 3 x 3 (3822 waypoints, 15 m apart).
-fn suite_map(name: &str, shared: &Path) -> MapArgs {
-    let (source, perimeter, downsample) = match name {
-        "street-map" => (shared.join("maps/movingai/Paris_1_256.map"), None, 3),
-        "diameter" | "receptive-field" => (shared.join("maps/arl/grid_slice10.npy"), Some(2.0), 1),
-        _ => (shared.join("maps/arl/grid_slice10.npy"), Some(12.0), 1),
+fn suite_map(suite: Suite, shared: &Path) -> MapArgs {
+    let (source, perimeter, downsample) = match suite {
+        Suite::StreetMap => (shared.join("maps/movingai/Paris_1_256.map"), None, 3),
+        Suite::Diameter | Suite::ReceptiveField => (shared.join("maps/arl/grid_slice10.npy"), Some(2.0), 1),
+        Suite::TeamSize | Suite::Timing => (shared.join("maps/arl/grid_slice10.npy"), Some(12.0), 1),
     };
     MapArgs {
         source: source.display().to_string(),
@@ -84,25 +84,35 @@ fn write_rows(path: &Path, rows: &[PointResult]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The suite's one spelling.
+fn parse_suite(text: &str) -> Result<Suite, String> {
+    Suite::parse(text).ok_or_else(|| {
+        let known: Vec<&str> = Suite::ALL.iter().map(|s| s.name()).collect();
+        format!("`{text}`: expected one of {}", known.join(", "))
+    })
+}
+
 pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
     std::fs::create_dir_all(&cmd.out).with_context(|| format!("cannot create {}", cmd.out.display()))?;
-    let map = suite_map(&cmd.name, &cmd.shared).load()?;
-    let scenarios = if cmd.name == "receptive-field" {
+    let suite = cmd.suite;
+    let name = suite.name();
+    let map = suite_map(suite, &cmd.shared).load()?;
+    let scenarios = if suite == Suite::ReceptiveField {
         load_scenarios(&cmd.shared.join("bench/scenarios/arl-sub-4r.jsonl"))?
     } else {
         Vec::new()
     };
     match scenarios.len() {
-        0 => eprintln!("{}: map {} ({} waypoints)", cmd.name, map.label, map.graph.len()),
-        n => eprintln!("{}: {n} scenarios of arl-sub-4r", cmd.name),
+        0 => eprintln!("{name}: map {} ({} waypoints)", map.label, map.graph.len()),
+        n => eprintln!("{name}: {n} scenarios of arl-sub-4r"),
     }
     let inputs = SuiteInputs { graph: &map.graph, scenarios: &scenarios, models: &cmd.models };
-    let plan = suite_points(&cmd.name, &inputs, cmd.episodes, cmd.seed).map_err(anyhow::Error::msg)?;
+    let plan = suite_points(suite, &inputs, cmd.episodes, cmd.seed).map_err(anyhow::Error::msg)?;
     for dir in &plan.missing_models {
         eprintln!("warning: no model in {}: its points are left out", dir.display());
     }
     let points = plan.points;
-    if cmd.name == "diameter" {
+    if suite == Suite::Diameter {
         let first = points.first().map(|p| p.task.name());
         let mut bins: Vec<(f64, usize)> = points
             .iter()
@@ -113,7 +123,7 @@ pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
         let bins: Vec<String> = bins.iter().map(|(d, n)| format!("{d} ({n})")).collect();
         eprintln!("diameter bins (windows): {}", bins.join(", "));
     }
-    let csv_path = cmd.out.join(format!("{}.csv", cmd.name));
+    let csv_path = cmd.out.join(format!("{name}.csv"));
     let mut rows = read_done(&csv_path)?;
     let total: usize = points.iter().map(|p| p.scenarios.len()).sum();
     let bar = ProgressBar::new(total as u64);
@@ -123,35 +133,35 @@ pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
         )?
         .progress_chars("=> "),
     );
-    bar.set_prefix(cmd.name.clone());
+    bar.set_prefix(name);
     for point in &points {
-        let key = point.key(&cmd.name);
+        let key = point.key(suite);
         if rows.iter().any(|r| r.key() == key && r.episodes == point.scenarios.len()) {
             bar.inc(point.scenarios.len() as u64);
             continue;
         }
         bar.set_message(format!("{} {} {}={}", point.task.name(), point.label, point.x_name, point.x));
-        let result = run_point(&cmd.name, point, || bar.inc(1))?;
+        let result = run_point(suite, point, || bar.inc(1))?;
         rows.retain(|r| r.key() != key);
         rows.push(result);
         // Written after every point, so an interrupted run resumes where it stopped.
         write_rows(&csv_path, &rows)?;
     }
     bar.finish_and_clear();
-    let order: Vec<_> = points.iter().map(|p| p.key(&cmd.name)).collect();
+    let order: Vec<_> = points.iter().map(|p| p.key(suite)).collect();
     rows.retain(|r| order.contains(&r.key()));
     rows.sort_by_key(|r| order.iter().position(|k| *k == r.key()));
     write_rows(&csv_path, &rows)?;
     let table = markdown(&rows);
-    std::fs::write(cmd.out.join(format!("{}.md", cmd.name)), &table)?;
-    let reference = read_done(&cmd.reference.join(format!("{}.csv", cmd.name)))?;
+    std::fs::write(cmd.out.join(format!("{name}.md")), &table)?;
+    let reference = read_done(&cmd.reference.join(format!("{name}.csv")))?;
     for task in ["coverage", "exploration"] {
         let of_task: Vec<&PointResult> = rows.iter().filter(|r| r.task == task).collect();
         let reference: Vec<&PointResult> = reference.iter().filter(|r| r.task == task).collect();
         if !of_task.is_empty() {
-            let stem = cmd.out.join(format!("{}-{task}", cmd.name));
-            let title = format!("{} ({task})", cmd.name);
-            plot(&stem, &title, &of_task, &reference, cmd.name == "timing")?;
+            let stem = cmd.out.join(format!("{name}-{task}"));
+            let title = format!("{name} ({task})");
+            plot(&stem, &title, &of_task, &reference, suite == Suite::Timing)?;
         }
     }
     print!("{table}");
@@ -210,22 +220,22 @@ fn markdown(rows: &[PointResult]) -> String {
     out
 }
 
-/// The system font the plots' text is laid out with (plotters measures text with it in SVG too).
-const PLOT_FONT: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
+/// The font the plots' text is laid out with (plotters measures text with it in SVG too): DejaVu Sans,
+/// shipped in `assets/fonts` with its licence, so that plots do not depend on the machine's fonts.
+const PLOT_FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 
-/// Registers [`PLOT_FONT`] once for the process; false when it is not there.
-fn register_plot_font() -> bool {
+/// Registers [`PLOT_FONT`] once for the process.
+fn register_plot_font() -> anyhow::Result<()> {
     static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *REGISTERED.get_or_init(|| {
-        let Ok(bytes) = std::fs::read(PLOT_FONT) else { return false };
-        // The font must live for the rest of the process.
-        let font: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-        plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, font).is_ok()
-    })
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, PLOT_FONT).is_ok()
+    });
+    anyhow::ensure!(ok, "the plot font (assets/fonts/DejaVuSans.ttf) could not be loaded");
+    Ok(())
 }
 
 /// Writes the plot of `rows` (and dashed, of the published `reference` figures) as `STEM.svg` and
-/// `STEM.png`; without the font, warns and writes none.
+/// `STEM.png`.
 fn plot(
     stem: &Path,
     title: &str,
@@ -234,10 +244,7 @@ fn plot(
     timing: bool,
 ) -> anyhow::Result<()> {
     use plotters::prelude::*;
-    if !register_plot_font() {
-        eprintln!("no font at {PLOT_FONT}: plots skipped (the CSV and the table are written)");
-        return Ok(());
-    }
+    register_plot_font()?;
     let svg = stem.with_extension("svg");
     draw(SVGBackend::new(&svg, (720, 480)).into_drawing_area(), title, rows, reference, timing)
         .map_err(|e| anyhow::anyhow!("{}: {e}", svg.display()))?;

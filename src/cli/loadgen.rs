@@ -241,8 +241,8 @@ async fn saturated(
                 let mut call = tonic::Request::new(pb::PlanRoutesRequest {
                     snapshot: Some(grid.clone()),
                     horizon: 49,
-                    time_limit_ms: 15_000,
-                    seed,
+                    time_limit_ms: Some(15_000),
+                    seed, max_iterations: None
                 });
                 if let Some(v) = &auth {
                     call.metadata_mut().insert("authorization", v.clone());
@@ -263,8 +263,9 @@ async fn saturated(
         let job = pb::CreatePlanJobRequest {
             snapshot: Some(grid.clone()),
             horizon: 49,
-            time_limit_ms: 600_000,
+            time_limit_ms: Some(600_000),
             seed,
+            max_iterations: None,
         };
         jobs.push(
             client.create_plan_job(authed(&auth, job)).await.context("creating a plan job")?.into_inner().id,
@@ -273,9 +274,9 @@ async fn saturated(
     let mut ids = Vec::new();
     for m in 0..cmd.missions {
         let mission = pb::CreateMissionRequest {
-            id: format!("starve-{m}-{}", std::process::id()),
+            id: Some(format!("starve-{m}-{}", std::process::id())),
             snapshot: Some(snapshot.clone()),
-            simulate: Some(pb::Simulate { tick_hz: 100.0, horizon: 10_000 }),
+            simulate: Some(pb::Simulate { tick_hz: 100.0, horizon: Some(10_000) }),
             ..Default::default()
         };
         ids.push(

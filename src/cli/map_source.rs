@@ -106,6 +106,13 @@ impl MapArgs {
                 let bytes = read(&path)?;
                 let text = String::from_utf8(bytes).with_context(|| format!("{name}: not UTF-8 text"))?;
                 let meta = parse_ros_yaml(&text, &name)?;
+                let ignored = meta.ignored_keys();
+                if !ignored.is_empty() {
+                    eprintln!(
+                        "warning: {name}: ignoring keys this reader does not use: {}",
+                        ignored.join(", ")
+                    );
+                }
                 let image_path = path.parent().unwrap_or(Path::new(".")).join(&meta.image);
                 let grid = ros_grid(&meta, &read(&image_path)?, &image_path.display().to_string())?;
                 self.grid_to_map(grid, self.perimeter, name)
@@ -119,7 +126,7 @@ impl MapArgs {
                         scenarios.len()
                     );
                 };
-                Ok(LoadedMap { graph: (*s.graph).clone(), label: format!("{name}#{}", s.name) })
+                Ok(LoadedMap { graph: (**s.graph()).clone(), label: format!("{name}#{}", s.name()) })
             }
             _ => bail!("{name}: unknown map format `.{ext}` (expected .npy, .map, .yaml, .jsonl or `city`)"),
         }

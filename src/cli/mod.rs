@@ -52,6 +52,25 @@ enum Command {
     Healthcheck(serve::HealthcheckCmd),
 }
 
+/// `--task`'s value parser: the task's one spelling.
+pub(crate) fn parse_task(text: &str) -> Result<covplan::core::TaskKind, String> {
+    covplan::core::TaskKind::parse(text).ok_or_else(|| format!("`{text}`: expected coverage or exploration"))
+}
+
+/// `--controller`'s value parser: the controller's one spelling.
+pub(crate) fn parse_controller(text: &str) -> Result<covplan::control::ControllerKind, String> {
+    use covplan::control::ControllerKind;
+    ControllerKind::parse(text).ok_or_else(|| {
+        let known: Vec<&str> = ControllerKind::ALL.iter().map(|k| k.name()).collect();
+        format!("`{text}`: expected one of {}", known.join(", "))
+    })
+}
+
+/// `--arch`'s value parser: the architecture's one spelling.
+pub(crate) fn parse_architecture(text: &str) -> Result<covplan::gnn::Architecture, String> {
+    covplan::gnn::Architecture::parse(text).ok_or_else(|| format!("`{text}`: expected linear or non-linear"))
+}
+
 /// Runs the parsed command.
 pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {

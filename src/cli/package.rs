@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
-use covplan::core::Task;
 use covplan::core::scenario::parse_scenarios;
 use covplan::eval::evaluate;
 use covplan::gnn::sha256_hex;
@@ -31,9 +30,9 @@ pub(crate) struct PackageCmd {
     /// for models an experiment suite evaluates (the manifest then lists no evaluation).
     #[arg(long, num_args = 0..)]
     eval: Vec<PathBuf>,
-    /// Task of the evaluations: `coverage` or `exploration` (22 m sensing).
-    #[arg(long, default_value = "coverage")]
-    eval_task: String,
+    /// Task of the evaluations: coverage or exploration (22 m sensing).
+    #[arg(long, default_value = "coverage", value_parser = super::parse_task)]
+    eval_task: covplan::core::TaskKind,
     /// Task the model is meant for, recorded in the manifest.
     #[arg(long)]
     task: String,
@@ -72,17 +71,13 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
             "sha256": sha256_hex(&bytes),
         }));
     }
-    let task = match cmd.eval_task.as_str() {
-        "coverage" => Task::Coverage,
-        "exploration" => Task::Exploration { sensing_radius: covplan::core::sim::DEFAULT_SENSING_RADIUS },
-        other => anyhow::bail!("--eval-task: unknown task `{other}` (coverage or exploration)"),
-    };
+    let task = cmd.eval_task.task();
     let mut evaluations = Vec::new();
     for path in &cmd.eval {
         let text =
             String::from_utf8(read(path)?).with_context(|| format!("{}: not UTF-8", path.display()))?;
         let scenarios = parse_scenarios(&text, &path.display().to_string())?;
-        let threads = if scenarios.first().is_some_and(|s| s.robots.len() >= 50) { 2 } else { 1 };
+        let threads = if scenarios.first().is_some_and(|s| s.robots().len() >= 50) { 2 } else { 1 };
         let mut controller = GnnController::new("gnn".into(), kernel.clone().with_threads(threads));
         let report = evaluate(&scenarios, task, &mut controller, 0, |_, _| {})?;
         let set = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
@@ -101,10 +96,7 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
     }
     let best_epoch =
         state.history.iter().filter(|r| r.val_reward >= state.best_val_reward).map(|r| r.epoch).next();
-    let arch = match options.config.architecture {
-        covplan::gnn::Architecture::Linear => "linear",
-        covplan::gnn::Architecture::NonLinear => "non-linear",
-    };
+    let arch = options.config.architecture.name();
     let mut command = format!(
         "covplan train --data {} --arch {arch} --k {} --epochs {} --batch {} --lr {} --seed {}",
         cmd.data.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" "),

@@ -84,7 +84,12 @@ struct PlanReport {
 
 pub(crate) fn run(cmd: PlanCmd) -> anyhow::Result<()> {
     let scenarios = load_scenarios(&cmd.scenarios)?;
-    let options = SolverOptions { seed: cmd.seed, threads: cmd.threads, max_iterations: cmd.iterations };
+    let options = SolverOptions {
+        seed: cmd.seed,
+        threads: cmd.threads,
+        max_iterations: cmd.iterations,
+        until_stopped: false,
+    };
     let bar = if cmd.quiet { ProgressBar::hidden() } else { ProgressBar::new(scenarios.len() as u64) };
     bar.set_style(ProgressStyle::with_template(
         "plan [{bar:30}] {pos}/{len} scenarios, {msg} ({elapsed}, eta {eta})",
@@ -92,7 +97,7 @@ pub(crate) fn run(cmd: PlanCmd) -> anyhow::Result<()> {
     let mut per_scenario = Vec::with_capacity(scenarios.len());
     for scenario in &scenarios {
         let snapshot = Simulator::new(scenario, Task::Coverage)?.snapshot();
-        let horizon = cmd.horizon.unwrap_or(scenario.horizon);
+        let horizon = cmd.horizon.unwrap_or(scenario.horizon());
         let token = CancelToken::new();
         let deadline =
             Deadline::new(Some(Duration::from_millis(cmd.time_limit_ms))).with_cancel(token.clone());
@@ -116,18 +121,18 @@ pub(crate) fn run(cmd: PlanCmd) -> anyhow::Result<()> {
         })?;
         let solve_ms = deadline.elapsed().as_secs_f64() * 1e3;
         let planned = check_plan(&snapshot, horizon, &plan.walks).map_err(|e| {
-            anyhow::anyhow!("scenario {}: the planner produced an invalid plan: {e}", scenario.name)
+            anyhow::anyhow!("scenario {}: the planner produced an invalid plan: {e}", scenario.name())
         })?;
         anyhow::ensure!(
             planned == plan.covered,
             "scenario {}: checker counts {planned}, planner {}",
-            scenario.name,
+            scenario.name(),
             plan.covered
         );
         bar.set_message(format!("last {planned}/{} in {solve_ms:.0} ms", plan.upper_bound));
         bar.inc(1);
         per_scenario.push(ScenarioPlan {
-            name: scenario.name.clone(),
+            name: scenario.name().to_string(),
             planned,
             upper_bound: plan.upper_bound,
             solve_ms,

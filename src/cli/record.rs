@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
+use covplan::control::ControllerKind;
 use covplan::core::rng::derive_seed;
 use covplan::core::sim::Task;
 use covplan::eval::{ControllerSpec, build_controller};
@@ -19,9 +20,9 @@ use super::episodes::{ScenarioSource, TaskArgs};
 pub(crate) struct RecordCmd {
     #[command(flatten)]
     task: TaskArgs,
-    /// The expert: `expert-open-loop` (default for coverage) or `expert` (default for exploration).
-    #[arg(long)]
-    expert: Option<String>,
+    /// The expert: expert-open-loop (default for coverage) or expert (default for exploration).
+    #[arg(long, value_parser = super::parse_controller)]
+    expert: Option<ControllerKind>,
     /// Expert lookahead for `expert`.
     #[arg(long, default_value_t = 19)]
     lookahead: u32,
@@ -42,13 +43,18 @@ pub(crate) struct RecordCmd {
 pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {
     let scenarios = cmd.source.load()?;
     let task = cmd.task.task();
-    let expert = cmd.expert.clone().unwrap_or_else(|| match task {
-        Task::Coverage => "expert-open-loop".to_string(),
-        Task::Exploration { .. } => "expert".to_string(),
+    let expert = cmd.expert.unwrap_or(match task {
+        Task::Coverage => ControllerKind::ExpertOpenLoop,
+        Task::Exploration { .. } => ControllerKind::Expert,
     });
+    anyhow::ensure!(
+        matches!(expert, ControllerKind::Expert | ControllerKind::ExpertOpenLoop),
+        "--expert {}: expected expert or expert-open-loop",
+        expert.name()
+    );
     let spec = ControllerSpec {
-        name: expert,
-        k: Some(cmd.lookahead),
+        kind: expert,
+        lookahead: Some(cmd.lookahead),
         seed: cmd.source.episodes.seed,
         solver: SolverOptions {
             threads: 1,
@@ -89,7 +95,7 @@ pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {
             None,
             derive_seed(cmd.source.episodes.seed, i as u64),
         )
-        .map_err(|e| anyhow::anyhow!("episode {}: {e}", scenario.name))?;
+        .map_err(|e| anyhow::anyhow!("episode {}: {e}", scenario.name()))?;
         reward_sum += u64::from(demo.reward);
         writeln!(file, "{}", demonstration_to_json_line(&demo))?;
         bar.set_message(format!("expert mean {:.2}", reward_sum as f64 / (i + 1 - done) as f64));

@@ -5,8 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::bail;
 use clap::Args;
-use covplan::core::{Simulator, Task};
-use covplan::service::http::snapshot_json;
+use covplan::core::{Simulator, TaskKind};
+use covplan::service::messages::pb;
 
 use super::map_source::load_scenarios;
 
@@ -20,8 +20,8 @@ pub(crate) struct RequestCmd {
     #[arg(long, default_value_t = 0)]
     index: usize,
     /// `coverage` (the whole map) or `exploration` (only what the robots have sensed at the start).
-    #[arg(long, default_value = "coverage")]
-    task: String,
+    #[arg(long, default_value = "coverage", value_parser = super::parse_task)]
+    task: TaskKind,
     /// Also name a mission the call should update.
     #[arg(long)]
     mission_id: Option<String>,
@@ -32,16 +32,12 @@ pub(crate) fn run(cmd: RequestCmd) -> anyhow::Result<()> {
     let Some(scenario) = scenarios.get(cmd.index) else {
         bail!("--index {}: {} holds {} scenarios", cmd.index, cmd.scenarios.display(), scenarios.len());
     };
-    let task = match cmd.task.as_str() {
-        "coverage" => Task::Coverage,
-        "exploration" => Task::exploration(),
-        other => bail!("--task {other}: expected coverage or exploration"),
+    let snapshot = Simulator::new(scenario, cmd.task.task())?.snapshot();
+    let request = pb::NextActionsRequest {
+        snapshot: Some(pb::Snapshot::from(&snapshot)),
+        model: None,
+        mission_id: cmd.mission_id,
     };
-    let snapshot = Simulator::new(scenario, task)?.snapshot();
-    let mut body = serde_json::json!({ "snapshot": snapshot_json(&snapshot) });
-    if let Some(id) = cmd.mission_id {
-        body["mission_id"] = id.into();
-    }
-    println!("{body}");
+    println!("{}", serde_json::to_string(&request)?);
     Ok(())
 }

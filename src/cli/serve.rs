@@ -9,79 +9,77 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
-use covplan::service::config::{LogFormat, ServeConfig, parse_config, parse_size};
-use covplan::service::{self, Limits, Planner, missions};
+use covplan::service::settings::{LogFormat, Settings, TABLE};
+use covplan::service::{self, Planner, missions};
 
-/// Options of `covplan serve`. Each is also read from a `COVPLAN_*` environment variable and from the
-/// config file (`--config`, YAML, the same names with `_`): a flag beats the environment, which beats
-/// the file, which beats the default.
+/// Options of `covplan serve`: the config file, `--print-config`, and one flag per setting of the
+/// service's settings table (`covplan::service::settings`), each also read from `COVPLAN_<NAME>` and from
+/// the config file (YAML, the same names with `_`): a flag beats the environment, which beats the file,
+/// which beats the default.
 #[derive(Debug, Args)]
 pub(crate) struct ServeCmd {
-    /// A YAML config file with any of the options below (e.g. `addr: 0.0.0.0:8080`).
+    /// A YAML config file with any of the settings below (e.g. `addr: 0.0.0.0:8080`).
     #[arg(long, env = "COVPLAN_CONFIG")]
     config: Option<PathBuf>,
-    /// Address to listen on (gRPC and REST share it) [default: 127.0.0.1:8080].
-    #[arg(long, env = "COVPLAN_ADDR")]
-    addr: Option<SocketAddr>,
-    /// Worker threads for inference (default: the number of cores).
-    #[arg(long, env = "COVPLAN_WORKERS")]
-    workers: Option<usize>,
-    /// Plan jobs solving at once, each on its own thread [default: 1].
-    #[arg(long, env = "COVPLAN_JOB_WORKERS")]
-    job_workers: Option<usize>,
-    /// The model that answers when a request names none [default: coverage-nl19].
-    #[arg(long, env = "COVPLAN_DEFAULT_MODEL")]
-    default_model: Option<String>,
-    /// Requests computing or queued at once; more are refused at once (RESOURCE_EXHAUSTED / 429)
-    /// [default: 256].
-    #[arg(long, env = "COVPLAN_MAX_IN_FLIGHT")]
-    max_in_flight: Option<usize>,
-    /// Most waypoints in a snapshot [default: 100000].
-    #[arg(long, env = "COVPLAN_MAX_WAYPOINTS")]
-    max_waypoints: Option<usize>,
-    /// Most robots in a snapshot [default: 10000].
-    #[arg(long, env = "COVPLAN_MAX_ROBOTS")]
-    max_robots: Option<usize>,
-    /// Most edges in a snapshot [default: 400000].
-    #[arg(long, env = "COVPLAN_MAX_EDGES")]
-    max_edges: Option<usize>,
-    /// Largest request body or gRPC message, in bytes [default: 33554432].
-    #[arg(long, env = "COVPLAN_MAX_REQUEST_BYTES")]
-    max_request_bytes: Option<usize>,
-    /// Deadline of a request that sets none (grpc-timeout, X-Timeout-Ms), in seconds [default: 75].
-    #[arg(long, env = "COVPLAN_REQUEST_TIMEOUT")]
-    request_timeout: Option<f64>,
-    /// Missions kept at once [default: 1000].
-    #[arg(long, env = "COVPLAN_MAX_MISSIONS")]
-    max_missions: Option<usize>,
-    /// Memory all expert solves together may hold (PlanRoutes and running plan jobs), e.g. `4GiB`,
-    /// `512MiB` or bytes; a solve that alone needs more is refused [default: 4GiB].
-    #[arg(long, env = "COVPLAN_MAX_PLAN_MEMORY", value_parser = parse_size)]
-    max_plan_memory: Option<usize>,
-    /// Memory all stored missions together may hold (snapshots, visited sets, simulations) [default: 2GiB].
-    #[arg(long, env = "COVPLAN_MAX_MISSION_MEMORY", value_parser = parse_size)]
-    max_mission_memory: Option<usize>,
-    /// Open connections at most; more are closed at once [default: 512].
-    #[arg(long, env = "COVPLAN_MAX_CONNECTIONS")]
-    max_connections: Option<usize>,
-    /// A file holding the bearer token every request except health must send (`Authorization: Bearer`).
-    #[arg(long, env = "COVPLAN_AUTH_TOKEN_FILE")]
-    auth_token_file: Option<PathBuf>,
-    /// Listen on a non-loopback address even though requests are not authenticated.
-    #[arg(long, env = "COVPLAN_INSECURE")]
-    insecure: bool,
-    /// Also run a simulated demo mission, `demo`, on the built-in map (watch it with
-    /// `curl -N localhost:8080/v1/missions/demo/events`).
-    #[arg(long, env = "COVPLAN_DEMO")]
-    demo: bool,
-    /// Log format [default: text].
-    #[arg(long, env = "COVPLAN_LOG_FORMAT", value_enum)]
-    log_format: Option<LogFormat>,
+    /// Print every setting's effective value and where it came from (as a config file), then exit.
+    #[arg(long)]
+    print_config: bool,
+    #[command(flatten)]
+    settings: SettingFlags,
 }
 
-fn read_config(path: &Path) -> anyhow::Result<ServeConfig> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    parse_config(&text).map_err(|e| anyhow::anyhow!("{}: invalid config: {e}", path.display()))
+/// The settings given as flags, by setting name.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct SettingFlags(Vec<(&'static str, String)>);
+
+impl clap::FromArgMatches for SettingFlags {
+    fn from_arg_matches(matches: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        let mut flags = Self::default();
+        flags.update_from_arg_matches(matches)?;
+        Ok(flags)
+    }
+
+    fn update_from_arg_matches(&mut self, matches: &clap::ArgMatches) -> Result<(), clap::Error> {
+        for info in TABLE {
+            if let Some(text) = matches.get_one::<String>(info.name) {
+                self.0.push((info.name, text.clone()));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl clap::Args for SettingFlags {
+    fn augment_args(cmd: clap::Command) -> clap::Command {
+        TABLE.iter().fold(cmd, |cmd, info| {
+            let shown = if info.default.is_empty() { "none" } else { info.default };
+            let help = format!("{} [default: {shown}] [env: {}]", info.help, info.env());
+            let mut arg = clap::Arg::new(info.name).long(info.flag).help(help);
+            arg = if info.switch {
+                arg.num_args(0..=1).default_missing_value("true").value_name("BOOL")
+            } else {
+                arg.num_args(1).value_name("VALUE")
+            };
+            cmd.arg(arg)
+        })
+    }
+
+    fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
+        Self::augment_args(cmd)
+    }
+}
+
+/// The settings from every layer: the config file, the environment, the flags.
+fn settings_of(config: Option<&Path>, flags: &SettingFlags) -> anyhow::Result<Settings> {
+    let text = match config {
+        Some(path) => {
+            Some(std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?)
+        }
+        None => None,
+    };
+    let file = config.zip(text.as_deref());
+    Settings::layered(file, |var| std::env::var(var).ok(), &flags.0)
+        .map_err(|e| anyhow::anyhow!("invalid setting: {e}"))
 }
 
 fn read_token(path: &Path) -> anyhow::Result<String> {
@@ -94,14 +92,14 @@ fn read_token(path: &Path) -> anyhow::Result<String> {
 }
 
 pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
-    let file = match &cmd.config {
-        Some(path) => read_config(path)?,
-        None => ServeConfig::default(),
-    };
-    let log_format = cmd.log_format.or(file.log_format).unwrap_or(LogFormat::Text);
+    let settings = settings_of(cmd.config.as_deref(), &cmd.settings)?;
+    if cmd.print_config {
+        print!("{}", settings.describe());
+        return Ok(());
+    }
     let filter = tracing_subscriber::EnvFilter::try_from_env("COVPLAN_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    match log_format {
+    match settings.log_format {
         LogFormat::Text => tracing_subscriber::fmt()
             .with_env_filter(filter)
             .with_writer(std::io::stderr)
@@ -111,59 +109,25 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
             tracing_subscriber::fmt().json().with_env_filter(filter).with_writer(std::io::stderr).init()
         }
     }
-    let addr = cmd.addr.or(file.addr).unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 8080)));
-    let token = match cmd.auth_token_file.as_deref().or(file.auth_token_file.as_deref()) {
+    let addr = settings.addr;
+    let token = match settings.auth_token_file.as_deref() {
         Some(path) => Some(read_token(path)?),
         None => None,
     };
-    let insecure = cmd.insecure || file.insecure.unwrap_or(false);
-    if !addr.ip().is_loopback() && token.is_none() && !insecure {
+    if !addr.ip().is_loopback() && token.is_none() && !settings.insecure {
         bail!(
             "refusing to listen on {addr} without authentication; set --auth-token-file, or pass --insecure to \
              accept unauthenticated requests"
         );
     }
     let started = Instant::now();
-    let defaults = Limits::default();
-    let request_timeout = match cmd.request_timeout.or(file.request_timeout) {
-        None => defaults.request_timeout,
-        Some(s) if s.is_finite() && s > 0.0 && s <= 3600.0 => Duration::from_secs_f64(s),
-        Some(s) => bail!("--request-timeout {s}: must be more than 0 and at most 3600 seconds"),
+    let workers = match settings.workers {
+        0 => std::thread::available_parallelism().map_or(2, |n| n.get()),
+        n => n,
     };
-    let limits = Limits {
-        max_in_flight: cmd.max_in_flight.or(file.max_in_flight).unwrap_or(defaults.max_in_flight),
-        max_waypoints: cmd.max_waypoints.or(file.max_waypoints).unwrap_or(defaults.max_waypoints),
-        max_robots: cmd.max_robots.or(file.max_robots).unwrap_or(defaults.max_robots),
-        max_edges: cmd.max_edges.or(file.max_edges).unwrap_or(defaults.max_edges),
-        max_request_bytes: cmd
-            .max_request_bytes
-            .or(file.max_request_bytes)
-            .unwrap_or(defaults.max_request_bytes),
-        max_running_jobs: cmd.job_workers.or(file.job_workers).unwrap_or(defaults.max_running_jobs),
-        max_missions: cmd.max_missions.or(file.max_missions).unwrap_or(defaults.max_missions),
-        max_plan_memory: cmd.max_plan_memory.or(file.max_plan_memory).unwrap_or(defaults.max_plan_memory),
-        max_mission_memory: cmd
-            .max_mission_memory
-            .or(file.max_mission_memory)
-            .unwrap_or(defaults.max_mission_memory),
-        request_timeout,
-        ..defaults
-    };
-    let workers = cmd
-        .workers
-        .or(file.workers)
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
-    let default_connections = service::ConnectionLimits::default();
-    let connections = service::ConnectionLimits {
-        max_connections: cmd
-            .max_connections
-            .or(file.max_connections)
-            .unwrap_or(default_connections.max_connections),
-        ..default_connections
-    };
-    let default_model = cmd.default_model.or(file.default_model);
-    let planner = Arc::new(Planner::new(default_model.as_deref(), workers, limits)?);
-    let demo = cmd.demo || file.demo.unwrap_or(false);
+    let connections = settings.connection_limits();
+    let planner = Arc::new(Planner::new(settings.default_model.as_deref(), workers, settings.limits())?);
+    let demo = settings.demo;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -174,7 +138,7 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
         let listener =
             tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
         if demo {
-            planner.create_mission(missions::demo_spec(2.0)?)?;
+            planner.create_mission(missions::demo_spec(2.0)?, planner.deadline(None)).await?;
         }
         let (models, default) = planner.models();
         tracing::info!(
@@ -264,7 +228,7 @@ fn probe_addr(cmd: &HealthcheckCmd) -> anyhow::Result<SocketAddr> {
         Err(_) => None,
     };
     let from_file = match (&from_env, &cmd.config) {
-        (None, Some(path)) => read_config(path)?.addr,
+        (None, Some(path)) => Some(settings_of(Some(path), &SettingFlags::default())?.addr),
         _ => None,
     };
     let mut addr = from_env.or(from_file).unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 8080)));

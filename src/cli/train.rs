@@ -3,16 +3,10 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use covplan::gnn::{Architecture, GnnConfig};
 use covplan::train::{EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train};
 use indicatif::{ProgressBar, ProgressStyle};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum ArchArg {
-    Linear,
-    NonLinear,
-}
 
 /// Options of `covplan train`.
 #[derive(Debug, Args)]
@@ -20,9 +14,9 @@ pub(crate) struct TrainCmd {
     /// Dataset files written by `covplan record`.
     #[arg(long, required = true, num_args = 1..)]
     data: Vec<PathBuf>,
-    /// Architecture.
-    #[arg(long, value_enum, default_value_t = ArchArg::NonLinear)]
-    arch: ArchArg,
+    /// Architecture: linear or non-linear.
+    #[arg(long, default_value = "non-linear", value_parser = super::parse_architecture)]
+    arch: Architecture,
     /// Receptive field (message-passing steps).
     #[arg(long, default_value_t = 19)]
     k: usize,
@@ -73,10 +67,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
     if let Some(limit) = cmd.limit {
         demos.truncate(limit);
     }
-    let architecture = match cmd.arch {
-        ArchArg::Linear => Architecture::Linear,
-        ArchArg::NonLinear => Architecture::NonLinear,
-    };
+    let architecture = cmd.arch;
     let options = TrainOptions {
         epochs: cmd.epochs,
         batch: cmd.batch,

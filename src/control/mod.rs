@@ -11,6 +11,48 @@ pub use random::RandomController;
 
 use crate::core::snapshot::{Snapshot, WaypointId};
 
+/// Every controller the project has, by its one spelling (the CLI's `--controller`, the service's
+/// missions, the experiment tables).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum ControllerKind {
+    /// The nearest-interest greedy baseline (the CLI's default).
+    #[default]
+    Greedy,
+    /// Greedy with claims.
+    GreedyClaim,
+    /// The seeded random baseline.
+    Random,
+    /// The receding-horizon expert.
+    Expert,
+    /// The expert planning once, at t = 0.
+    ExpertOpenLoop,
+    /// The learned policy.
+    Gnn,
+}
+
+impl ControllerKind {
+    /// Every kind, in the order the CLI lists them.
+    pub const ALL: [ControllerKind; 6] =
+        [Self::Greedy, Self::GreedyClaim, Self::Random, Self::Expert, Self::ExpertOpenLoop, Self::Gnn];
+
+    /// Its one spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Greedy => "greedy",
+            Self::GreedyClaim => "greedy-claim",
+            Self::Random => "random",
+            Self::Expert => "expert",
+            Self::ExpertOpenLoop => "expert-open-loop",
+            Self::Gnn => "gnn",
+        }
+    }
+
+    /// The kind of that spelling.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == name)
+    }
+}
+
 /// Result alias for controllers.
 pub type Result<T> = std::result::Result<T, ControlError>;
 

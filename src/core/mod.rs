@@ -14,5 +14,5 @@ pub mod snapshot;
 pub use error::{CoreError, Result};
 pub use graph::WaypointGraph;
 pub use scenario::Scenario;
-pub use sim::{Simulator, Task};
+pub use sim::{Simulator, Task, TaskKind};
 pub use snapshot::{RobotState, Snapshot, WaypointState};

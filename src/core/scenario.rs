@@ -14,21 +14,51 @@ use super::graph::WaypointGraph;
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scenario {
     /// A name unique within its file.
-    pub name: String,
+    name: String,
     /// Where the map came from, free text.
-    pub source: String,
+    source: String,
     /// The waypoint graph.
-    pub graph: Arc<WaypointGraph>,
+    graph: Arc<WaypointGraph>,
     /// Start waypoint of each robot, distinct.
-    pub robots: Vec<u32>,
+    robots: Vec<u32>,
     /// Interest waypoints still to visit at t = 0, sorted and distinct. Start waypoints count as visited at
     /// t = 0, so listing one here earns no reward.
-    pub interest: Vec<u32>,
+    interest: Vec<u32>,
     /// Moves per robot.
-    pub horizon: u32,
+    horizon: u32,
 }
 
 impl Scenario {
+    /// Its name, unique within its file.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Where the map came from, free text.
+    pub fn source(&self) -> &str {
+        &self.source
+    }
+
+    /// The waypoint graph.
+    pub fn graph(&self) -> &Arc<WaypointGraph> {
+        &self.graph
+    }
+
+    /// Start waypoint of each robot, distinct.
+    pub fn robots(&self) -> &[u32] {
+        &self.robots
+    }
+
+    /// Interest waypoints still to visit at t = 0, sorted and distinct.
+    pub fn interest(&self) -> &[u32] {
+        &self.interest
+    }
+
+    /// Moves per robot.
+    pub fn horizon(&self) -> u32 {
+        self.horizon
+    }
+
     /// Checks robots, interest and horizon against the graph.
     pub fn new(
         name: String,

@@ -51,9 +51,50 @@ impl Task {
 
     /// `coverage` or `exploration`.
     pub fn name(&self) -> &'static str {
+        self.kind().name()
+    }
+
+    /// Which of the two tasks this is, without its parameters.
+    pub fn kind(&self) -> TaskKind {
+        match self {
+            Self::Coverage => TaskKind::Coverage,
+            Self::Exploration { .. } => TaskKind::Exploration,
+        }
+    }
+}
+
+/// The task without its parameters: what models are trained for and what requests name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum TaskKind {
+    /// See [`Task::Coverage`].
+    #[default]
+    Coverage,
+    /// See [`Task::Exploration`].
+    Exploration,
+}
+
+impl TaskKind {
+    /// Both tasks.
+    pub const ALL: [TaskKind; 2] = [TaskKind::Coverage, TaskKind::Exploration];
+
+    /// Its one spelling: `coverage` or `exploration`.
+    pub fn name(self) -> &'static str {
         match self {
             Self::Coverage => "coverage",
-            Self::Exploration { .. } => "exploration",
+            Self::Exploration => "exploration",
+        }
+    }
+
+    /// The task of that spelling.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+
+    /// The task with its default parameters (exploration: the default sensing radius).
+    pub fn task(self) -> Task {
+        match self {
+            Self::Coverage => Task::Coverage,
+            Self::Exploration => Task::exploration(),
         }
     }
 }
@@ -169,21 +210,21 @@ impl Simulator {
                 format!("must be non-negative, got {sensing_radius}"),
             ));
         }
-        let n = scenario.graph.len();
+        let n = scenario.graph().len();
         let mut is_interest = vec![false; n];
-        for &w in &scenario.interest {
+        for &w in scenario.interest() {
             is_interest[w as usize] = true;
         }
         let mut visited = vec![false; n];
-        for &w in &scenario.robots {
+        for &w in scenario.robots() {
             visited[w as usize] = true;
         }
         let remaining = (0..n).filter(|&v| is_interest[v] && !visited[v]).count();
         let mut sim = Self {
-            graph: scenario.graph.clone(),
+            graph: scenario.graph().clone(),
             task,
-            horizon: scenario.horizon,
-            positions: scenario.robots.clone(),
+            horizon: scenario.horizon(),
+            positions: scenario.robots().to_vec(),
             is_interest,
             visited,
             discovered: vec![matches!(task, Task::Coverage); n],
@@ -194,7 +235,7 @@ impl Simulator {
             visible: None,
             buckets: match task {
                 Task::Coverage => None,
-                Task::Exploration { sensing_radius } => Some(Buckets::new(&scenario.graph, sensing_radius)),
+                Task::Exploration { sensing_radius } => Some(Buckets::new(scenario.graph(), sensing_radius)),
             },
         };
         sim.sense();
@@ -554,9 +595,9 @@ mod tests {
         let a = generate_scenario(&g, &opts, 9, "a".into(), "grid".into()).unwrap();
         let b = generate_scenario(&g, &opts, 9, "a".into(), "grid".into()).unwrap();
         assert_eq!(a, b);
-        assert_eq!(a.robots.len(), 4);
-        assert!(a.interest.len() <= 50 && a.interest.len() >= 46);
-        assert!(a.robots.iter().all(|r| !a.interest.contains(r)));
+        assert_eq!(a.robots().len(), 4);
+        assert!(a.interest().len() <= 50 && a.interest().len() >= 46);
+        assert!(a.robots().iter().all(|r| !a.interest().contains(r)));
         let c = generate_scenario(&g, &opts, 10, "a".into(), "grid".into()).unwrap();
         assert_ne!(a, c);
         assert!(

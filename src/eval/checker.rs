@@ -49,21 +49,24 @@ pub fn check_episode(
     task: Task,
     trajectory: &[Vec<u32>],
 ) -> Result<CheckedEpisode, CheckError> {
-    let episode = scenario.name.clone();
+    let episode = scenario.name().to_string();
     let malformed = |reason: String| CheckError::Malformed { episode: episode.clone(), reason };
     let Some(first) = trajectory.first() else {
         return Err(malformed("empty trajectory".into()));
     };
-    if first != &scenario.robots {
-        return Err(malformed(format!("starts {first:?} differ from the scenario's {:?}", scenario.robots)));
+    if first != scenario.robots() {
+        return Err(malformed(format!(
+            "starts {first:?} differ from the scenario's {:?}",
+            scenario.robots()
+        )));
     }
     let steps = trajectory.len() - 1;
-    if steps > scenario.horizon as usize {
-        return Err(malformed(format!("{steps} moves exceed the horizon {}", scenario.horizon)));
+    if steps > scenario.horizon() as usize {
+        return Err(malformed(format!("{steps} moves exceed the horizon {}", scenario.horizon())));
     }
-    let n = scenario.graph.len();
-    let edges: HashSet<(u32, u32)> = scenario.graph.edges().flat_map(|(a, b)| [(a, b), (b, a)]).collect();
-    let positions = scenario.graph.positions();
+    let n = scenario.graph().len();
+    let edges: HashSet<(u32, u32)> = scenario.graph().edges().flat_map(|(a, b)| [(a, b), (b, a)]).collect();
+    let positions = scenario.graph().positions();
     let mut discovered = vec![matches!(task, Task::Coverage); n];
     let sense = |at: &[u32], discovered: &mut Vec<bool>| {
         if let Task::Exploration { sensing_radius } = task {
@@ -116,7 +119,7 @@ pub fn check_episode(
     }
     let starts: HashSet<u32> = first.iter().copied().collect();
     let reward =
-        scenario.interest.iter().filter(|w| visited.contains(w) && !starts.contains(w)).count() as u32;
+        scenario.interest().iter().filter(|w| visited.contains(w) && !starts.contains(w)).count() as u32;
     Ok(CheckedEpisode { reward, steps })
 }
 

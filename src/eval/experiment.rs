@@ -6,16 +6,51 @@ use std::path::{Path, PathBuf};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::controllers::{ControllerSpec, build_controller};
 use super::runner::{EvalError, evaluate};
+use crate::control::ControllerKind;
 use crate::core::Scenario;
 use crate::core::graph::WaypointGraph;
 use crate::core::map::WindowOptions;
 use crate::core::rng::{derive_seed, seeded};
 use crate::core::sim::{DEFAULT_SENSING_RADIUS, EpisodeOptions, Task, generate_scenario};
+use crate::registry::{ControllerSpec, build_controller};
 
-/// Suites [`suite_points`] knows.
-pub const SUITES: &[&str] = &["receptive-field", "team-size", "diameter", "street-map", "timing"];
+/// The experiment suites, by their one spelling.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Suite {
+    /// The paper's figures 6 and 7: every controller against the receptive field / horizon K.
+    ReceptiveField,
+    /// Reward against team size on the whole map.
+    TeamSize,
+    /// Reward against the graph diameter of sub-map windows.
+    Diameter,
+    /// The team-size sweep on a real street map.
+    StreetMap,
+    /// Decision time against team size.
+    Timing,
+}
+
+impl Suite {
+    /// Every suite, in the order the docs list them.
+    pub const ALL: [Suite; 5] =
+        [Self::ReceptiveField, Self::TeamSize, Self::Diameter, Self::StreetMap, Self::Timing];
+
+    /// Its one spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::ReceptiveField => "receptive-field",
+            Self::TeamSize => "team-size",
+            Self::Diameter => "diameter",
+            Self::StreetMap => "street-map",
+            Self::Timing => "timing",
+        }
+    }
+
+    /// The suite of that spelling.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.name() == name)
+    }
+}
 
 /// The receptive fields (and planner horizons) the `receptive-field` suite sweeps: the paper's 3 to 19.
 pub const RECEPTIVE_FIELDS: &[u32] = &[3, 5, 7, 9, 11, 13, 15, 17, 19];
@@ -101,8 +136,8 @@ pub struct PointSpec {
 
 impl PointSpec {
     /// The key that identifies this point in a results file.
-    pub fn key(&self, suite: &str) -> (String, String, String, String) {
-        (suite.to_string(), self.task.name().to_string(), self.label.clone(), format!("{}", self.x))
+    pub fn key(&self, suite: Suite) -> (String, String, String, String) {
+        (suite.name().to_string(), self.task.name().to_string(), self.label.clone(), format!("{}", self.x))
     }
 }
 
@@ -115,10 +150,11 @@ impl PointResult {
 
 /// Greedy and greedy-claim for `task`, searching `k` hops (None: unlimited).
 fn greedy_controllers(task: Task, k: Option<u32>) -> Vec<(String, ControllerSpec)> {
-    ["greedy", "greedy-claim"]
+    [ControllerKind::Greedy, ControllerKind::GreedyClaim]
         .into_iter()
-        .map(|name| {
-            (name.to_string(), ControllerSpec { name: name.into(), k, task, ..ControllerSpec::default() })
+        .map(|kind| {
+            let spec = ControllerSpec { kind, greedy_radius: k, task, ..ControllerSpec::default() };
+            (kind.name().to_string(), spec)
         })
         .collect()
 }
@@ -130,7 +166,7 @@ fn baseline_controllers(task: Task) -> Vec<(String, ControllerSpec)> {
     let solver = crate::routing::SolverOptions { threads: 2, ..Default::default() };
     out.push((
         "gnn-nl19".to_string(),
-        ControllerSpec { name: "gnn".into(), task, solver, ..ControllerSpec::default() },
+        ControllerSpec { kind: ControllerKind::Gnn, task, solver, ..ControllerSpec::default() },
     ));
     out
 }
@@ -163,16 +199,18 @@ const EXPLORATION: Task = Task::Exploration { sensing_radius: DEFAULT_SENSING_RA
 /// The points of `suite` on `inputs`, with `episodes` per point (for `receptive-field`: the first
 /// `episodes` of its scenario set) and the scenario seed `seed`.
 pub fn suite_points(
-    suite: &str,
+    suite: Suite,
     inputs: &SuiteInputs<'_>,
     episodes: usize,
     seed: u64,
 ) -> Result<SuitePlan, String> {
     let mut plan = SuitePlan { points: Vec::new(), missing_models: Vec::new() };
     match suite {
-        "receptive-field" => receptive_field_points(inputs, episodes, &mut plan),
-        "diameter" => diameter_points(inputs, episodes, seed, &mut plan)?,
-        _ => plan.points = map_suite_points(suite, inputs.graph, episodes, seed)?,
+        Suite::ReceptiveField => receptive_field_points(inputs, episodes, &mut plan),
+        Suite::Diameter => diameter_points(inputs, episodes, seed, &mut plan)?,
+        Suite::TeamSize | Suite::StreetMap | Suite::Timing => {
+            plan.points = map_suite_points(suite, inputs.graph, episodes, seed)?;
+        }
     }
     Ok(plan)
 }
@@ -185,7 +223,7 @@ fn sweep_gnn(models: &Path, name: &str, task: Task, plan: &mut SuitePlan) -> Opt
         return None;
     }
     Some(ControllerSpec {
-        name: "gnn".into(),
+        kind: ControllerKind::Gnn,
         task,
         model: Some(dir.display().to_string()),
         ..ControllerSpec::default()
@@ -201,7 +239,12 @@ fn receptive_field_points(inputs: &SuiteInputs<'_>, episodes: usize, plan: &mut 
             let mut controllers = greedy_controllers(task, Some(k));
             controllers.push((
                 "expert".to_string(),
-                ControllerSpec { name: "expert".into(), k: Some(k), task, ..Default::default() },
+                ControllerSpec {
+                    kind: ControllerKind::Expert,
+                    lookahead: Some(k),
+                    task,
+                    ..Default::default()
+                },
             ));
             for (label, linear) in [("gnn-linear", true), ("gnn-nl", false)] {
                 if let Some(spec) = sweep_gnn(inputs.models, &sweep_model_name(task, linear, k), task, plan) {
@@ -218,7 +261,7 @@ fn receptive_field_points(inputs: &SuiteInputs<'_>, episodes: usize, plan: &mut 
                 };
                 for &(label, model) in shipped {
                     let spec = ControllerSpec {
-                        name: "gnn".into(),
+                        kind: ControllerKind::Gnn,
                         task,
                         model: Some(model.into()),
                         ..Default::default()
@@ -271,7 +314,7 @@ pub fn diameter_scenarios(
             Err(crate::core::CoreError::Sampling(_)) => continue,
             Err(e) => return Err(e.to_string()),
         };
-        let diameter = scenario.graph.diameter();
+        let diameter = scenario.graph().diameter();
         // Within half a bin width (the lower bin on a tie), so the end bins do not collect the tails.
         if let Some((_, bin)) = bins.iter_mut().find(|(d, _)| d.abs_diff(diameter) <= 5)
             && bin.len() < episodes
@@ -301,7 +344,7 @@ fn diameter_points(
         }
         controllers.push((
             "gnn-nl19-shipped".to_string(),
-            ControllerSpec { name: "gnn".into(), task, ..ControllerSpec::default() },
+            ControllerSpec { kind: ControllerKind::Gnn, task, ..ControllerSpec::default() },
         ));
         for (diameter, scenarios) in &bins {
             for (label, controller) in &controllers {
@@ -321,21 +364,22 @@ fn diameter_points(
 
 /// The suites on one map with generated scenarios: `team-size`, `street-map` and `timing`.
 fn map_suite_points(
-    suite: &str,
+    suite: Suite,
     graph: &WaypointGraph,
     episodes: usize,
     seed: u64,
 ) -> Result<Vec<PointSpec>, String> {
     let (sizes, tasks): (&[usize], &[Task]) = match suite {
-        "team-size" => (&[10, 20, 30, 40, 50, 100], &[Task::Coverage, EXPLORATION]),
-        "street-map" => (&[10, 20, 30, 40, 50], &[Task::Coverage, EXPLORATION]),
-        "timing" => (&[4, 10, 30, 100], &[Task::Coverage]),
-        other => return Err(format!("unknown suite `{other}` (known: {})", SUITES.join(", "))),
+        Suite::TeamSize => (&[10, 20, 30, 40, 50, 100], &[Task::Coverage, EXPLORATION]),
+        Suite::StreetMap => (&[10, 20, 30, 40, 50], &[Task::Coverage, EXPLORATION]),
+        Suite::Timing => (&[4, 10, 30, 100], &[Task::Coverage]),
+        other => return Err(format!("suite {} has no map points", other.name())),
     };
     let mut points = Vec::new();
     for &task in tasks {
         for &robots in sizes {
-            let scenarios = scenarios_on(graph, robots, episodes, seed, suite).map_err(|e| e.to_string())?;
+            let scenarios =
+                scenarios_on(graph, robots, episodes, seed, suite.name()).map_err(|e| e.to_string())?;
             for (label, controller) in baseline_controllers(task) {
                 points.push(PointSpec {
                     task,
@@ -346,12 +390,12 @@ fn map_suite_points(
                     scenarios: scenarios.clone(),
                 });
             }
-            if suite == "timing" {
+            if suite == Suite::Timing {
                 // The receding-horizon expert, bounded per solve so the suite finishes. The bound is an
                 // iteration count, not a time limit, so its plans (and the suite's figures) do not depend
                 // on the machine's speed; its reward is a lower bound on what the unbounded expert reaches.
                 let expert = ControllerSpec {
-                    name: "expert".into(),
+                    kind: ControllerKind::Expert,
                     task,
                     solver: crate::routing::SolverOptions {
                         max_iterations: Some(TIMING_EXPERT_ITERATIONS),
@@ -375,7 +419,7 @@ fn map_suite_points(
 
 /// Evaluates one point; `on_episode` is called after each episode (progress).
 pub fn run_point(
-    suite: &str,
+    suite: Suite,
     point: &PointSpec,
     mut on_episode: impl FnMut(),
 ) -> Result<PointResult, EvalError> {
@@ -386,7 +430,7 @@ pub fn run_point(
     let decision_ms =
         report.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>() / report.episodes.max(1) as f64;
     Ok(PointResult {
-        suite: suite.to_string(),
+        suite: suite.name().to_string(),
         task: point.task.name().to_string(),
         controller: point.label.clone(),
         x_name: point.x_name.to_string(),

@@ -60,9 +60,9 @@ pub fn run_episode(
     controller: &mut dyn Controller,
     seed: u64,
 ) -> Result<EpisodeTrace, EvalError> {
-    let sim_err = |source| EvalError::Sim { episode: scenario.name.clone(), source };
+    let sim_err = |source| EvalError::Sim { episode: scenario.name().to_string(), source };
     let mut sim = Simulator::new(scenario, task).map_err(sim_err)?;
-    controller.reset(seed, scenario.horizon);
+    controller.reset(seed, scenario.horizon());
     let mut trajectory = vec![sim.positions().to_vec()];
     let mut held_back = 0;
     let mut decision_time = Duration::ZERO;
@@ -130,13 +130,13 @@ pub fn evaluate(
         let checked = check_episode(scenario, task, &trace.trajectory)?;
         if checked.reward != trace.simulated_reward {
             return Err(EvalError::Disagreement {
-                episode: scenario.name.clone(),
+                episode: scenario.name().to_string(),
                 simulated: trace.simulated_reward,
                 checked: checked.reward,
             });
         }
         let result = EpisodeResult {
-            name: scenario.name.clone(),
+            name: scenario.name().to_string(),
             reward: checked.reward,
             steps: checked.steps,
             held_back: trace.held_back,

@@ -4,14 +4,36 @@ use serde::{Deserialize, Serialize};
 
 use super::features::{EDGE_FEATURES, NODE_FEATURES};
 
-/// The two architectures of the paper (reference 5.1 and 5.2).
+/// The two architectures of the paper (reference 5.1 and 5.2), spelt `linear` and `non-linear`
+/// everywhere (flags, `config.json`, manifests, the service's enum).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
 pub enum Architecture {
     /// Aggregation GNN: a weightless mean-of-senders core between shared decoders.
+    #[serde(rename = "linear")]
     Linear,
     /// Non-linear aggregation: a learned graph-network core (edge then node update), shared across steps.
+    /// Model directories written before the spelling was unified say `non_linear`; their `config.json`
+    /// files are hashed in their manifests, so they are read as they are.
+    #[serde(rename = "non-linear", alias = "non_linear")]
     NonLinear,
+}
+
+impl Architecture {
+    /// Both architectures.
+    pub const ALL: [Architecture; 2] = [Architecture::Linear, Architecture::NonLinear];
+
+    /// Its one spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Linear => "linear",
+            Self::NonLinear => "non-linear",
+        }
+    }
+
+    /// The architecture of that spelling.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|a| a.name() == name)
+    }
 }
 
 /// A model's shape. Weights are named after the modules (`encoder.node.0.weight`, ...).

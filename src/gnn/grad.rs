@@ -205,7 +205,7 @@ fn input_grad_add<const L: usize>(dx: &mut [f32; L], w: &[f32], fan_in: usize, f
 #[inline(always)]
 fn add_row<const L: usize>(dst: &mut [f32], src: &[f32; L], scale: f32) {
     for (a, &b) in dst.iter_mut().zip(src) {
-        *a = b.mul_add(scale, *a);
+        *a = super::kernel::fma(b, scale, *a);
     }
 }
 

@@ -38,11 +38,20 @@ pub(super) struct Stack {
     pub(super) activate_final: bool,
 }
 
+/// `a * b + c`, fused where the target has a fused multiply-add instruction (x86-64 with FMA, as
+/// `.cargo/config.toml` builds it here; aarch64 always). Elsewhere `mul_add` would be a library call about
+/// 50 times slower, so the portable fallback multiplies and adds separately (the results differ in the
+/// last bits, well within the kernel's 1e-4 agreement with the candle model).
+#[inline(always)]
+pub(super) fn fma(a: f32, b: f32, c: f32) -> f32 {
+    if cfg!(any(target_feature = "fma", target_arch = "aarch64")) { a.mul_add(b, c) } else { a * b + c }
+}
+
 #[inline(always)]
 pub(super) fn axpy<const L: usize>(acc: &mut [f32; L], w: &[f32], x: f32) {
     let w: &[f32; L] = w.try_into().expect("weight row of the latent width");
     for o in 0..L {
-        acc[o] = w[o].mul_add(x, acc[o]);
+        acc[o] = fma(w[o], x, acc[o]);
     }
 }
 

@@ -23,6 +23,7 @@ pub use kernel::{Kernel, Workspace};
 pub use model::{GnnPolicy, GraphTensors};
 
 use crate::control::Controller;
+use crate::core::TaskKind;
 use crate::core::rng::seeded;
 use crate::core::snapshot::{Snapshot, WaypointId};
 
@@ -182,7 +183,7 @@ pub struct ShippedModel {
     /// The directory name under `models/`.
     pub name: &'static str,
     /// What it was trained for.
-    pub task: &'static str,
+    pub task: TaskKind,
     config: &'static str,
     weights: &'static [u8],
     /// The model's `manifest.json`.
@@ -190,7 +191,7 @@ pub struct ShippedModel {
 }
 
 macro_rules! shipped {
-    ($name:literal, $task:literal) => {
+    ($name:literal, $task:expr) => {
         ShippedModel {
             name: $name,
             task: $task,
@@ -203,9 +204,9 @@ macro_rules! shipped {
 
 /// Every shipped model; the first of a task is that task's default.
 pub const SHIPPED_MODELS: &[ShippedModel] = &[
-    shipped!("coverage-nl19", "coverage"),
-    shipped!("exploration-nl19", "exploration"),
-    shipped!("coverage-linear19", "coverage"),
+    shipped!("coverage-nl19", TaskKind::Coverage),
+    shipped!("exploration-nl19", TaskKind::Exploration),
+    shipped!("coverage-linear19", TaskKind::Coverage),
 ];
 
 impl ShippedModel {
@@ -214,8 +215,8 @@ impl ShippedModel {
         SHIPPED_MODELS.iter().find(|m| m.name == name)
     }
 
-    /// The default model of `task` (`coverage` or `exploration`).
-    pub fn default_for(task: &str) -> &'static ShippedModel {
+    /// The default model of `task`.
+    pub fn default_for(task: TaskKind) -> &'static ShippedModel {
         SHIPPED_MODELS.iter().find(|m| m.task == task).unwrap_or(&SHIPPED_MODELS[0])
     }
 
@@ -305,9 +306,58 @@ impl Controller for GnnController {
     }
 
     fn next_waypoints(&mut self, snapshot: &Snapshot) -> crate::control::Result<Vec<WaypointId>> {
-        let graph = ObsGraph::from_snapshot(snapshot);
-        let scores = self.kernel.logits(&graph, &mut self.workspace);
-        Ok(decode_without_conflicts(&graph, scores).into_iter().map(|w| snapshot.id(w)).collect())
+        let decision = decide(&self.kernel, snapshot, &mut self.workspace);
+        Ok(decision.targets.into_iter().map(|w| snapshot.id(w)).collect())
+    }
+}
+
+/// One step of the policy: every robot's candidates with their logits and probabilities, the
+/// conflict-free targets and who did not get its best candidate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    /// Per robot, its target (a dense waypoint index).
+    pub targets: Vec<u32>,
+    /// Per robot: its best-scoring candidate was taken by a more confident robot (or the move rule held
+    /// it), so it got another.
+    pub held_back: Vec<bool>,
+    offsets: Vec<u32>,
+    waypoints: Vec<u32>,
+    scores: Vec<f32>,
+    probabilities: Vec<f32>,
+}
+
+impl Decision {
+    /// Robot `r`'s candidates (its own waypoint first, then its neighbours by ascending id) as `(dense
+    /// waypoint, logit, probability)`.
+    pub fn candidates(&self, r: usize) -> impl Iterator<Item = (u32, f32, f32)> + '_ {
+        let range = self.offsets[r] as usize..self.offsets[r + 1] as usize;
+        range.map(|c| (self.waypoints[c], self.scores[c], self.probabilities[c]))
+    }
+}
+
+/// The policy step that both the [`GnnController`] and the service take: score `snapshot` with `kernel`,
+/// decode the logits without conflicts, and check the moves against the simulator's own rule (the
+/// decoder never asks for a conflicting move, so the rule holds by the simulator's check, not by trust).
+pub fn decide(kernel: &Kernel, snapshot: &Snapshot, workspace: &mut Workspace) -> Decision {
+    let graph = ObsGraph::from_snapshot(snapshot);
+    let scores = kernel.logits(&graph, workspace).to_vec();
+    let probabilities = candidate_probabilities(&graph, &scores);
+    let mut targets = decode_with_probabilities(&graph, &scores, &probabilities);
+    let held_by_rule = crate::core::sim::resolve_moves(snapshot.robot_waypoints(), &mut targets);
+    let held_back = (0..graph.n_robots)
+        .map(|r| {
+            let range = graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize;
+            let best = range.clone().fold(range.start, |b, c| if scores[c] > scores[b] { c } else { b });
+            held_by_rule[r] || graph.candidate_waypoints[best] != targets[r]
+        })
+        .collect();
+    Decision {
+        targets,
+        held_back,
+        offsets: graph.candidate_offsets,
+        waypoints: graph.candidate_waypoints,
+        scores,
+        probabilities,
     }
 }
 

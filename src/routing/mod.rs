@@ -110,11 +110,15 @@ pub struct SolverOptions {
     pub threads: usize,
     /// Ruin-and-recreate iterations per search; `None` scales with the instance.
     pub max_iterations: Option<u64>,
+    /// Keep searching after the iterations: another annealing cycle of as many iterations, reheated
+    /// from the best plan, and so on until the quota stops the search (for callers that asked for a time
+    /// rather than a budget).
+    pub until_stopped: bool,
 }
 
 impl Default for SolverOptions {
     fn default() -> Self {
-        Self { seed: 0, threads: 1, max_iterations: None }
+        Self { seed: 0, threads: 1, max_iterations: None, until_stopped: false }
     }
 }
 
@@ -211,7 +215,10 @@ pub fn solve(
         let status = status_of(quota.stop_reason());
         return Ok(Plan { walks, covered: on_interest, upper_bound, status, iterations: 0 });
     };
-    let budget = options.max_iterations.unwrap_or_else(|| default_iterations(&inst));
+    let budget = search::Budget {
+        iterations: options.max_iterations.unwrap_or_else(|| default_iterations(&inst)),
+        until_stopped: options.until_stopped,
+    };
     let threads = options.threads.min(8);
     let results: Vec<search::SearchResult> = if threads == 1 {
         vec![search::run(&inst, options.seed, budget, 0, quota, progress)]

@@ -16,6 +16,9 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::Semaphore;
 
+/// How long shutdown may take in all: after it, open streams and connections are dropped.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_millis(4500);
+
 /// A TCP stream that notes when bytes last moved either way, for the idle timeout.
 struct Watched {
     inner: TcpStream,
@@ -82,18 +85,6 @@ pub struct ConnectionLimits {
     pub drain_delay: Duration,
     /// Shutdown takes at most this in all; then open connections are dropped.
     pub grace: Duration,
-}
-
-impl Default for ConnectionLimits {
-    fn default() -> Self {
-        Self {
-            max_connections: 512,
-            header_timeout: Duration::from_secs(10),
-            idle_timeout: Duration::from_secs(120),
-            drain_delay: Duration::from_millis(1000),
-            grace: super::SHUTDOWN_GRACE,
-        }
-    }
 }
 
 /// Serves `app` on `listener` until `stopping` fires, then drains within `limits.grace`.

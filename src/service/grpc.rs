@@ -9,19 +9,12 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
-use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput};
-use super::jobs::JobState;
-use super::missions::{MissionEvent, MissionInfo, MissionSpec, SimulateSpec};
-use crate::core::{RobotState, Snapshot, WaypointState};
-
-/// The generated protobuf types and service traits.
-#[allow(missing_docs, unreachable_pub, clippy::all, clippy::pedantic)]
-pub mod pb {
-    tonic::include_proto!("covplan.v1");
-
-    /// The encoded file descriptor set, for server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("covplan_descriptor");
-}
+use super::api::Planner;
+use super::error::ServiceError;
+use super::limits::Limits;
+pub use super::messages::pb;
+use super::messages::{self as m};
+use crate::core::Snapshot;
 
 /// Every gRPC method the server answers, as `(path, metrics label)`; other paths are `unknown`.
 pub const KNOWN_RPCS: &[(&str, &str)] = &[
@@ -69,49 +62,6 @@ impl From<ServiceError> for Status {
     }
 }
 
-/// A domain snapshot as the protobuf message a client sends (the load generator and the tests).
-impl From<&Snapshot> for pb::Snapshot {
-    fn from(snap: &Snapshot) -> Self {
-        let input = SnapshotInput::from(snap);
-        pb::Snapshot {
-            waypoints: input
-                .waypoints
-                .iter()
-                .map(|w| pb::Waypoint {
-                    id: w.id,
-                    x: w.position[0],
-                    y: w.position[1],
-                    interest: w.interest,
-                    frontier: w.frontier,
-                })
-                .collect(),
-            edges: input.edges.iter().map(|&(a, b)| pb::Edge { a, b }).collect(),
-            robots: input.robots.iter().map(|r| pb::Robot { id: r.id, waypoint: r.waypoint }).collect(),
-        }
-    }
-}
-
-fn snapshot_input(snapshot: Option<pb::Snapshot>) -> Result<SnapshotInput, ServiceError> {
-    let s = snapshot.ok_or_else(|| ServiceError::InvalidArgument {
-        field: "snapshot".into(),
-        reason: "missing".into(),
-    })?;
-    Ok(SnapshotInput {
-        waypoints: s
-            .waypoints
-            .iter()
-            .map(|w| WaypointState {
-                id: w.id,
-                position: [w.x, w.y],
-                interest: w.interest,
-                frontier: w.frontier,
-            })
-            .collect(),
-        edges: s.edges.iter().map(|e| (e.a, e.b)).collect(),
-        robots: s.robots.iter().map(|r| RobotState { id: r.id, waypoint: r.waypoint }).collect(),
-    })
-}
-
 /// The request's deadline from its `grpc-timeout` header (the server's default without one).
 fn deadline_of<T>(planner: &Planner, request: &Request<T>) -> Result<Instant, ServiceError> {
     let Some(value) = request.metadata().get("grpc-timeout") else {
@@ -137,61 +87,7 @@ fn deadline_of<T>(planner: &Planner, request: &Request<T>) -> Result<Instant, Se
     Ok(planner.deadline(Some(timeout)))
 }
 
-fn walks_pb(plan: &RoutePlan) -> Vec<pb::Walk> {
-    plan.walks
-        .iter()
-        .map(|(robot, waypoints)| pb::Walk { robot: *robot, waypoints: waypoints.clone() })
-        .collect()
-}
-
-fn job_pb(job: JobState) -> pb::PlanJob {
-    pb::PlanJob {
-        id: job.id,
-        status: job.status.name().to_string(),
-        best_stops: job.best_stops as u32,
-        iterations: job.iterations,
-        elapsed_ms: job.elapsed.as_secs_f64() * 1e3,
-        result: job.result.map(|plan| pb::PlanJobResult {
-            walks: walks_pb(&plan),
-            covered: plan.covered as u32,
-            upper_bound: plan.upper_bound as u32,
-        }),
-        error: job.error.unwrap_or_default(),
-    }
-}
-
-fn event_pb(e: MissionEvent) -> pb::MissionEvent {
-    pb::MissionEvent {
-        mission_id: e.mission_id,
-        step: e.step,
-        visited: e.visited as u32,
-        remaining: e.remaining as u32,
-        coverage: e.coverage,
-        robots: e.robots.into_iter().map(|(robot, waypoint)| pb::RobotPosition { robot, waypoint }).collect(),
-        newly_visited: e.newly_visited,
-        status: e.status.name().to_string(),
-    }
-}
-
-fn mission_pb(m: MissionInfo) -> pb::Mission {
-    pb::Mission {
-        id: m.id,
-        task: m.task,
-        controller: m.controller,
-        model: m.model,
-        simulated: m.simulated,
-        state: Some(event_pb(m.state)),
-    }
-}
-
 type EventStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
-
-fn stream_of<T: Send + 'static, U: Send + 'static>(
-    rx: tokio::sync::mpsc::Receiver<T>,
-    f: fn(T) -> U,
-) -> EventStream<U> {
-    Box::pin(ReceiverStream::new(rx).map(move |item| Ok(f(item))))
-}
 
 /// The `covplan.v1.Planner` service over a shared [`Planner`].
 #[derive(Debug, Clone)]
@@ -216,32 +112,8 @@ impl pb::planner_server::Planner for GrpcPlanner {
         request: Request<pb::NextActionsRequest>,
     ) -> Result<Response<pb::NextActionsResponse>, Status> {
         let deadline = deadline_of(&self.planner, &request)?;
-        let req = request.into_inner();
-        let input = snapshot_input(req.snapshot)?;
-        let out = self.planner.next_actions(input, Some(&req.model), Some(&req.mission_id), deadline).await?;
-        Ok(Response::new(pb::NextActionsResponse {
-            actions: out
-                .actions
-                .into_iter()
-                .map(|a| pb::RobotAction {
-                    robot: a.robot,
-                    next_waypoint: a.next_waypoint,
-                    candidates: a
-                        .candidates
-                        .into_iter()
-                        .map(|(waypoint, score, probability)| pb::CandidateScore {
-                            waypoint,
-                            score,
-                            probability,
-                        })
-                        .collect(),
-                    held_back: a.held_back,
-                })
-                .collect(),
-            model: out.model,
-            model_version: out.model_version,
-            elapsed_ms: out.elapsed.as_secs_f64() * 1e3,
-        }))
+        let spec = m::next_actions_spec(request.into_inner())?;
+        Ok(Response::new(m::next_actions_pb(self.planner.next_actions(spec, deadline).await?)))
     }
 
     async fn plan_routes(
@@ -249,34 +121,24 @@ impl pb::planner_server::Planner for GrpcPlanner {
         request: Request<pb::PlanRoutesRequest>,
     ) -> Result<Response<pb::PlanRoutesResponse>, Status> {
         let deadline = deadline_of(&self.planner, &request)?;
-        let req = request.into_inner();
-        let input = snapshot_input(req.snapshot)?;
-        let limit = (req.time_limit_ms > 0).then(|| Duration::from_millis(u64::from(req.time_limit_ms)));
-        let plan = self.planner.plan_routes(input, req.horizon, limit, req.seed, deadline).await?;
-        Ok(Response::new(pb::PlanRoutesResponse {
-            walks: walks_pb(&plan),
-            covered: plan.covered as u32,
-            upper_bound: plan.upper_bound as u32,
-            status: plan.status.to_string(),
-            elapsed_ms: plan.elapsed.as_secs_f64() * 1e3,
-        }))
+        let spec = m::plan_spec(request.into_inner())?;
+        Ok(Response::new(m::plan_pb(&self.planner.plan_routes(spec, deadline).await?)))
     }
 
     async fn create_plan_job(
         &self,
         request: Request<pb::CreatePlanJobRequest>,
     ) -> Result<Response<pb::PlanJob>, Status> {
-        let req = request.into_inner();
-        let input = snapshot_input(req.snapshot)?;
-        let limit = (req.time_limit_ms > 0).then(|| Duration::from_millis(u64::from(req.time_limit_ms)));
-        Ok(Response::new(job_pb(self.planner.create_plan_job(input, req.horizon, limit, req.seed)?)))
+        let deadline = deadline_of(&self.planner, &request)?;
+        let spec = m::job_spec(request.into_inner())?;
+        Ok(Response::new(m::job_pb(self.planner.create_plan_job(spec, deadline).await?)))
     }
 
     async fn get_plan_job(
         &self,
         request: Request<pb::GetPlanJobRequest>,
     ) -> Result<Response<pb::PlanJob>, Status> {
-        Ok(Response::new(job_pb(self.planner.get_plan_job(&request.into_inner().id)?)))
+        Ok(Response::new(m::job_pb(self.planner.get_plan_job(&request.into_inner().id)?)))
     }
 
     async fn watch_plan_job(
@@ -284,38 +146,30 @@ impl pb::planner_server::Planner for GrpcPlanner {
         request: Request<pb::GetPlanJobRequest>,
     ) -> Result<Response<Self::WatchPlanJobStream>, Status> {
         let rx = self.planner.watch_plan_job(&request.into_inner().id)?;
-        Ok(Response::new(stream_of(rx, job_pb)))
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx).map(|job| Ok(m::job_pb(job))))))
     }
 
     async fn cancel_plan_job(
         &self,
         request: Request<pb::GetPlanJobRequest>,
     ) -> Result<Response<pb::PlanJob>, Status> {
-        Ok(Response::new(job_pb(self.planner.cancel_plan_job(&request.into_inner().id).await?)))
+        Ok(Response::new(m::job_pb(self.planner.cancel_plan_job(&request.into_inner().id).await?)))
     }
 
     async fn create_mission(
         &self,
         request: Request<pb::CreateMissionRequest>,
     ) -> Result<Response<pb::Mission>, Status> {
-        let req = request.into_inner();
-        let spec = MissionSpec {
-            id: (!req.id.is_empty()).then_some(req.id),
-            snapshot: snapshot_input(req.snapshot)?,
-            task: req.task,
-            controller: req.controller,
-            model: req.model,
-            simulate: req.simulate.map(|s| SimulateSpec { tick_hz: s.tick_hz, horizon: s.horizon }),
-            repeat: false,
-        };
-        Ok(Response::new(mission_pb(self.planner.create_mission(spec)?)))
+        let deadline = deadline_of(&self.planner, &request)?;
+        let spec = m::mission_spec(request.into_inner())?;
+        Ok(Response::new(m::mission_pb(self.planner.create_mission(spec, deadline).await?)))
     }
 
     async fn get_mission(
         &self,
         request: Request<pb::GetMissionRequest>,
     ) -> Result<Response<pb::Mission>, Status> {
-        Ok(Response::new(mission_pb(self.planner.get_mission(&request.into_inner().id)?)))
+        Ok(Response::new(m::mission_pb(self.planner.get_mission(&request.into_inner().id)?)))
     }
 
     async fn list_missions(
@@ -323,18 +177,16 @@ impl pb::planner_server::Planner for GrpcPlanner {
         request: Request<pb::ListMissionsRequest>,
     ) -> Result<Response<pb::ListMissionsResponse>, Status> {
         let req = request.into_inner();
-        let (page, next_page_token) = self.planner.list_missions(req.page_size as usize, &req.page_token)?;
-        Ok(Response::new(pb::ListMissionsResponse {
-            missions: page.into_iter().map(mission_pb).collect(),
-            next_page_token,
-        }))
+        Ok(Response::new(m::missions_pb(
+            self.planner.list_missions(req.page_size as usize, &req.page_token)?,
+        )))
     }
 
     async fn delete_mission(
         &self,
         request: Request<pb::GetMissionRequest>,
     ) -> Result<Response<pb::Mission>, Status> {
-        Ok(Response::new(mission_pb(self.planner.delete_mission(&request.into_inner().id)?)))
+        Ok(Response::new(m::mission_pb(self.planner.delete_mission(&request.into_inner().id)?)))
     }
 
     async fn watch_mission(
@@ -343,7 +195,7 @@ impl pb::planner_server::Planner for GrpcPlanner {
     ) -> Result<Response<Self::WatchMissionStream>, Status> {
         let rx = self.planner.watch_mission(&request.into_inner().id)?;
         Ok(Response::new(Box::pin(
-            ReceiverStream::new(rx).map(|item| item.map(event_pb).map_err(Status::from)),
+            ReceiverStream::new(rx).map(|item| item.map(m::event_pb).map_err(Status::from)),
         )))
     }
 
@@ -351,31 +203,15 @@ impl pb::planner_server::Planner for GrpcPlanner {
         &self,
         _request: Request<pb::ListModelsRequest>,
     ) -> Result<Response<pb::ListModelsResponse>, Status> {
-        let (models, default) = self.planner.models();
-        Ok(Response::new(pb::ListModelsResponse {
-            models: models
-                .iter()
-                .enumerate()
-                .map(|(i, m)| pb::Model {
-                    name: m.name.clone(),
-                    version: m.version.clone(),
-                    task: m.task.clone(),
-                    architecture: m.architecture.clone(),
-                    k: m.k as u32,
-                    parameters: m.parameters as u32,
-                    is_default: i == default,
-                    manifest_json: m.manifest.clone(),
-                })
-                .collect(),
-        }))
+        Ok(Response::new(m::models_pb(self.planner.models())))
     }
 }
 
 /// A `NextActions` message counted in the raw bytes, decoded and its snapshot validated, as the service
 /// does before any work: for the fuzz target of the protobuf decoder.
-pub fn decode_next_actions(message: &[u8], limits: &super::Limits) -> Result<Snapshot, ServiceError> {
+pub fn decode_next_actions(message: &[u8], limits: &Limits) -> Result<Snapshot, ServiceError> {
     let _ = super::wire::check_request(message, 1, limits)?;
     let req = <pb::NextActionsRequest as prost::Message>::decode(message)
         .map_err(|e| ServiceError::invalid("message", format!("malformed protobuf: {e}")))?;
-    snapshot_input(req.snapshot)?.validate(limits)
+    m::snapshot_input(req.snapshot)?.validate(limits)
 }

@@ -1,25 +1,26 @@
-//! The REST transport: JSON bodies (the protobuf field names) to and from the internal API, and
+//! The REST transport: the proto's messages as JSON bodies (the proto3 JSON mapping) to and from the
+//! internal API, the one route table that both the router and the OpenAPI document are built from, and
 //! [`ServiceError`] to HTTP statuses with a JSON error body (the one place that mapping lives).
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
-use axum::extract::{DefaultBodyLimit, Path, State};
+use axum::extract::{DefaultBodyLimit, Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{MethodRouter, delete, get, post};
 use axum::{Json, Router};
-use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 
-use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput};
-use super::jobs::JobState;
-use super::json::{F64, JsonBody, List, Obj, Or, U32, U64, parse};
-use super::missions::{MissionEvent, MissionInfo, MissionSpec, SimulateSpec};
-use crate::core::{RobotState, WaypointState};
+use super::api::Planner;
+use super::error::{ServiceError, bounded};
+use super::json::{JsonBody, parse};
+use super::limits::Limits;
+use super::messages::{self as m, pb};
+use super::openapi::{self, Answer, Route, Verb};
 
 /// The HTTP status, the error code and the field at fault of `e`: the one place this mapping lives.
 fn status_of(e: &ServiceError) -> (StatusCode, &'static str, Option<String>) {
@@ -70,117 +71,6 @@ pub(super) fn error_response(
     (status, Json(body)).into_response()
 }
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct WaypointJson {
-    #[serde(default)]
-    id: U64,
-    #[serde(default)]
-    x: F64,
-    #[serde(default)]
-    y: F64,
-    #[serde(default)]
-    interest: Or<bool>,
-    #[serde(default)]
-    frontier: Or<bool>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct EdgeJson {
-    #[serde(default)]
-    a: U64,
-    #[serde(default)]
-    b: U64,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RobotJson {
-    #[serde(default)]
-    id: U64,
-    #[serde(default)]
-    waypoint: U64,
-}
-
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct SnapshotJson {
-    #[serde(default)]
-    waypoints: List<Obj<WaypointJson>>,
-    #[serde(default)]
-    edges: List<Obj<EdgeJson>>,
-    #[serde(default)]
-    robots: List<Obj<RobotJson>>,
-}
-
-impl SnapshotJson {
-    fn input(self) -> SnapshotInput {
-        SnapshotInput {
-            waypoints: self
-                .waypoints
-                .0
-                .into_iter()
-                .map(|Obj(w)| WaypointState {
-                    id: w.id.0,
-                    position: [w.x.0, w.y.0],
-                    interest: w.interest.0,
-                    frontier: w.frontier.0,
-                })
-                .collect(),
-            edges: self.edges.0.into_iter().map(|Obj(e)| (e.a.0, e.b.0)).collect(),
-            robots: self
-                .robots
-                .0
-                .into_iter()
-                .map(|Obj(r)| RobotState { id: r.id.0, waypoint: r.waypoint.0 })
-                .collect(),
-        }
-    }
-}
-
-/// A required message field: proto3 JSON may omit it or send `null`, and either is "missing".
-fn required(snapshot: Option<Obj<SnapshotJson>>) -> Result<SnapshotInput, ServiceError> {
-    snapshot.map(|Obj(s)| s.input()).ok_or_else(|| ServiceError::invalid("snapshot", "missing"))
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct NextActionsJson {
-    #[serde(default)]
-    snapshot: Option<Obj<SnapshotJson>>,
-    #[serde(default)]
-    model: Or<String>,
-    #[serde(default, alias = "missionId")]
-    mission_id: Or<String>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct SimulateJson {
-    #[serde(default, alias = "tickHz")]
-    tick_hz: F64,
-    #[serde(default)]
-    horizon: U32,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CreateMissionJson {
-    #[serde(default)]
-    id: Or<String>,
-    #[serde(default)]
-    snapshot: Option<Obj<SnapshotJson>>,
-    #[serde(default)]
-    task: Or<String>,
-    #[serde(default)]
-    controller: Or<String>,
-    #[serde(default)]
-    model: Or<String>,
-    #[serde(default)]
-    simulate: Option<Obj<SimulateJson>>,
-}
-
 /// The shortest `X-Timeout-Ms`: below it a request could time out on scheduling noise alone, which a
 /// client would read as the server's failure (504).
 const MIN_TIMEOUT_MS: u64 = 100;
@@ -207,242 +97,113 @@ fn deadline_of(planner: &Planner, headers: &HeaderMap) -> Result<Instant, Servic
     Ok(planner.deadline(Some(Duration::from_millis(ms))))
 }
 
-fn walks_json(plan: &RoutePlan) -> Vec<Value> {
-    plan.walks.iter().map(|(robot, waypoints)| json!({ "robot": robot, "waypoints": waypoints })).collect()
-}
-
-fn job_json(job: JobState) -> Value {
-    json!({
-        "id": job.id,
-        "status": job.status.name(),
-        "best_stops": job.best_stops,
-        "iterations": job.iterations,
-        "elapsed_ms": job.elapsed.as_secs_f64() * 1e3,
-        "result": job.result.map(|plan| json!({
-            "walks": walks_json(&plan),
-            "covered": plan.covered,
-            "upper_bound": plan.upper_bound,
-        })),
-        "error": job.error.unwrap_or_default(),
-    })
-}
-
-fn event_json(e: MissionEvent) -> Value {
-    let robots: Vec<Value> =
-        e.robots.iter().map(|(robot, waypoint)| json!({ "robot": robot, "waypoint": waypoint })).collect();
-    json!({
-        "mission_id": e.mission_id,
-        "step": e.step,
-        "visited": e.visited,
-        "remaining": e.remaining,
-        "coverage": e.coverage,
-        "robots": robots,
-        "newly_visited": e.newly_visited,
-        "status": e.status.name(),
-    })
-}
-
-fn mission_json(m: MissionInfo) -> Value {
-    json!({
-        "id": m.id,
-        "task": m.task,
-        "controller": m.controller,
-        "model": m.model,
-        "simulated": m.simulated,
-        "state": event_json(m.state),
-    })
-}
-
-/// A Server-Sent Events response: one `event` per item, JSON data, keep-alive comments.
-fn sse<T: Send + 'static>(
-    rx: tokio::sync::mpsc::Receiver<T>,
-    name: &'static str,
-    f: fn(T) -> Value,
-) -> Response {
-    let stream = ReceiverStream::new(rx).map(move |item| Event::default().event(name).json_data(f(item)));
-    Sse::new(stream).keep_alive(KeepAlive::default()).into_response()
-}
-
-#[derive(Debug, Serialize)]
-struct CandidateJson {
-    waypoint: u64,
-    score: f32,
-    probability: f32,
-}
-
-#[derive(Debug, Serialize)]
-struct ActionJson {
-    robot: u64,
-    next_waypoint: u64,
-    candidates: Vec<CandidateJson>,
-    held_back: bool,
-}
-
-#[derive(Debug, Serialize)]
-struct NextActionsOut {
-    actions: Vec<ActionJson>,
-    model: String,
-    model_version: String,
-    elapsed_ms: f64,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct PlanRoutesJson {
-    #[serde(default)]
-    snapshot: Option<Obj<SnapshotJson>>,
-    #[serde(default)]
-    horizon: U32,
-    #[serde(default, alias = "timeLimitMs")]
-    time_limit_ms: U32,
-    #[serde(default)]
-    seed: U64,
-}
-
-impl PlanRoutesJson {
-    fn time_limit(&self) -> Option<Duration> {
-        (self.time_limit_ms.0 > 0).then(|| Duration::from_millis(u64::from(self.time_limit_ms.0)))
-    }
-}
-
 async fn next_actions(
     State(planner): State<Arc<Planner>>,
     headers: HeaderMap,
-    JsonBody(body, _held): JsonBody,
+    body: JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
-    let req: NextActionsJson = parse(&body, planner.limits().max_list_len())?;
-    let out = planner
-        .next_actions(required(req.snapshot)?, Some(&req.model.0), Some(&req.mission_id.0), deadline)
-        .await?;
-    Ok(Json(NextActionsOut {
-        actions: out
-            .actions
-            .into_iter()
-            .map(|a| ActionJson {
-                robot: a.robot,
-                next_waypoint: a.next_waypoint,
-                candidates: a
-                    .candidates
-                    .into_iter()
-                    .map(|(waypoint, score, probability)| CandidateJson { waypoint, score, probability })
-                    .collect(),
-                held_back: a.held_back,
-            })
-            .collect(),
-        model: out.model,
-        model_version: out.model_version,
-        elapsed_ms: out.elapsed.as_secs_f64() * 1e3,
-    })
-    .into_response())
+    let spec = m::next_actions_spec(parse(body.bytes(), planner.limits().max_list_len())?)?;
+    Ok(Json(m::next_actions_pb(planner.next_actions(spec, deadline).await?)).into_response())
 }
 
 async fn plan_routes(
     State(planner): State<Arc<Planner>>,
     headers: HeaderMap,
-    JsonBody(body, _held): JsonBody,
+    body: JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
-    let req: PlanRoutesJson = parse(&body, planner.limits().max_list_len())?;
-    let limit = req.time_limit();
-    let plan =
-        planner.plan_routes(required(req.snapshot)?, req.horizon.0, limit, req.seed.0, deadline).await?;
-    Ok(Json(json!({
-        "walks": walks_json(&plan),
-        "covered": plan.covered,
-        "upper_bound": plan.upper_bound,
-        "status": plan.status,
-        "elapsed_ms": plan.elapsed.as_secs_f64() * 1e3,
-    }))
-    .into_response())
+    let spec = m::plan_spec(parse(body.bytes(), planner.limits().max_list_len())?)?;
+    Ok(Json(m::plan_pb(&planner.plan_routes(spec, deadline).await?)).into_response())
 }
 
 async fn create_plan_job(
     State(planner): State<Arc<Planner>>,
-    JsonBody(body, _held): JsonBody,
+    headers: HeaderMap,
+    body: JsonBody,
 ) -> Result<Response, ServiceError> {
-    let req: PlanRoutesJson = parse(&body, planner.limits().max_list_len())?;
-    let limit = req.time_limit();
-    let job = planner.create_plan_job(required(req.snapshot)?, req.horizon.0, limit, req.seed.0)?;
-    Ok(Json(job_json(job)).into_response())
+    let deadline = deadline_of(&planner, &headers)?;
+    let spec = m::job_spec(parse(body.bytes(), planner.limits().max_list_len())?)?;
+    Ok(Json(m::job_pb(planner.create_plan_job(spec, deadline).await?)).into_response())
 }
 
 async fn get_plan_job(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(Json(job_json(planner.get_plan_job(&id)?)).into_response())
+    Ok(Json(m::job_pb(planner.get_plan_job(&id)?)).into_response())
 }
 
 async fn cancel_plan_job(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(Json(job_json(planner.cancel_plan_job(&id).await?)).into_response())
+    Ok(Json(m::job_pb(planner.cancel_plan_job(&id).await?)).into_response())
+}
+
+/// A message as one Server-Sent Event's data.
+fn event_of<T: serde::Serialize>(name: &'static str, message: &T) -> Result<Event, axum::Error> {
+    Event::default().event(name).json_data(message)
 }
 
 async fn plan_job_events(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(sse(planner.watch_plan_job(&id)?, "job", job_json))
+    let rx = planner.watch_plan_job(&id)?;
+    let stream = ReceiverStream::new(rx).map(|job| event_of("job", &m::job_pb(job)));
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
 }
 
 async fn create_mission(
     State(planner): State<Arc<Planner>>,
-    JsonBody(body, _held): JsonBody,
+    headers: HeaderMap,
+    body: JsonBody,
 ) -> Result<Response, ServiceError> {
-    let req: CreateMissionJson = parse(&body, planner.limits().max_list_len())?;
-    let spec = MissionSpec {
-        id: (!req.id.0.is_empty()).then_some(req.id.0),
-        snapshot: required(req.snapshot)?,
-        task: req.task.0,
-        controller: req.controller.0,
-        model: req.model.0,
-        simulate: req.simulate.map(|Obj(s)| SimulateSpec { tick_hz: s.tick_hz.0, horizon: s.horizon.0 }),
-        repeat: false,
-    };
-    Ok(Json(mission_json(planner.create_mission(spec)?)).into_response())
+    let deadline = deadline_of(&planner, &headers)?;
+    let spec = m::mission_spec(parse(body.bytes(), planner.limits().max_list_len())?)?;
+    Ok(Json(m::mission_pb(planner.create_mission(spec, deadline).await?)).into_response())
 }
 
-#[derive(Debug, Deserialize)]
+/// `ListMissions`' query: its request message's fields, by their JSON or proto names.
+#[derive(Debug, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ListQuery {
-    #[serde(default, alias = "pageSize")]
+    #[serde(default, alias = "page_size")]
+    #[serde(rename = "pageSize")]
     page_size: Option<String>,
-    #[serde(default, alias = "pageToken")]
+    #[serde(default, alias = "page_token")]
+    #[serde(rename = "pageToken")]
     page_token: Option<String>,
 }
 
 async fn list_missions(
     State(planner): State<Arc<Planner>>,
-    query: Result<axum::extract::Query<ListQuery>, axum::extract::rejection::QueryRejection>,
+    query: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ServiceError> {
-    let axum::extract::Query(query) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
+    let Query(query) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
     let page_size = match query.page_size.as_deref() {
         None => 0,
-        Some(text) => text
-            .parse::<u32>()
-            .map_err(|_| ServiceError::invalid("page_size", "expected a whole number from 0 to 4294967295"))?
-            as usize,
+        Some(text) => text.parse::<u32>().map_err(|_| {
+            ServiceError::invalid("page_size", "expected a whole number from 0 to 4294967295")
+        })?,
     };
-    let (page, next) = planner.list_missions(page_size, query.page_token.as_deref().unwrap_or(""))?;
-    let missions: Vec<Value> = page.into_iter().map(mission_json).collect();
-    Ok(Json(json!({ "missions": missions, "next_page_token": next })).into_response())
+    let token = query.page_token.unwrap_or_default();
+    Ok(Json(m::missions_pb(planner.list_missions(page_size as usize, &token)?)).into_response())
 }
 
 async fn get_mission(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(Json(mission_json(planner.get_mission(&id)?)).into_response())
+    Ok(Json(m::mission_pb(planner.get_mission(&id)?)).into_response())
 }
 
 async fn delete_mission(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(Json(mission_json(planner.delete_mission(&id)?)).into_response())
+    Ok(Json(m::mission_pb(planner.delete_mission(&id)?)).into_response())
 }
 
 async fn mission_events(
@@ -452,7 +213,7 @@ async fn mission_events(
     let rx = planner.watch_mission(&id)?;
     // A final `error` event (the documented error body) tells a watcher why the stream ends early.
     let stream = ReceiverStream::new(rx).map(|item| match item {
-        Ok(e) => Event::default().event("step").json_data(event_json(e)),
+        Ok(e) => event_of("step", &m::event_pb(e)),
         Err(e) => Event::default().event("error").json_data(error_json(&e)),
     });
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
@@ -474,28 +235,8 @@ async fn metrics(State(planner): State<Arc<Planner>>, headers: HeaderMap) -> Res
     }
 }
 
-/// The OpenAPI 3 document of the REST API (hand-written; `tests/service.rs` checks it lists every route).
-pub const OPENAPI: &str = include_str!("openapi.json");
-
 async fn list_models(State(planner): State<Arc<Planner>>) -> Response {
-    let (models, default) = planner.models();
-    let models: Vec<_> = models
-        .iter()
-        .enumerate()
-        .map(|(i, m)| {
-            json!({
-                "name": m.name,
-                "version": m.version,
-                "task": m.task,
-                "architecture": m.architecture,
-                "k": m.k,
-                "parameters": m.parameters,
-                "is_default": i == default,
-                "manifest_json": m.manifest,
-            })
-        })
-        .collect();
-    Json(json!({ "models": models })).into_response()
+    Json(m::models_pb(planner.models())).into_response()
 }
 
 /// Ready once the models are loaded (the planner exists only then); 503 once shutting down.
@@ -507,25 +248,86 @@ async fn readyz(State(planner): State<Arc<Planner>>) -> Response {
     Json(json!({ "status": "ready", "default_model": models[default].name })).into_response()
 }
 
-/// Every REST route as `(method, path, the RPC it mirrors or "")`, for the docs and the tests.
-pub const ROUTES: &[(&str, &str, &str)] = &[
-    ("POST", "/v1/next-actions", "NextActions"),
-    ("POST", "/v1/plans", "PlanRoutes"),
-    ("POST", "/v1/plan-jobs", "CreatePlanJob"),
-    ("GET", "/v1/plan-jobs/{id}", "GetPlanJob"),
-    ("GET", "/v1/plan-jobs/{id}/events", "WatchPlanJob"),
-    ("DELETE", "/v1/plan-jobs/{id}", "CancelPlanJob"),
-    ("POST", "/v1/missions", "CreateMission"),
-    ("GET", "/v1/missions", "ListMissions"),
-    ("GET", "/v1/missions/{id}", "GetMission"),
-    ("DELETE", "/v1/missions/{id}", "DeleteMission"),
-    ("GET", "/v1/missions/{id}/events", "WatchMission"),
-    ("GET", "/v1/models", "ListModels"),
-    ("GET", "/healthz", ""),
-    ("GET", "/readyz", ""),
-    ("GET", "/metrics", ""),
-    ("GET", "/openapi.json", ""),
-];
+/// The OpenAPI document, generated once from the route table and the proto's descriptors.
+fn openapi_text() -> &'static str {
+    static TEXT: OnceLock<String> = OnceLock::new();
+    TEXT.get_or_init(|| match openapi_document() {
+        Ok(doc) => doc.to_string(),
+        // Built from the compiled-in descriptors and table: a failure is a bug the tests catch.
+        Err(e) => json!({ "error": { "code": "INTERNAL", "field": null, "message": e } }).to_string(),
+    })
+}
+
+/// The OpenAPI document of [`routes`].
+pub fn openapi_document() -> Result<Value, String> {
+    openapi::document(&openapi::Descriptors::decode(pb::FILE_DESCRIPTOR_SET)?, &routes())
+}
+
+async fn openapi_json() -> Response {
+    ([(header::CONTENT_TYPE, "application/json")], openapi_text()).into_response()
+}
+
+/// A REST route with its handler.
+pub type RestRoute = Route<MethodRouter<Arc<Planner>>>;
+
+/// Every REST route, the one table the router, the OpenAPI document and the metrics labels come from.
+pub fn routes() -> Vec<RestRoute> {
+    let rpc = |verb, path, rpc, answer, timeout, handler| Route {
+        verb,
+        path,
+        rpc: Some(rpc),
+        answer,
+        summary: "",
+        timeout,
+        handler,
+    };
+    let probe = |path, summary, answer, handler| Route {
+        verb: Verb::Get,
+        path,
+        rpc: None,
+        answer,
+        summary,
+        timeout: false,
+        handler,
+    };
+    use Answer::{Events, Message, Probe, Text};
+    use Verb::{Delete, Get, Post};
+    vec![
+        rpc(Post, "/v1/next-actions", "NextActions", Message, true, post(next_actions)),
+        rpc(Post, "/v1/plans", "PlanRoutes", Message, true, post(plan_routes)),
+        rpc(Post, "/v1/plan-jobs", "CreatePlanJob", Message, true, post(create_plan_job)),
+        rpc(Get, "/v1/plan-jobs/{id}", "GetPlanJob", Message, false, get(get_plan_job)),
+        rpc(Get, "/v1/plan-jobs/{id}/events", "WatchPlanJob", Events("job"), false, get(plan_job_events)),
+        rpc(Delete, "/v1/plan-jobs/{id}", "CancelPlanJob", Message, false, delete(cancel_plan_job)),
+        rpc(Post, "/v1/missions", "CreateMission", Message, true, post(create_mission)),
+        rpc(Get, "/v1/missions", "ListMissions", Message, false, get(list_missions)),
+        rpc(Get, "/v1/missions/{id}", "GetMission", Message, false, get(get_mission)),
+        rpc(Delete, "/v1/missions/{id}", "DeleteMission", Message, false, delete(delete_mission)),
+        rpc(Get, "/v1/missions/{id}/events", "WatchMission", Events("step"), false, get(mission_events)),
+        rpc(Get, "/v1/models", "ListModels", Message, false, get(list_models)),
+        probe(
+            "/healthz",
+            "Liveness: the process answers.",
+            Probe(r#"{"type": "object", "properties": {"status": {"const": "alive"}}}"#),
+            get(|| async { Json(json!({ "status": "alive" })) }),
+        ),
+        probe(
+            "/readyz",
+            "Readiness: the models are loaded and the server is not shutting down.",
+            Probe(
+                r#"{"type": "object", "properties": {"status": {"enum": ["ready", "shutting_down"]}, "default_model": {"type": "string"}}}"#,
+            ),
+            get(readyz),
+        ),
+        probe(
+            "/metrics",
+            "Prometheus metrics (OpenMetrics when asked for).",
+            Text("text/plain"),
+            get(metrics),
+        ),
+        probe("/openapi.json", "This document.", Text("application/json"), get(openapi_json)),
+    ]
+}
 
 /// A wrong method on a known route gets the JSON error body too (axum's 405 has an empty body); the
 /// `Allow` header stays.
@@ -538,30 +340,21 @@ async fn json_method_not_allowed(request: axum::extract::Request, next: axum::mi
         return response;
     }
     let (mut parts, _) = response.into_parts();
-    let message = format!("method {} is not allowed here", super::api::bounded(method.as_str(), 32));
+    let message = format!("method {} is not allowed here", bounded(method.as_str(), 32));
     let json = error_response(StatusCode::METHOD_NOT_ALLOWED, "METHOD_NOT_ALLOWED", None, &message);
     let (json_parts, body) = json.into_parts();
     parts.headers.extend(json_parts.headers);
     Response::from_parts(parts, body)
 }
 
-/// The REST router over `planner`.
+/// The REST router over `planner`, from [`routes`].
 pub fn router(planner: Arc<Planner>) -> Router {
     let limit = planner.limits().max_request_bytes;
-    Router::new()
-        .route("/v1/next-actions", post(next_actions))
-        .route("/v1/plans", post(plan_routes))
-        .route("/v1/plan-jobs", post(create_plan_job))
-        .route("/v1/plan-jobs/{id}", get(get_plan_job).delete(cancel_plan_job))
-        .route("/v1/plan-jobs/{id}/events", get(plan_job_events))
-        .route("/v1/missions", post(create_mission).get(list_missions))
-        .route("/v1/missions/{id}", get(get_mission).delete(delete_mission))
-        .route("/v1/missions/{id}/events", get(mission_events))
-        .route("/v1/models", get(list_models))
-        .route("/healthz", get(|| async { Json(json!({ "status": "alive" })) }))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
-        .route("/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], OPENAPI) }))
+    let mut router = Router::new();
+    for route in routes() {
+        router = router.route(route.path, route.handler);
+    }
+    router
         .layer(DefaultBodyLimit::max(limit))
         .layer(axum::middleware::from_fn(json_method_not_allowed))
         .with_state(planner)
@@ -570,24 +363,13 @@ pub fn router(planner: Arc<Planner>) -> Router {
 /// A domain snapshot in the REST wire form (the `snapshot` field of a request), for clients: the
 /// `covplan request` command and the tests.
 pub fn snapshot_json(snap: &crate::core::Snapshot) -> Value {
-    let input = SnapshotInput::from(snap);
-    let waypoints: Vec<Value> = input
-        .waypoints
-        .iter()
-        .map(|w| json!({ "id": w.id, "x": w.position[0], "y": w.position[1], "interest": w.interest, "frontier": w.frontier }))
-        .collect();
-    let edges: Vec<Value> = input.edges.iter().map(|&(a, b)| json!({ "a": a, "b": b })).collect();
-    let robots: Vec<Value> =
-        input.robots.iter().map(|r| json!({ "id": r.id, "waypoint": r.waypoint })).collect();
-    json!({ "waypoints": waypoints, "edges": edges, "robots": robots })
+    serde_json::to_value(pb::Snapshot::from(snap)).unwrap_or(Value::Null)
 }
 
 /// A `POST /v1/next-actions` body parsed and its snapshot validated, as the route does before any work:
 /// for the fuzz target of the REST decoder.
-pub fn decode_next_actions_json(
-    body: &[u8],
-    limits: &super::Limits,
-) -> Result<crate::core::Snapshot, ServiceError> {
-    let req: NextActionsJson = parse(&axum::body::Bytes::copy_from_slice(body), limits.max_list_len())?;
-    required(req.snapshot)?.validate(limits)
+pub fn decode_next_actions_json(body: &[u8], limits: &Limits) -> Result<crate::core::Snapshot, ServiceError> {
+    let req: pb::NextActionsRequest =
+        parse(&axum::body::Bytes::copy_from_slice(body), limits.max_list_len())?;
+    m::snapshot_input(req.snapshot)?.validate(limits)
 }

@@ -6,9 +6,12 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, watch};
 
-use super::api::{Planner, RoutePlan, ServiceError, SnapshotInput, quoted, route_plan};
-use crate::clock::Deadline;
-use crate::routing::{self, CancelToken, SolveStatus, SolverOptions};
+use dashmap::DashMap;
+use tokio::sync::Semaphore;
+
+use super::engine::{DefaultBudget, Engine, RoutePlan, SnapshotInput};
+use super::error::{ServiceError, quoted};
+use crate::routing::{self, CancelToken, SolveStatus};
 
 /// Where a plan job is in its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -28,18 +31,6 @@ pub enum JobStatus {
 }
 
 impl JobStatus {
-    /// The name used on the wire.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Queued => "queued",
-            Self::Running => "running",
-            Self::Completed => "completed",
-            Self::TimeLimit => "time_limit",
-            Self::Cancelled => "cancelled",
-            Self::Failed => "failed",
-        }
-    }
-
     /// True for the states a job never leaves.
     pub fn is_final(self) -> bool {
         !matches!(self, Self::Queued | Self::Running)
@@ -65,9 +56,34 @@ pub struct JobState {
     pub error: Option<String>,
 }
 
+impl From<SolveStatus> for JobStatus {
+    fn from(status: SolveStatus) -> Self {
+        match status {
+            SolveStatus::Completed => Self::Completed,
+            SolveStatus::TimeLimit => Self::TimeLimit,
+            SolveStatus::Cancelled => Self::Cancelled,
+        }
+    }
+}
+
+/// What a client asks a plan job for.
+#[derive(Debug, Clone, Default)]
+pub struct JobSpec {
+    /// The snapshot to plan for.
+    pub snapshot: SnapshotInput,
+    /// Moves per robot.
+    pub horizon: u32,
+    /// The solve's time limit (`None`: the server's default job time).
+    pub time_limit: Option<Duration>,
+    /// The search's iteration budget (`None`: until the time limit).
+    pub max_iterations: Option<u64>,
+    /// Seed of the search.
+    pub seed: u64,
+}
+
 /// One stored job.
 #[derive(Debug)]
-pub(super) struct Job {
+struct Job {
     created: Instant,
     cancel: CancelToken,
     state: watch::Sender<JobState>,
@@ -77,7 +93,7 @@ pub(super) struct Job {
 
 impl Job {
     /// Asks the job to stop: a queued job is cancelled at once, a running one at the solver's next check.
-    pub(super) fn cancel(&self) {
+    fn cancel(&self) {
         self.cancel.cancel();
         let created = self.created;
         let changed = self.state.send_if_modified(|s| {
@@ -117,7 +133,34 @@ impl Job {
     }
 }
 
-impl Planner {
+/// The plan jobs: their store, their slots on the job pool and their limits.
+#[derive(Debug)]
+pub struct JobRegistry {
+    engine: Arc<Engine>,
+    jobs: DashMap<String, Arc<Job>>,
+    /// Jobs solving at once (`max_running_jobs`); the rest wait, queued.
+    slots: Arc<Semaphore>,
+    max_jobs: usize,
+    default_time: Duration,
+    max_time: Duration,
+    ttl: Duration,
+}
+
+impl JobRegistry {
+    /// An empty registry on `engine`, with the job limits of its `Limits`.
+    pub fn new(engine: Arc<Engine>) -> Self {
+        let limits = engine.limits();
+        Self {
+            slots: Arc::new(Semaphore::new(limits.max_running_jobs.max(1))),
+            max_jobs: limits.max_jobs,
+            default_time: limits.default_job_time,
+            max_time: limits.max_job_time,
+            ttl: limits.job_ttl,
+            jobs: DashMap::new(),
+            engine,
+        }
+    }
+
     fn job(&self, id: &str) -> Result<Arc<Job>, ServiceError> {
         self.jobs
             .get(id)
@@ -126,29 +169,33 @@ impl Planner {
     }
 
     /// Jobs that are queued or running.
-    pub fn active_jobs(&self) -> usize {
+    pub fn active(&self) -> usize {
         self.jobs.iter().filter(|j| !j.state.borrow().status.is_final()).count()
     }
 
-    /// Queues an expert solve of `input`; returns at once with the job queued.
-    pub fn create_plan_job(
-        self: &Arc<Self>,
-        input: SnapshotInput,
-        horizon: u32,
-        time_limit: Option<Duration>,
-        seed: u64,
-    ) -> Result<JobState, ServiceError> {
-        self.refuse_if_shutting_down()?;
-        let limit = self.check_plan_request(
-            horizon,
-            time_limit,
-            self.limits.default_job_time,
-            self.limits.max_job_time,
+    /// Cancels every job (shutdown): watchers get the final states.
+    pub fn cancel_all(&self) {
+        for job in &self.jobs {
+            job.cancel();
+        }
+    }
+
+    /// Validates `spec` (on the worker pool, by `deadline`) and queues its solve; returns at once with
+    /// the job queued.
+    pub async fn create(&self, spec: JobSpec, deadline: Instant) -> Result<JobState, ServiceError> {
+        let engine = &self.engine;
+        engine.refuse_if_shutting_down()?;
+        let request = engine.plan_request(
+            spec.horizon,
+            spec.time_limit,
+            spec.max_iterations,
+            spec.seed,
+            (self.default_time, self.max_time, DefaultBudget::UntilTimeLimit),
         )?;
-        let snapshot = input.validate(&self.limits)?;
-        let need = self.check_plan_memory(&snapshot)?;
-        self.make_room_for_a_job()?;
-        let id = self.new_id("job");
+        let snapshot = engine.validate(spec.snapshot, deadline).await?;
+        let need = engine.check_plan_memory(&snapshot)?;
+        self.make_room()?;
+        let id = engine.new_id("job");
         let initial = JobState {
             id: id.clone(),
             status: JobStatus::Queued,
@@ -165,15 +212,15 @@ impl Planner {
             finished: std::sync::Mutex::new(None),
         });
         self.jobs.insert(id, job.clone());
-        let planner = self.clone();
+        let (engine, slots) = (engine.clone(), self.slots.clone());
         tokio::spawn(async move {
-            let Ok(slot) = planner.job_slots.clone().acquire_owned().await else { return };
+            let Ok(slot) = slots.acquire_owned().await else { return };
             // A job whose solve does not fit the plan memory budget now waits, queued, until it does.
             let reservation = loop {
                 if job.cancel.is_cancelled() {
                     return;
                 }
-                match planner.plan_memory.try_reserve(need) {
+                match engine.reserve_plan_memory(need) {
                     Ok(r) => break r,
                     Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
                 }
@@ -188,11 +235,8 @@ impl Planner {
             if !started {
                 return; // cancelled while queued
             }
-            let worker_job = job.clone();
-            planner.job_pool.spawn(move || {
-                let job = worker_job;
-                let quota = Deadline::new(Some(limit)).with_cancel(job.cancel.clone());
-                let options = SolverOptions { seed, threads: 1, ..SolverOptions::default() };
+            let worker = engine.clone();
+            engine.spawn_job(move || {
                 let created = job.created;
                 let progress = |p: &routing::Progress| {
                     job.state.send_modify(|s| {
@@ -201,7 +245,7 @@ impl Planner {
                         s.elapsed = created.elapsed();
                     });
                 };
-                let outcome = routing::solve(&snapshot, horizon, &options, &quota, &progress);
+                let outcome = worker.solve(&snapshot, &request, Some(job.cancel.clone()), &progress);
                 drop(reservation);
                 // Finished (evictable, expiring) before watchers hear of it, so that a client that saw the
                 // final state finds the job counted as finished.
@@ -209,14 +253,11 @@ impl Planner {
                 job.state.send_modify(|s| {
                     s.elapsed = created.elapsed();
                     match outcome {
-                        Ok(plan) => {
+                        Ok(mut plan) => {
                             s.iterations = plan.iterations;
-                            s.status = match plan.status {
-                                SolveStatus::Completed => JobStatus::Completed,
-                                SolveStatus::TimeLimit => JobStatus::TimeLimit,
-                                SolveStatus::Cancelled => JobStatus::Cancelled,
-                            };
-                            s.result = Some(Arc::new(route_plan(&snapshot, plan, created.elapsed())));
+                            s.status = plan.status.into();
+                            plan.elapsed = created.elapsed();
+                            s.result = Some(Arc::new(plan));
                         }
                         Err(e) => {
                             s.status = JobStatus::Failed;
@@ -232,10 +273,10 @@ impl Planner {
 
     /// Drops expired jobs, then, when the store is full, the finished job that ended first; refuses only
     /// when every stored job is queued or running.
-    fn make_room_for_a_job(&self) -> Result<(), ServiceError> {
-        let ttl = self.limits.job_ttl;
+    fn make_room(&self) -> Result<(), ServiceError> {
+        let ttl = self.ttl;
         self.jobs.retain(|_, j| !j.expired(ttl));
-        while self.jobs.len() >= self.limits.max_jobs {
+        while self.jobs.len() >= self.max_jobs {
             let oldest = self
                 .jobs
                 .iter()
@@ -249,7 +290,7 @@ impl Planner {
                 None => {
                     return Err(ServiceError::ResourceExhausted(format!(
                         "{} plan jobs queued or running, the limit; retry when one finishes",
-                        self.limits.max_jobs
+                        self.max_jobs
                     )));
                 }
             }
@@ -258,13 +299,13 @@ impl Planner {
     }
 
     /// The job's state now.
-    pub fn get_plan_job(&self, id: &str) -> Result<JobState, ServiceError> {
+    pub fn get(&self, id: &str) -> Result<JobState, ServiceError> {
         Ok(self.job(id)?.snapshot())
     }
 
     /// Cancels the job, waits up to a second for it to stop and removes it (its storage is free at once;
     /// watchers still get its final state); returns its state then. Afterwards the job is not found.
-    pub async fn cancel_plan_job(&self, id: &str) -> Result<JobState, ServiceError> {
+    pub async fn cancel(&self, id: &str) -> Result<JobState, ServiceError> {
         let (_, job) = self
             .jobs
             .remove(id)
@@ -278,7 +319,7 @@ impl Planner {
     }
 
     /// The job's state now, then every change until it ends (the last item is final).
-    pub fn watch_plan_job(&self, id: &str) -> Result<mpsc::Receiver<JobState>, ServiceError> {
+    pub fn watch(&self, id: &str) -> Result<mpsc::Receiver<JobState>, ServiceError> {
         let job = self.job(id)?;
         let (tx, rx) = mpsc::channel(16);
         let mut changes = job.state.subscribe();

@@ -10,17 +10,22 @@ use std::collections::HashSet;
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
-use tokio::sync::{broadcast, mpsc, oneshot};
+use tokio::sync::{broadcast, mpsc};
 use tokio_util::sync::CancellationToken;
 
-use super::api::{Planner, ServiceError, SnapshotInput, quoted};
-use super::budget::{Reservation, mib};
-use crate::control::{Controller, Greedy};
-use crate::core::{Scenario, Simulator, Snapshot, Task};
-use crate::gnn::GnnController;
+use dashmap::DashMap;
+
+use super::budget::{MemoryBudget, Reservation, mib};
+use super::engine::{Engine, SnapshotInput};
+use super::error::{ServiceError, quoted};
+use super::limits::Limits;
+use crate::control::{Controller, ControllerKind};
+use crate::core::{Scenario, Simulator, Snapshot, Task, TaskKind};
+use crate::registry::{ControllerSpec, build_controller};
 
 /// Controllers a simulated mission can run.
-pub const MISSION_CONTROLLERS: &[&str] = &["gnn", "greedy", "greedy-claim"];
+pub const MISSION_CONTROLLERS: [ControllerKind; 3] =
+    [ControllerKind::Gnn, ControllerKind::Greedy, ControllerKind::GreedyClaim];
 
 /// Missions on a `ListMissions` page when the request gives no page size.
 pub const DEFAULT_PAGE_SIZE: usize = 50;
@@ -39,18 +44,6 @@ pub enum MissionStatus {
     Deleted,
     /// The simulation's controller failed.
     Failed,
-}
-
-impl MissionStatus {
-    /// The name used on the wire.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Active => "active",
-            Self::Completed => "completed",
-            Self::Deleted => "deleted",
-            Self::Failed => "failed",
-        }
-    }
 }
 
 /// One step of a mission (also its current state).
@@ -75,18 +68,18 @@ pub struct MissionEvent {
 }
 
 /// What a client asks for.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct MissionSpec {
     /// A client-chosen id (letters, digits, `-`, `_`; at most 64); `None`: the server picks one.
     pub id: Option<String>,
     /// The initial snapshot (for a simulated mission: the whole site).
     pub snapshot: SnapshotInput,
-    /// `coverage` (empty: coverage) or `exploration`.
-    pub task: String,
-    /// One of [`MISSION_CONTROLLERS`] (empty: `gnn`).
-    pub controller: String,
-    /// The model for `gnn` (empty: the task's default).
-    pub model: String,
+    /// The task.
+    pub task: TaskKind,
+    /// One of [`MISSION_CONTROLLERS`].
+    pub controller: ControllerKind,
+    /// The model for the GNN (`None`: the task's default).
+    pub model: Option<String>,
     /// Run the simulator on the server.
     pub simulate: Option<SimulateSpec>,
     /// Start over when a simulated episode ends (the `--demo` mission), instead of completing.
@@ -98,8 +91,8 @@ pub struct MissionSpec {
 pub struct SimulateSpec {
     /// Steps per second.
     pub tick_hz: f64,
-    /// Steps to run (0: [`DEFAULT_SIM_STEPS`]).
-    pub horizon: u32,
+    /// Steps to run (`None`: [`DEFAULT_SIM_STEPS`]).
+    pub horizon: Option<u32>,
 }
 
 /// A mission as clients see it.
@@ -107,10 +100,10 @@ pub struct SimulateSpec {
 pub struct MissionInfo {
     /// Its id.
     pub id: String,
-    /// `coverage` or `exploration`.
-    pub task: String,
-    /// The controller name.
-    pub controller: String,
+    /// The task.
+    pub task: TaskKind,
+    /// The controller.
+    pub controller: ControllerKind,
     /// The model that answers its NextActions calls (and drives a simulated `gnn` mission).
     pub model: String,
     /// Whether the server simulates it.
@@ -261,13 +254,13 @@ fn robot_positions(snapshot: &Snapshot) -> Vec<(u64, u64)> {
 
 /// One stored mission.
 #[derive(Debug)]
-pub(super) struct Mission {
+pub struct Mission {
     id: String,
     task: Task,
-    controller: String,
+    controller: ControllerKind,
     /// The model name that answers its NextActions calls.
-    pub(super) model: String,
-    pub(super) simulated: bool,
+    model: String,
+    simulated: bool,
     repeat: bool,
     tracker: Mutex<Tracker>,
     events: broadcast::Sender<MissionEvent>,
@@ -302,8 +295,8 @@ impl Mission {
     fn info_with(&self, state: MissionEvent) -> MissionInfo {
         MissionInfo {
             id: self.id.clone(),
-            task: self.task.name().to_string(),
-            controller: self.controller.clone(),
+            task: self.task.kind(),
+            controller: self.controller,
             model: self.model.clone(),
             simulated: self.simulated,
             state,
@@ -315,10 +308,15 @@ impl Mission {
         let _ = self.events.send(event);
     }
 
+    /// The model that answers its NextActions calls that name none.
+    pub fn model(&self) -> &str {
+        &self.model
+    }
+
     /// Checks, before a NextActions call computes anything, that `snapshot` may update this mission: the
     /// interest waypoints it adds fit the per-mission cap and the mission memory budget (which it then
     /// holds). A refusal changes nothing.
-    pub(super) fn admit(&self, snapshot: &Snapshot, max_interest: usize) -> Result<(), ServiceError> {
+    pub fn admit(&self, snapshot: &Snapshot, max_interest: usize) -> Result<(), ServiceError> {
         let mut t = self.lock();
         let new = t.new_interest(snapshot);
         if new == 0 {
@@ -350,7 +348,7 @@ impl Mission {
     }
 
     /// A NextActions call for this mission succeeded on `snapshot`.
-    pub(super) fn observe_snapshot(&self, snapshot: &Snapshot) {
+    pub fn observe_snapshot(&self, snapshot: &Snapshot) {
         let event = {
             let mut t = self.lock();
             if t.last.status != MissionStatus::Active {
@@ -395,7 +393,7 @@ impl SimState {
 
     fn restart(&mut self) -> Result<(), String> {
         self.sim = Simulator::new(&self.scenario, self.task).map_err(|e| e.to_string())?;
-        self.controller.reset(0, self.scenario.horizon);
+        self.controller.reset(0, self.scenario.horizon());
         Ok(())
     }
 }
@@ -411,15 +409,78 @@ fn check_id(id: &str) -> Result<(), ServiceError> {
     }
 }
 
-impl Planner {
-    pub(super) fn mission(&self, id: &str) -> Result<Arc<Mission>, ServiceError> {
+/// A mission spec's model name and index, and its simulated steps and tick rate.
+type CheckedSpec = (String, usize, Option<(u32, f64)>);
+
+/// A mission ready to be stored: checked, priced and, when simulated, its episode built.
+struct Prepared {
+    task: Task,
+    model: String,
+    snapshot: Arc<Snapshot>,
+    interest: usize,
+    sim: Option<(SimState, f64)>,
+}
+
+/// The missions: their store, the mission memory budget and their limits.
+#[derive(Debug)]
+pub struct MissionRegistry {
+    engine: Arc<Engine>,
+    missions: DashMap<String, Arc<Mission>>,
+    /// Held by every stored mission.
+    memory: Arc<MemoryBudget>,
+    limits: Limits,
+}
+
+impl MissionRegistry {
+    /// An empty registry on `engine`, with the mission limits of its `Limits`.
+    pub fn new(engine: Arc<Engine>) -> Self {
+        let limits = engine.limits().clone();
+        Self {
+            memory: MemoryBudget::new("max_mission_memory", limits.max_mission_memory),
+            missions: DashMap::new(),
+            engine,
+            limits,
+        }
+    }
+
+    /// Missions stored now.
+    pub fn len(&self) -> usize {
+        self.missions.len()
+    }
+
+    /// No mission is stored.
+    pub fn is_empty(&self) -> bool {
+        self.missions.is_empty()
+    }
+
+    fn mission(&self, id: &str) -> Result<Arc<Mission>, ServiceError> {
         self.missions
             .get(id)
             .map(|m| m.clone())
             .ok_or_else(|| ServiceError::NotFound(format!("no mission `{}`", quoted(id))))
     }
 
-    fn expire_missions(&self) {
+    /// The mission `id` as a NextActions call updates it: not a simulated one.
+    pub fn driven(&self, id: &str) -> Result<Arc<Mission>, ServiceError> {
+        let m = self.mission(id)?;
+        if m.simulated {
+            return Err(ServiceError::invalid(
+                "mission_id",
+                format!(
+                    "mission `{}` is simulated by the server; it takes no NextActions updates",
+                    quoted(id)
+                ),
+            ));
+        }
+        Ok(m)
+    }
+
+    /// The most interest waypoints one mission tracks.
+    pub fn max_interest(&self) -> usize {
+        self.limits.max_mission_interest
+    }
+
+    fn expire(&self) {
         let ttl = self.limits.mission_ttl;
         self.missions.retain(|_, m| {
             let keep = m.idle_for() < ttl;
@@ -432,113 +493,76 @@ impl Planner {
         });
     }
 
-    /// Creates a mission (and starts its simulation when asked); every field is checked first.
-    pub fn create_mission(self: &Arc<Self>, spec: MissionSpec) -> Result<MissionInfo, ServiceError> {
-        self.refuse_if_shutting_down()?;
+    /// Checks what needs no snapshot: id, controller, model and simulation settings. Returns the model
+    /// (for a GNN, its index) and the simulated steps and rate.
+    fn check_spec(&self, spec: &MissionSpec) -> Result<CheckedSpec, ServiceError> {
         if let Some(id) = &spec.id {
             check_id(id)?;
         }
-        let task = match spec.task.as_str() {
-            "" | "coverage" => Task::Coverage,
-            "exploration" => Task::exploration(),
-            other => {
-                return Err(ServiceError::invalid(
-                    "task",
-                    format!("unknown task `{other}` (coverage or exploration)"),
-                ));
-            }
-        };
-        let controller = if spec.controller.is_empty() { "gnn".to_string() } else { spec.controller.clone() };
-        if !MISSION_CONTROLLERS.contains(&controller.as_str()) {
+        if !MISSION_CONTROLLERS.contains(&spec.controller) {
+            let known: Vec<&str> = MISSION_CONTROLLERS.iter().map(|c| c.name()).collect();
             return Err(ServiceError::invalid(
                 "controller",
-                format!("unknown controller `{controller}` (one of {})", MISSION_CONTROLLERS.join(", ")),
+                format!("{} cannot run a mission (one of {})", spec.controller.name(), known.join(", ")),
             ));
         }
-        let model = if spec.model.is_empty() {
-            let task_default = crate::gnn::ShippedModel::default_for(task.name()).name;
-            // The server's default model answers when it serves this task; else the task's default.
-            let default = &self.models[self.default_model];
-            if default.task == task.name() { default.name.clone() } else { task_default.to_string() }
-        } else {
-            spec.model.clone()
+        let model = match &spec.model {
+            Some(model) => model.clone(),
+            None => self.engine.default_model_for(spec.task).to_string(),
         };
-        let model_index = self.model_index(Some(&model), None)?;
-        let sim_steps = match spec.simulate {
+        let index = self.engine.model_index(Some(&model), None)?;
+        let sim = match spec.simulate {
             None => None,
             Some(s) => {
-                if !(s.tick_hz.is_finite() && s.tick_hz >= 0.1 && s.tick_hz <= self.limits.max_tick_hz) {
+                let max_hz = self.limits.max_tick_hz;
+                if !(s.tick_hz.is_finite() && s.tick_hz >= 0.1 && s.tick_hz <= max_hz) {
                     return Err(ServiceError::invalid(
                         "simulate.tick_hz",
-                        format!("{} steps per second; must be 0.1 to {}", s.tick_hz, self.limits.max_tick_hz),
+                        format!("{} steps per second; must be 0.1 to {max_hz}", s.tick_hz),
                     ));
                 }
-                let steps = if s.horizon == 0 { DEFAULT_SIM_STEPS } else { s.horizon };
-                if steps > self.limits.max_sim_steps {
+                let steps = s.horizon.unwrap_or(DEFAULT_SIM_STEPS);
+                if steps == 0 || steps > self.limits.max_sim_steps {
                     return Err(ServiceError::invalid(
                         "simulate.horizon",
-                        format!("{steps} steps, the limit is {}", self.limits.max_sim_steps),
+                        format!("{steps} steps; must be 1 to {}", self.limits.max_sim_steps),
                     ));
                 }
                 Some((steps, s.tick_hz))
             }
         };
-        let snapshot = Arc::new(spec.snapshot.validate(&self.limits)?);
-        let mut on_robot = vec![false; snapshot.len()];
-        for &w in snapshot.robot_waypoints() {
-            on_robot[w as usize] = true;
-        }
-        let interest: Vec<u32> = (0..snapshot.len() as u32)
-            .filter(|&v| snapshot.is_interest(v) && !on_robot[v as usize])
-            .collect();
-        if interest.len() > self.limits.max_mission_interest {
-            return Err(ServiceError::invalid(
-                "snapshot.waypoints",
-                format!(
-                    "{} interest waypoints, over the max_mission_interest of {}",
-                    interest.len(),
-                    self.limits.max_mission_interest
-                ),
-            ));
-        }
-        let need = mission_bytes(&snapshot, interest.len(), sim_steps.is_some(), controller == "gnn");
-        let memory = self.mission_memory.try_reserve(need).map_err(|_| {
+        Ok((model, index, sim))
+    }
+
+    /// Creates a mission (and starts its simulation when asked); every field is checked first, the
+    /// snapshot and the simulation are built on the worker pool by `deadline`.
+    pub async fn create(&self, spec: MissionSpec, deadline: Instant) -> Result<MissionInfo, ServiceError> {
+        self.engine.refuse_if_shutting_down()?;
+        let (model, index, sim_steps) = self.check_spec(&spec)?;
+        let kernel = (spec.controller == ControllerKind::Gnn).then(|| self.engine.models().0[index].kernel());
+        let (limits, task, controller) = (self.limits.clone(), spec.task.task(), spec.controller);
+        let input = spec.snapshot;
+        let prepared = self
+            .engine
+            .run(deadline, move || prepare(input, &limits, task, controller, kernel, model, sim_steps))
+            .await??;
+        let simulated = prepared.sim.is_some();
+        let need = mission_bytes(
+            &prepared.snapshot,
+            prepared.interest,
+            simulated,
+            controller == ControllerKind::Gnn,
+        );
+        let memory = self.memory.try_reserve(need).map_err(|_| {
             ServiceError::ResourceExhausted(format!(
                 "this mission needs about {} MiB; the mission memory budget (max_mission_memory, {} MiB) has \
                  {} MiB left: delete missions or retry later",
                 mib(need),
-                mib(self.mission_memory.limit()),
-                mib(self.mission_memory.limit().saturating_sub(self.mission_memory.used()))
+                mib(self.memory.limit()),
+                mib(self.memory.limit().saturating_sub(self.memory.used()))
             ))
         })?;
-        let sim = match sim_steps {
-            None => None,
-            Some((steps, _)) => {
-                let scenario = Scenario::new(
-                    "mission".into(),
-                    "service".into(),
-                    snapshot.graph_arc().clone(),
-                    snapshot.robot_waypoints().to_vec(),
-                    interest,
-                    steps,
-                )
-                .map_err(|e| ServiceError::invalid("snapshot", e.to_string()))?;
-                let sim = Simulator::new(&scenario, task)
-                    .map_err(|e| ServiceError::invalid("snapshot", e.to_string()))?;
-                let mut ctrl: Box<dyn Controller> = match controller.as_str() {
-                    "greedy" => Box::new(Greedy::new(None)),
-                    "greedy-claim" => Box::new(Greedy::with_claims(None)),
-                    // A copy of the loaded weights: the simulation owns its controller and workspace.
-                    _ => Box::new(GnnController::new(
-                        format!("gnn({model})"),
-                        (*self.models[model_index].kernel).clone(),
-                    )),
-                };
-                ctrl.reset(0, steps);
-                Some(SimState { scenario, task, sim, controller: ctrl, initial: snapshot.clone() })
-            }
-        };
-        self.expire_missions();
+        self.expire();
         if self.missions.len() >= self.limits.max_missions {
             return Err(ServiceError::ResourceExhausted(format!(
                 "{} missions, the limit; delete one or wait {} s for idle ones to expire",
@@ -548,18 +572,18 @@ impl Planner {
         }
         let id = match &spec.id {
             Some(id) => id.clone(),
-            None => self.new_id("mission"),
+            None => self.engine.new_id("mission"),
         };
         let mission = Arc::new(Mission {
             id: id.clone(),
-            task,
+            task: prepared.task,
             controller,
-            model,
-            simulated: sim.is_some(),
-            repeat: spec.repeat && sim.is_some(),
-            tracker: Mutex::new(Tracker::new(&id, &snapshot, memory)),
+            model: prepared.model,
+            simulated,
+            repeat: spec.repeat && simulated,
+            tracker: Mutex::new(Tracker::new(&id, &prepared.snapshot, memory)),
             events: broadcast::channel(64).0,
-            stop: self.shutdown.child_token(),
+            stop: self.engine.shutdown_token().child_token(),
         });
         match self.missions.entry(id.clone()) {
             dashmap::Entry::Occupied(_) => {
@@ -569,14 +593,14 @@ impl Planner {
                 v.insert(mission.clone());
             }
         }
-        if let (Some(state), Some((_, tick_hz))) = (sim, sim_steps) {
-            tokio::spawn(simulate(self.clone(), mission.clone(), state, tick_hz, spec.repeat));
+        if let Some((state, tick_hz)) = prepared.sim {
+            tokio::spawn(simulate(self.engine.clone(), mission.clone(), state, tick_hz, spec.repeat));
         }
         Ok(mission.info())
     }
 
     /// The mission's state now.
-    pub fn get_mission(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+    pub fn get(&self, id: &str) -> Result<MissionInfo, ServiceError> {
         Ok(self.mission(id)?.info())
     }
 
@@ -584,7 +608,7 @@ impl Planner {
     /// at most `page_size` of them (0: [`DEFAULT_PAGE_SIZE`]; larger than `max_page_size`: that), after
     /// the mission `page_token` names (empty: from the first). Returns the page and the next page's
     /// token, empty after the last page.
-    pub fn list_missions(
+    pub fn list(
         &self,
         page_size: usize,
         page_token: &str,
@@ -600,7 +624,7 @@ impl Planner {
         };
         let size =
             if page_size == 0 { DEFAULT_PAGE_SIZE } else { page_size }.min(self.limits.max_page_size).max(1);
-        self.expire_missions();
+        self.expire();
         let mut ids: Vec<String> = self
             .missions
             .iter()
@@ -620,7 +644,7 @@ impl Planner {
     }
 
     /// Removes the mission, stops its simulation and ends its watchers' streams with a `deleted` event.
-    pub fn delete_mission(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+    pub fn delete(&self, id: &str) -> Result<MissionInfo, ServiceError> {
         let (_, mission) = self
             .missions
             .remove(id)
@@ -641,7 +665,7 @@ impl Planner {
     /// The mission's state now, then one event per step, until it completes, fails or is deleted, or
     /// the server shuts down.
     /// When the server shuts down, the last item is `Unavailable`, so clients know to reconnect elsewhere.
-    pub fn watch_mission(
+    pub fn watch(
         &self,
         id: &str,
     ) -> Result<mpsc::Receiver<Result<MissionEvent, ServiceError>>, ServiceError> {
@@ -649,7 +673,7 @@ impl Planner {
         // Subscribe before reading the state, so no step falls between the two.
         let mut events = mission.events.subscribe();
         let first = mission.lock().last.clone();
-        let shutdown = self.shutdown.clone();
+        let shutdown = self.engine.shutdown_token();
         let (tx, rx) = mpsc::channel(16);
         tokio::spawn(async move {
             let mut last_step = first.step;
@@ -691,9 +715,67 @@ impl Planner {
     }
 }
 
-/// Steps a simulated mission at `tick_hz` on the worker pool until it completes, is deleted or the server
-/// shuts down; with `repeat`, starts over a few seconds after each episode.
-async fn simulate(planner: Arc<Planner>, mission: Arc<Mission>, state: SimState, tick_hz: f64, repeat: bool) {
+/// Checks and builds a mission's snapshot and, for a simulated one, its episode: on a pool thread.
+fn prepare(
+    input: SnapshotInput,
+    limits: &Limits,
+    task: Task,
+    controller: ControllerKind,
+    kernel: Option<crate::gnn::Kernel>,
+    model: String,
+    sim_steps: Option<(u32, f64)>,
+) -> Result<Prepared, ServiceError> {
+    let snapshot = Arc::new(input.validate(limits)?);
+    let mut on_robot = vec![false; snapshot.len()];
+    for &w in snapshot.robot_waypoints() {
+        on_robot[w as usize] = true;
+    }
+    let interest: Vec<u32> =
+        (0..snapshot.len() as u32).filter(|&v| snapshot.is_interest(v) && !on_robot[v as usize]).collect();
+    if interest.len() > limits.max_mission_interest {
+        return Err(ServiceError::invalid(
+            "snapshot.waypoints",
+            format!(
+                "{} interest waypoints, over the max_mission_interest of {}",
+                interest.len(),
+                limits.max_mission_interest
+            ),
+        ));
+    }
+    let count = interest.len();
+    let sim = match sim_steps {
+        None => None,
+        Some((steps, tick_hz)) => {
+            let scenario = Scenario::new(
+                "mission".into(),
+                "service".into(),
+                snapshot.graph_arc().clone(),
+                snapshot.robot_waypoints().to_vec(),
+                interest,
+                steps,
+            )
+            .map_err(|e| ServiceError::invalid("snapshot", e.to_string()))?;
+            let sim = Simulator::new(&scenario, task)
+                .map_err(|e| ServiceError::invalid("snapshot", e.to_string()))?;
+            // The simulation owns its controller, its copy of the weights and its workspace.
+            let spec = ControllerSpec {
+                kind: controller,
+                model: Some(model.clone()),
+                kernel,
+                task,
+                ..Default::default()
+            };
+            let mut ctrl = build_controller(&spec).map_err(ServiceError::Internal)?;
+            ctrl.reset(0, steps);
+            Some((SimState { scenario, task, sim, controller: ctrl, initial: snapshot.clone() }, tick_hz))
+        }
+    };
+    Ok(Prepared { task, model, snapshot, interest: count, sim })
+}
+
+/// Steps a simulated mission at `tick_hz` on the simulation pool until it completes, is deleted or the
+/// server shuts down; with `repeat`, starts over a few seconds after each episode.
+async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, tick_hz: f64, repeat: bool) {
     let state = Arc::new(Mutex::new(state));
     let mut ticks = tokio::time::interval(Duration::from_secs_f64(1.0 / tick_hz));
     ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -702,22 +784,23 @@ async fn simulate(planner: Arc<Planner>, mission: Arc<Mission>, state: SimState,
             _ = ticks.tick() => {}
             () = mission.stop.cancelled() => return,
         }
-        let (tx, rx) = oneshot::channel();
         let st = state.clone();
-        planner.sim_pool.spawn(move || {
-            let mut s = st.lock().unwrap_or_else(PoisonError::into_inner);
-            let _ = tx.send(s.step());
-        });
-        planner.metrics.observe_sim_step();
-        let outcome = match rx.await {
-            Ok(o) => o,
-            Err(_) => Err("a worker stopped".to_string()),
-        };
+        let outcome = engine
+            .run_sim(move || st.lock().unwrap_or_else(PoisonError::into_inner).step())
+            .await
+            .unwrap_or_else(|e| Err(e.to_string()));
+        engine.metrics().observe_sim_step();
         if mission.stop.is_cancelled() {
             return;
         }
         let event = match outcome {
-            Ok((robots, out_of_steps)) => mission.lock().step(robots, None, out_of_steps),
+            Ok((robots, out_of_steps)) => {
+                let m = mission.clone();
+                match engine.run_sim(move || m.lock().step(robots, None, out_of_steps)).await {
+                    Ok(event) => event,
+                    Err(_) => return,
+                }
+            }
             Err(reason) => {
                 tracing::warn!(mission = %mission.id, %reason, "simulated mission failed");
                 let mut t = mission.lock();
@@ -735,16 +818,24 @@ async fn simulate(planner: Arc<Planner>, mission: Arc<Mission>, state: SimState,
                     () = mission.stop.cancelled() => return,
                 }
                 let st = state.clone();
-                let (tx, rx) = oneshot::channel();
-                planner.sim_pool.spawn(move || {
-                    let mut s = st.lock().unwrap_or_else(PoisonError::into_inner);
-                    let _ = tx.send(s.restart().map(|()| s.initial.clone()));
-                });
-                let Ok(Ok(initial)) = rx.await else { return };
-                let first = {
-                    let mut t = mission.lock();
-                    t.restart(&initial);
-                    t.last.clone()
+                let restarted = engine
+                    .run_sim(move || {
+                        let mut s = st.lock().unwrap_or_else(PoisonError::into_inner);
+                        s.restart().map(|()| s.initial.clone())
+                    })
+                    .await;
+                let Ok(Ok(initial)) = restarted else { return };
+                // The tracker's restart walks the whole snapshot: simulation work, on its pool.
+                let m = mission.clone();
+                let Ok(first) = engine
+                    .run_sim(move || {
+                        let mut t = m.lock();
+                        t.restart(&initial);
+                        t.last.clone()
+                    })
+                    .await
+                else {
+                    return;
                 };
                 mission.publish(first);
             }
@@ -771,10 +862,10 @@ pub fn demo_spec(tick_hz: f64) -> Result<MissionSpec, ServiceError> {
     Ok(MissionSpec {
         id: Some("demo".into()),
         snapshot,
-        task: "coverage".into(),
-        controller: "gnn".into(),
-        model: String::new(),
-        simulate: Some(SimulateSpec { tick_hz, horizon: options.horizon }),
+        task: TaskKind::Coverage,
+        controller: ControllerKind::Gnn,
+        model: None,
+        simulate: Some(SimulateSpec { tick_hz, horizon: Some(options.horizon) }),
         repeat: true,
     })
 }

@@ -3,41 +3,43 @@
 
 pub mod api;
 pub mod budget;
-pub mod config;
 mod conn;
+pub mod engine;
+pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod jobs;
 mod json;
+pub mod limits;
+pub mod messages;
 pub mod metrics;
 pub mod missions;
+pub mod openapi;
+pub mod settings;
 mod wire;
 
 use std::future::Future;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use axum::extract::{MatchedPath, Request, State};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use tokio::net::TcpListener;
 
-pub use api::{Limits, Planner, ServiceError, SnapshotInput};
-pub use conn::ConnectionLimits;
-use grpc::pb::planner_server::PlannerServer;
-use grpc::{GrpcPlanner, pb};
+pub use api::Planner;
+pub use conn::{ConnectionLimits, SHUTDOWN_GRACE};
+pub use engine::SnapshotInput;
+pub use error::ServiceError;
+use grpc::GrpcPlanner;
+pub use limits::Limits;
+use messages::pb;
+use messages::pb::planner_server::PlannerServer;
+use wire::is_grpc;
 
 /// Paths that never need a token: liveness and readiness probes, and gRPC health.
 fn is_health(path: &str) -> bool {
     path == "/healthz" || path == "/readyz" || path.starts_with("/grpc.health.v1.Health/")
-}
-
-fn is_grpc(request: &Request) -> bool {
-    request
-        .headers()
-        .get(axum::http::header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("application/grpc"))
 }
 
 /// Compares in time independent of where the first difference is, so the token cannot be guessed byte
@@ -100,7 +102,7 @@ fn operation_of(request: &Request, grpc: bool) -> String {
         axum::http::Method::GET | axum::http::Method::POST | axum::http::Method::DELETE
     );
     match request.extensions().get::<MatchedPath>() {
-        Some(path) if known_method && http::ROUTES.iter().any(|(_, p, _)| *p == path.as_str()) => {
+        Some(path) if known_method && http::routes().iter().any(|r| r.path == path.as_str()) => {
             format!("{} {}", request.method(), path.as_str())
         }
         _ => "unknown".into(),
@@ -158,7 +160,7 @@ async fn not_found(request: Request) -> Response {
     if is_grpc(&request) {
         return tonic::Status::unimplemented("no such gRPC method").into_http::<axum::body::Body>();
     }
-    let message = format!("no route {}", api::bounded(request.uri().path(), 128));
+    let message = format!("no route {}", error::bounded(request.uri().path(), 128));
     http::error_response(axum::http::StatusCode::NOT_FOUND, "NOT_FOUND", None, &message)
 }
 
@@ -204,9 +206,6 @@ pub async fn router(planner: Arc<Planner>, auth_token: Option<String>) -> Result
         .layer(middleware::from_fn_with_state(guard.clone(), record))
         .layer(middleware::from_fn_with_state(guard, authenticate)))
 }
-
-/// How long shutdown may take in all: after it, open streams and connections are dropped.
-pub const SHUTDOWN_GRACE: Duration = Duration::from_millis(4500);
 
 /// Serves `planner` on `listener` with the default [`ConnectionLimits`] until `shutdown` completes; see
 /// [`serve_with`].

@@ -15,7 +15,18 @@ use prost::Message;
 use tonic::Status;
 use tonic::codec::{BufferSettings, Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 
-use super::api::{Limits, Planner, ServiceError};
+use super::api::Planner;
+use super::error::ServiceError;
+use super::limits::Limits;
+
+/// A gRPC request, by its content type.
+pub(super) fn is_grpc(request: &Request) -> bool {
+    request
+        .headers()
+        .get(axum::http::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/grpc"))
+}
 
 /// Protobuf bytes of one waypoint at most (tag and length, a 10-byte varint id, two doubles, two bools),
 /// one edge or one robot (tag and length, two 10-byte varints): the decode limit follows from the counts.
@@ -143,7 +154,7 @@ pub(super) fn check_request(
 /// Reads a unary request's body (at most one frame of [`max_message_bytes`]) and checks it before tonic
 /// decodes it. Streams and other services pass through unchanged.
 pub(super) async fn precheck(State(planner): State<Arc<Planner>>, request: Request, next: Next) -> Response {
-    let Some(field) = snapshot_field(request.uri().path()).filter(|_| super::is_grpc(&request)) else {
+    let Some(field) = snapshot_field(request.uri().path()).filter(|_| is_grpc(&request)) else {
         return next.run(request).await;
     };
     let limits = planner.limits();
@@ -247,7 +258,7 @@ impl<U: Message + Default> Decoder for CheckedDecoder<U> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::service::grpc::pb;
+    use crate::service::messages::pb;
 
     #[test]
     fn counts_come_from_the_raw_bytes_and_malformed_bytes_are_refused() {
@@ -257,8 +268,11 @@ mod tests {
             edges: vec![pb::Edge { a: 0, b: 1 }],
             robots: vec![pb::Robot { id: 7, waypoint: 0 }],
         };
-        let ok =
-            pb::NextActionsRequest { snapshot: Some(snapshot(3)), model: "m".into(), ..Default::default() };
+        let ok = pb::NextActionsRequest {
+            snapshot: Some(snapshot(3)),
+            model: Some("m".into()),
+            ..Default::default()
+        };
         check_request(&ok.encode_to_vec(), 1, &limits).unwrap();
         let over = pb::NextActionsRequest { snapshot: Some(snapshot(4)), ..Default::default() };
         let e = check_request(&over.encode_to_vec(), 1, &limits).unwrap_err();
@@ -266,8 +280,11 @@ mod tests {
             matches!(&e, ServiceError::InvalidArgument { field, .. } if field == "snapshot.waypoints"),
             "{e}"
         );
-        let mission =
-            pb::CreateMissionRequest { id: "x".into(), snapshot: Some(snapshot(4)), ..Default::default() };
+        let mission = pb::CreateMissionRequest {
+            id: Some("x".into()),
+            snapshot: Some(snapshot(4)),
+            ..Default::default()
+        };
         assert!(check_request(&mission.encode_to_vec(), 2, &limits).is_err());
         let mut cut = ok.encode_to_vec();
         cut.truncate(cut.len() - 1);

@@ -5,7 +5,6 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Context;
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
@@ -155,16 +154,240 @@ pub struct TrainState {
     pub phase_start: usize,
 }
 
+/// Why training failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The options or the data cannot be trained on.
+    #[error("{0}")]
+    Invalid(String),
+    /// A file of the run could not be read or written.
+    #[error("{file}: {reason}")]
+    Io {
+        /// The file.
+        file: String,
+        /// What failed.
+        reason: String,
+    },
+    /// The model failed (weights, candle).
+    #[error(transparent)]
+    Gnn(#[from] crate::gnn::GnnError),
+    /// candle failed.
+    #[error("model error: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// A demonstration file is malformed.
+    #[error(transparent)]
+    Data(#[from] crate::core::CoreError),
+    /// The validation rollouts failed.
+    #[error("validation: {0}")]
+    Eval(#[from] crate::eval::EvalError),
+}
+
+/// Training's result alias.
+pub type Result<T> = std::result::Result<T, TrainError>;
+
+fn io_error(path: &Path, e: impl std::fmt::Display) -> TrainError {
+    TrainError::Io { file: path.display().to_string(), reason: e.to_string() }
+}
+
+fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| io_error(path, e))
+}
+
 /// Reads the training state of the run under `out`.
-pub fn read_train_state(out: &Path) -> anyhow::Result<TrainState> {
+pub fn read_train_state(out: &Path) -> Result<TrainState> {
     let path = checkpoint_dir(out).join("state.json");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not a training state", path.display()))
+    serde_json::from_str(&read_text(&path)?)
+        .map_err(|e| io_error(&path, format!("not a training state: {e}")))
 }
 
 /// Where training writes: `checkpoint/` (latest, for resuming) and `best/` (a model directory).
 pub fn checkpoint_dir(out: &Path) -> PathBuf {
     out.join("checkpoint")
+}
+
+/// The episodes split into training and validation, and their samples.
+struct Split<'a> {
+    train: Vec<&'a Demonstration>,
+    train_samples: Vec<Sample>,
+    val_samples: Vec<Sample>,
+    val_scenarios: Vec<crate::core::Scenario>,
+    task: crate::core::Task,
+}
+
+/// Splits `demos` by episode, deterministically from the seed, and rebuilds their samples.
+fn split<'a>(demos: &'a [Demonstration], options: &TrainOptions) -> Result<Split<'a>> {
+    let mut order: Vec<usize> = (0..demos.len()).collect();
+    order.shuffle(&mut seeded(derive_seed(options.seed, 1)));
+    let n_val =
+        ((demos.len() as f64 * options.val_fraction).round() as usize).clamp(1, demos.len().max(2) - 1);
+    let (val_idx, train_idx) = order.split_at(n_val.min(demos.len() - 1));
+    let samples = |idx: &[usize]| -> Result<Vec<Sample>> {
+        let mut out = Vec::new();
+        for &i in idx {
+            out.extend(samples_of(&demos[i]).map_err(|e| TrainError::Invalid(format!("episode {i}: {e}")))?);
+        }
+        Ok(out)
+    };
+    let split = Split {
+        train: demos_of(demos, train_idx),
+        train_samples: samples(train_idx)?,
+        val_samples: samples(val_idx)?,
+        val_scenarios: val_idx.iter().map(|&i| demos[i].scenario.clone()).collect(),
+        task: demos[val_idx[0]].task,
+    };
+    if split.train_samples.is_empty() {
+        return Err(TrainError::Invalid("the training split holds no samples".into()));
+    }
+    Ok(split)
+}
+
+/// The run's weights and state on disk: `checkpoint/state.json` and `checkpoint/model.safetensors`.
+struct Checkpoint {
+    dir: PathBuf,
+    state_path: PathBuf,
+}
+
+impl Checkpoint {
+    fn of(out: &Path) -> Self {
+        let dir = checkpoint_dir(out);
+        Self { state_path: dir.join("state.json"), dir }
+    }
+
+    /// The state to go on from: the checkpoint's (its weights loaded into `varmap`) or a fresh one.
+    fn load_or_start(&self, options: &TrainOptions, varmap: &VarMap) -> Result<TrainState> {
+        if !self.state_path.exists() {
+            return Ok(TrainState {
+                options: options.clone(),
+                epochs_done: 0,
+                steps: 0,
+                best_val_reward: f64::NEG_INFINITY,
+                history: Vec::new(),
+                seconds: 0.0,
+                phase_start: 0,
+            });
+        }
+        let state: TrainState = serde_json::from_str(&read_text(&self.state_path)?)
+            .map_err(|e| io_error(&self.state_path, format!("not a training state: {e}")))?;
+        if state.options.config != options.config {
+            return Err(TrainError::Invalid(format!(
+                "{} was written for another model config; use a fresh --out directory",
+                self.state_path.display()
+            )));
+        }
+        let weights = self.dir.join("model.safetensors");
+        varmap
+            .clone()
+            .load(&weights)
+            .map_err(|e| io_error(&weights, format!("loading the checkpoint: {e}")))?;
+        // A resume may add epochs or DAgger rounds; the state (and the manifest made from it) records what
+        // the run as a whole was asked for, not its first leg.
+        Ok(TrainState { options: options.clone(), ..state })
+    }
+
+    fn save(&self, varmap: &VarMap, state: &TrainState) -> Result<()> {
+        std::fs::create_dir_all(&self.dir).map_err(|e| io_error(&self.dir, e))?;
+        let weights = self.dir.join("model.safetensors");
+        varmap.save(&weights).map_err(|e| io_error(&weights, e))?;
+        let json = serde_json::to_string_pretty(state).map_err(|e| io_error(&self.state_path, e))?;
+        std::fs::write(&self.state_path, json).map_err(|e| io_error(&self.state_path, e))
+    }
+}
+
+/// The samples of the DAgger rounds that started before a resume, from their files.
+fn resumed_dagger_samples(out: &Path, options: &TrainOptions, epochs_done: usize) -> Result<Vec<Sample>> {
+    let mut samples = Vec::new();
+    for round in 1..=options.dagger_rounds {
+        let start = options.epochs + (round - 1) * options.dagger_epochs.max(1);
+        if start < epochs_done {
+            let path = dagger_path(out, round);
+            for demo in parse_demonstrations(&read_text(&path)?, &path.display().to_string())? {
+                samples.extend(
+                    samples_of(&demo).map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?,
+                );
+            }
+        }
+    }
+    Ok(samples)
+}
+
+/// One DAgger round before an epoch: rolls the current weights out, has the expert label the states,
+/// writes the rollouts to their file and returns their samples and the policy's mean reward.
+fn dagger_step(
+    out: &Path,
+    split: &Split<'_>,
+    options: &TrainOptions,
+    round: usize,
+    varmap: &VarMap,
+) -> Result<(Vec<Sample>, usize, f64)> {
+    let kernel = Kernel::from_tensors(&options.config, &current_tensors(varmap)?)?;
+    let rollouts = dagger_round(&split.train, options, round, kernel)?;
+    let path = dagger_path(out, round);
+    let lines: String = rollouts.iter().map(|d| demonstration_to_json_line(d) + "\n").collect();
+    std::fs::write(&path, lines).map_err(|e| io_error(&path, e))?;
+    let mean = rollouts.iter().map(|d| f64::from(d.reward)).sum::<f64>() / rollouts.len().max(1) as f64;
+    let mut samples = Vec::new();
+    for demo in &rollouts {
+        samples
+            .extend(samples_of(demo).map_err(|e| TrainError::Invalid(format!("DAgger round {round}: {e}")))?);
+    }
+    Ok((samples, rollouts.len(), mean))
+}
+
+/// The weights, the candle model over them and the optimiser.
+struct Learner {
+    varmap: VarMap,
+    policy: GnnPolicy,
+    optimizer: AdamW,
+}
+
+/// One epoch of updates over `samples` in a seeded order; returns the mean batch loss.
+fn epoch_step(
+    learner: &mut Learner,
+    samples: &[Sample],
+    options: &TrainOptions,
+    epoch: usize,
+    state: &mut TrainState,
+    observer: &mut dyn TrainObserver,
+) -> Result<f64> {
+    let base_lr = if epoch >= options.epochs { options.lr * DAGGER_LR_SCALE } else { options.lr };
+    let mut batch_order: Vec<usize> = (0..samples.len()).collect();
+    batch_order.shuffle(&mut seeded(derive_seed(options.seed, 100 + epoch as u64)));
+    let mut loss_sum = 0.0;
+    let batches: Vec<&[usize]> = batch_order.chunks(options.batch).collect();
+    for (b, chunk) in batches.iter().enumerate() {
+        let since = (state.steps - state.phase_start) as f64;
+        let lr = base_lr * options.decay.powf(since / options.decay_steps.max(1) as f64);
+        learner.optimizer.set_learning_rate(lr);
+        let batch: Vec<&Sample> = chunk.iter().map(|&i| &samples[i]).collect();
+        let value = if options.autograd {
+            let loss = batch_loss(&learner.policy, &batch, &Device::Cpu)?;
+            learner.optimizer.backward_step(&loss)?;
+            f64::from(loss.to_scalar::<f32>()?)
+        } else {
+            training_step(&options.config, &learner.varmap, &batch, &mut learner.optimizer)?
+        };
+        loss_sum += value;
+        state.steps += 1;
+        observer.batch(b + 1, batches.len(), value);
+    }
+    Ok(loss_sum / batches.len().max(1) as f64)
+}
+
+/// The validation loss and the validation reward in the simulator, of the current weights.
+fn validation_step(varmap: &VarMap, split: &Split<'_>, options: &TrainOptions) -> Result<(f64, f64)> {
+    let kernel = Kernel::from_tensors(&options.config, &current_tensors(varmap)?)?;
+    let val_batches: Vec<Vec<(&ObsGraph, &[u32])>> = split
+        .val_samples
+        .chunks(options.batch)
+        .map(|c| c.iter().map(|s| (&s.graph, s.labels.as_slice())).collect())
+        .collect();
+    let mut val_loss = 0.0;
+    for chunk in &val_batches {
+        val_loss += f64::from(grad::batch_loss(&kernel, chunk)?);
+    }
+    let mut controller = GnnController::new("validation".into(), kernel);
+    let reward = evaluate(&split.val_scenarios, split.task, &mut controller, options.seed, |_, _| {})?.mean;
+    Ok((val_loss / val_batches.len().max(1) as f64, reward))
 }
 
 /// Trains on `demos`, writing under `out`; resumes from `out/checkpoint` when it exists. DAgger rounds
@@ -175,141 +398,49 @@ pub fn train(
     options: &TrainOptions,
     out: &Path,
     observer: &mut dyn TrainObserver,
-) -> anyhow::Result<Vec<EpochReport>> {
-    options.config.validate().map_err(anyhow::Error::msg)?;
-    anyhow::ensure!(options.batch > 0, "batch must be at least 1");
-    anyhow::ensure!(!demos.is_empty(), "no demonstrations to train on");
-    let dev = Device::Cpu;
-
-    // Split by episode, deterministically.
-    let mut order: Vec<usize> = (0..demos.len()).collect();
-    order.shuffle(&mut seeded(derive_seed(options.seed, 1)));
-    let n_val =
-        ((demos.len() as f64 * options.val_fraction).round() as usize).clamp(1, demos.len().max(2) - 1);
-    let (val_idx, train_idx) = order.split_at(n_val.min(demos.len() - 1));
-    let mut train_samples = Vec::new();
-    for &i in train_idx {
-        train_samples.extend(samples_of(&demos[i]).map_err(|e| anyhow::anyhow!("episode {i}: {e}"))?);
+) -> Result<Vec<EpochReport>> {
+    options.config.validate().map_err(TrainError::Invalid)?;
+    if options.batch == 0 {
+        return Err(TrainError::Invalid("batch must be at least 1".into()));
     }
-    let mut val_samples = Vec::new();
-    for &i in val_idx {
-        val_samples.extend(samples_of(&demos[i]).map_err(|e| anyhow::anyhow!("episode {i}: {e}"))?);
+    if demos.is_empty() {
+        return Err(TrainError::Invalid("no demonstrations to train on".into()));
     }
-    anyhow::ensure!(!train_samples.is_empty(), "the training split holds no samples");
-    let val_scenarios: Vec<_> = val_idx.iter().map(|&i| demos[i].scenario.clone()).collect();
-    let task = demos[val_idx[0]].task;
-
-    // Weights: fresh from the seed, or the checkpoint.
+    let mut split = split(demos, options)?;
+    let mut train_samples = std::mem::take(&mut split.train_samples);
+    // Weights: fresh from the seed, or the checkpoint's.
     let varmap = VarMap::new();
     {
-        let mut data = varmap.data().lock().map_err(|_| anyhow::anyhow!("weight store poisoned"))?;
+        let mut data =
+            varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
         for (name, tensor) in random_tensors(&options.config, options.seed)? {
             data.insert(name, Var::from_tensor(&tensor)?);
         }
     }
-    let ckpt = checkpoint_dir(out);
-    let state_path = ckpt.join("state.json");
-    let mut state = if state_path.exists() {
-        let text = std::fs::read_to_string(&state_path)
-            .with_context(|| format!("cannot read {}", state_path.display()))?;
-        let state: TrainState = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not a training state", state_path.display()))?;
-        anyhow::ensure!(
-            state.options.config == options.config,
-            "{} was written for another model config; use a fresh --out directory",
-            state_path.display()
-        );
-        let mut varmap_mut = varmap.clone();
-        varmap_mut.load(ckpt.join("model.safetensors")).context("loading the checkpoint weights")?;
-        // A resume may add epochs or DAgger rounds; the state (and the manifest made from it) records what
-        // the run as a whole was asked for, not its first leg.
-        TrainState { options: options.clone(), ..state }
-    } else {
-        TrainState {
-            options: options.clone(),
-            epochs_done: 0,
-            steps: 0,
-            best_val_reward: f64::NEG_INFINITY,
-            history: Vec::new(),
-            seconds: 0.0,
-            phase_start: 0,
-        }
-    };
-    // DAgger rounds already started (before a resume) contribute their samples again.
-    for round in 1..=options.dagger_rounds {
-        let start = options.epochs + (round - 1) * options.dagger_epochs.max(1);
-        if start < state.epochs_done {
-            let path = dagger_path(out, round);
-            let text =
-                std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-            for demo in parse_demonstrations(&text, &path.display().to_string())? {
-                train_samples
-                    .extend(samples_of(&demo).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?);
-            }
-        }
-    }
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+    let checkpoint = Checkpoint::of(out);
+    let mut state = checkpoint.load_or_start(options, &varmap)?;
+    train_samples.extend(resumed_dagger_samples(out, options, state.epochs_done)?);
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let policy = GnnPolicy::new(&options.config, vb)?;
     let params = ParamsAdamW { lr: options.lr, weight_decay: 0.0, eps: 1e-8, ..ParamsAdamW::default() };
-    let mut optimizer = AdamW::new(varmap.all_vars(), params)?;
+    let optimizer = AdamW::new(varmap.all_vars(), params)?;
+    let mut learner = Learner { varmap, policy, optimizer };
 
     for epoch in state.epochs_done..options.total_epochs() {
         let started = Instant::now();
-        let mut base_lr = options.lr;
-        if epoch >= options.epochs {
-            base_lr *= DAGGER_LR_SCALE;
-        }
         if let Some(round) = options.round_starting_at(epoch) {
-            let kernel = Kernel::from_tensors(&options.config, &current_tensors(&varmap)?)?;
-            let rollouts = dagger_round(&demos_of(demos, train_idx), options, round, kernel)?;
-            let path = dagger_path(out, round);
-            let lines: String = rollouts.iter().map(|d| demonstration_to_json_line(d) + "\n").collect();
-            std::fs::write(&path, lines).with_context(|| format!("cannot write {}", path.display()))?;
-            let mean =
-                rollouts.iter().map(|d| f64::from(d.reward)).sum::<f64>() / rollouts.len().max(1) as f64;
-            for demo in &rollouts {
-                train_samples
-                    .extend(samples_of(demo).map_err(|e| anyhow::anyhow!("DAgger round {round}: {e}"))?);
-            }
+            let (samples, episodes, mean) = dagger_step(out, &split, options, round, &learner.varmap)?;
+            train_samples.extend(samples);
             state.phase_start = state.steps;
-            observer.dagger(round, rollouts.len(), mean);
+            observer.dagger(round, episodes, mean);
         }
-        let mut batch_order: Vec<usize> = (0..train_samples.len()).collect();
-        batch_order.shuffle(&mut seeded(derive_seed(options.seed, 100 + epoch as u64)));
-        let mut loss_sum = 0.0;
-        let batches: Vec<&[usize]> = batch_order.chunks(options.batch).collect();
-        for (b, chunk) in batches.iter().enumerate() {
-            let since = (state.steps - state.phase_start) as f64;
-            let lr = base_lr * options.decay.powf(since / options.decay_steps.max(1) as f64);
-            optimizer.set_learning_rate(lr);
-            let samples: Vec<&Sample> = chunk.iter().map(|&i| &train_samples[i]).collect();
-            let value = if options.autograd {
-                let loss = batch_loss(&policy, &samples, &dev)?;
-                optimizer.backward_step(&loss)?;
-                f64::from(loss.to_scalar::<f32>()?)
-            } else {
-                training_step(&options.config, &varmap, &samples, &mut optimizer)?
-            };
-            loss_sum += value;
-            state.steps += 1;
-            observer.batch(b + 1, batches.len(), value);
-        }
-        let kernel = Kernel::from_tensors(&options.config, &current_tensors(&varmap)?)?;
-        let mut val_loss = 0.0;
-        let val_batches: Vec<Vec<(&ObsGraph, &[u32])>> = val_samples
-            .chunks(options.batch)
-            .map(|c| c.iter().map(|s| (&s.graph, s.labels.as_slice())).collect())
-            .collect();
-        for chunk in &val_batches {
-            val_loss += f64::from(grad::batch_loss(&kernel, chunk)?);
-        }
-        let mut controller = GnnController::new("validation".into(), kernel);
-        let val_reward = evaluate(&val_scenarios, task, &mut controller, options.seed, |_, _| {})?.mean;
+        let train_loss = epoch_step(&mut learner, &train_samples, options, epoch, &mut state, observer)?;
+        let (val_loss, val_reward) = validation_step(&learner.varmap, &split, options)?;
         state.seconds += started.elapsed().as_secs_f64();
         let epoch_report = EpochReport {
             epoch: epoch + 1,
-            train_loss: loss_sum / batches.len().max(1) as f64,
-            val_loss: val_loss / val_batches.len().max(1) as f64,
+            train_loss,
+            val_loss,
             val_reward,
             seconds: started.elapsed().as_secs_f64(),
             steps: state.steps,
@@ -317,14 +448,11 @@ pub fn train(
         let improved = val_reward > state.best_val_reward;
         if improved {
             state.best_val_reward = val_reward;
-            save_model_dir(&out.join("best"), &options.config, &current_tensors(&varmap)?)?;
+            save_model_dir(&out.join("best"), &options.config, &current_tensors(&learner.varmap)?)?;
         }
         state.epochs_done = epoch + 1;
         state.history.push(epoch_report.clone());
-        std::fs::create_dir_all(&ckpt).with_context(|| format!("cannot create {}", ckpt.display()))?;
-        varmap.save(ckpt.join("model.safetensors")).context("writing the checkpoint")?;
-        std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)
-            .with_context(|| format!("cannot write {}", state_path.display()))?;
+        checkpoint.save(&learner.varmap, &state)?;
         observer.epoch(&epoch_report, improved);
     }
     Ok(state.history)
@@ -346,7 +474,7 @@ fn dagger_round(
     options: &TrainOptions,
     round: usize,
     kernel: Kernel,
-) -> anyhow::Result<Vec<Demonstration>> {
+) -> Result<Vec<Demonstration>> {
     let mut order: Vec<usize> = (0..train_demos.len()).collect();
     order.shuffle(&mut seeded(derive_seed(options.seed, 10_000 + round as u64)));
     if options.dagger_episodes > 0 {
@@ -364,8 +492,14 @@ fn dagger_round(
                 SolverOptions { seed, threads: 1, ..SolverOptions::default() },
             );
             let mut driver = policy.clone();
-            record_episode(&demo.scenario, demo.task, &mut expert, view, Some(&mut driver), seed)
-                .map_err(|e| anyhow::anyhow!("DAgger round {round}, episode {}: {e}", demo.scenario.name))
+            record_episode(&demo.scenario, demo.task, &mut expert, view, Some(&mut driver), seed).map_err(
+                |e| {
+                    TrainError::Invalid(format!(
+                        "DAgger round {round}, episode {}: {e}",
+                        demo.scenario.name()
+                    ))
+                },
+            )
         })
         .collect()
 }
@@ -376,8 +510,8 @@ pub fn training_step(
     varmap: &VarMap,
     samples: &[&Sample],
     optimizer: &mut AdamW,
-) -> anyhow::Result<f64> {
-    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("weight store poisoned"))?;
+) -> Result<f64> {
+    let data = varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
     let mut params = FlatParams::new();
     for (name, var) in data.iter() {
         params.insert(name.clone(), var.as_tensor().flatten_all()?.to_vec1::<f32>()?);
@@ -386,7 +520,7 @@ pub fn training_step(
     let (loss, grads) = grad::loss_and_grads(cfg, &params, &batch)?;
     let mut store = GradStore::default();
     for (name, var) in data.iter() {
-        let g = grads.get(name).ok_or_else(|| anyhow::anyhow!("no gradient for {name}"))?;
+        let g = grads.get(name).ok_or_else(|| TrainError::Invalid(format!("no gradient for {name}")))?;
         store.insert(var.as_tensor(), Tensor::from_vec(g.clone(), var.shape(), var.device())?);
     }
     drop(data);
@@ -394,8 +528,8 @@ pub fn training_step(
     Ok(f64::from(loss))
 }
 
-fn current_tensors(varmap: &VarMap) -> anyhow::Result<std::collections::HashMap<String, Tensor>> {
-    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("weight store poisoned"))?;
+fn current_tensors(varmap: &VarMap) -> Result<std::collections::HashMap<String, Tensor>> {
+    let data = varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
     Ok(data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect())
 }
 

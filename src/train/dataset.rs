@@ -67,9 +67,9 @@ pub fn record_episode(
         }
         _ => None,
     };
-    expert.reset(seed, scenario.horizon);
+    expert.reset(seed, scenario.horizon());
     if let Some(d) = driver.as_deref_mut() {
-        d.reset(seed, scenario.horizon);
+        d.reset(seed, scenario.horizon());
     }
     let (mut targets, mut executed) = (Vec::new(), Vec::new());
     while !sim.done() {
@@ -131,10 +131,14 @@ pub fn parse_demonstrations(text: &str, file: &str) -> Result<Vec<Demonstration>
         let scenario = parse_scenarios(&raw.scenario.to_string(), file)
             .map_err(|e| CoreError::format(file, location.clone(), format!("scenario: {e}")))?
             .remove(0);
-        let task = match raw.task.as_str() {
-            "coverage" => Task::Coverage,
-            "exploration" => Task::Exploration { sensing_radius: raw.sensing_radius },
-            other => return Err(CoreError::format(file, location, format!("unknown task `{other}`"))),
+        let task = match crate::core::TaskKind::parse(&raw.task) {
+            Some(crate::core::TaskKind::Coverage) => Task::Coverage,
+            Some(crate::core::TaskKind::Exploration) => {
+                Task::Exploration { sensing_radius: raw.sensing_radius }
+            }
+            None => {
+                return Err(CoreError::format(file, location, format!("unknown task `{}`", raw.task)));
+            }
         };
         if let Some(executed) = &raw.executed
             && executed.len() != raw.targets.len()

@@ -5,9 +5,10 @@ use serde::Deserialize;
 use super::grid::{GridFrame, OccupancyGrid};
 use crate::core::error::{CoreError, Result};
 
-/// The fields of a map_server YAML file that shape the grid.
+/// The fields of a map_server YAML file that shape the grid. Other keys (map_server's own `map_type`,
+/// tools' additions) are kept by name only, so that the caller can warn about them, as map_server itself
+/// ignores them.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct RosMapMeta {
     /// Image path, relative to the YAML file.
     pub image: String,
@@ -25,6 +26,16 @@ pub struct RosMapMeta {
     /// `trinary` (default), `scale` or `raw`; only the thresholds matter here.
     #[serde(default)]
     pub mode: Option<String>,
+    /// Keys this reader does not use.
+    #[serde(flatten)]
+    other: std::collections::BTreeMap<String, serde::de::IgnoredAny>,
+}
+
+impl RosMapMeta {
+    /// The keys of the file this reader does not use, sorted.
+    pub fn ignored_keys(&self) -> Vec<&str> {
+        self.other.keys().map(String::as_str).collect()
+    }
 }
 
 /// Parses and checks the YAML half of a map_server map.
@@ -128,5 +139,14 @@ mod tests {
         assert!(err.to_string().contains("missing field"), "{err}");
         let err = ros_grid(&parse_ros_yaml(YAML, "m.yaml").unwrap(), b"not an image", "m.pgm").unwrap_err();
         assert!(err.to_string().starts_with("m.pgm: image"), "{err}");
+    }
+
+    #[test]
+    fn keys_map_server_ignores_are_kept_by_name_not_refused() {
+        // nav2's map_circular.yaml carries `map_type`, which map_server ignores.
+        let meta = parse_ros_yaml(&format!("{YAML}map_type: circular\nextra: [1, 2]\n"), "m.yaml").unwrap();
+        assert_eq!(meta.ignored_keys(), ["extra", "map_type"]);
+        assert_eq!(meta.resolution, 0.5);
+        assert!(parse_ros_yaml(YAML, "m.yaml").unwrap().ignored_keys().is_empty());
     }
 }

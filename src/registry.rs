@@ -1,26 +1,25 @@
-//! The controller registry: turns a name and options into a controller, for the CLI and the experiments.
+//! The controller registry: turns a controller kind and its options into a controller, for the CLI, the
+//! experiments and the service's simulated missions alike (it sits below both `eval` and `service`).
 
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
 use crate::clock::Deadline;
-use crate::control::{Controller, Greedy, RandomController};
+use crate::control::{Controller, ControllerKind, Greedy, RandomController};
 use crate::core::Task;
-use crate::gnn::{GnnController, SHIPPED_MODELS, ShippedModel, load_kernel_dir};
+use crate::gnn::{GnnController, Kernel, SHIPPED_MODELS, ShippedModel, load_kernel_dir};
 use crate::routing::{OpenLoopExpert, Quota, QuotaFactory, RecedingHorizonExpert, SolverOptions};
 
-/// Names accepted by [`build_controller`].
-pub const CONTROLLER_NAMES: &[&str] =
-    &["greedy", "greedy-claim", "random", "expert", "expert-open-loop", "gnn"];
-
-/// What to build: a controller name and its options.
+/// What to build: a controller kind and its options.
 #[derive(Debug, Clone, Default)]
 pub struct ControllerSpec {
-    /// One of [`CONTROLLER_NAMES`].
-    pub name: String,
-    /// Greedy: search radius in hops (None = unlimited). Expert: lookahead H (default 19).
-    pub k: Option<u32>,
+    /// Which controller.
+    pub kind: ControllerKind,
+    /// Greedy and greedy-claim: the search radius in hops (None: unlimited).
+    pub greedy_radius: Option<u32>,
+    /// The receding-horizon expert: its lookahead H in moves (None: 19).
+    pub lookahead: Option<u32>,
     /// Seed of randomised controllers and of the expert's search.
     pub seed: u64,
     /// The expert's search options (its seed is replaced by `seed`).
@@ -30,23 +29,26 @@ pub struct ControllerSpec {
     /// GNN: a shipped model's name (see `models/README.md`) or a model directory (`config.json`,
     /// `model.safetensors`); when absent, the task's default shipped model.
     pub model: Option<String>,
+    /// GNN: weights already loaded (the service's models), named by `model`; used instead of loading.
+    pub kernel: Option<Kernel>,
     /// The task the controller will run (picks the default model).
     pub task: Task,
 }
 
-/// Builds the controller `spec` names.
+/// Builds the controller `spec` describes.
 pub fn build_controller(spec: &ControllerSpec) -> Result<Box<dyn Controller>, String> {
-    let (k, seed) = (spec.k, spec.seed);
+    let seed = spec.seed;
     let solver = SolverOptions { seed, ..spec.solver };
     let quota: Option<QuotaFactory> = spec.time_limit.map(|limit| {
         Arc::new(move || Box::new(Deadline::new(Some(limit))) as Box<dyn Quota>) as QuotaFactory
     });
-    match spec.name.as_str() {
-        "gnn" => {
-            let task = match spec.task {
-                Task::Coverage => "coverage",
-                Task::Exploration { .. } => "exploration",
-            };
+    match spec.kind {
+        ControllerKind::Gnn => {
+            let task = spec.task.kind();
+            if let Some(kernel) = &spec.kernel {
+                let name = spec.model.as_deref().unwrap_or("loaded");
+                return Ok(Box::new(GnnController::new(format!("gnn({name})"), kernel.clone())));
+            }
             let (name, kernel) = match spec.model.as_deref() {
                 None => {
                     let m = ShippedModel::default_for(task);
@@ -67,24 +69,23 @@ pub fn build_controller(spec: &ControllerSpec) -> Result<Box<dyn Controller>, St
             let kernel = kernel.map_err(|e| e.to_string())?.with_threads(spec.solver.threads.max(1));
             Ok(Box::new(GnnController::new(format!("gnn({name})"), kernel)))
         }
-        "expert" => {
-            let expert =
-                RecedingHorizonExpert::new(k.unwrap_or(RecedingHorizonExpert::DEFAULT_LOOKAHEAD), solver);
+        ControllerKind::Expert => {
+            let lookahead = spec.lookahead.unwrap_or(RecedingHorizonExpert::DEFAULT_LOOKAHEAD);
+            let expert = RecedingHorizonExpert::new(lookahead, solver);
             Ok(match quota {
                 Some(q) => Box::new(expert.with_quota(q)),
                 None => Box::new(expert),
             })
         }
-        "expert-open-loop" => {
+        ControllerKind::ExpertOpenLoop => {
             let expert = OpenLoopExpert::new(solver);
             Ok(match quota {
                 Some(q) => Box::new(expert.with_quota(q)),
                 None => Box::new(expert),
             })
         }
-        "greedy" => Ok(Box::new(Greedy::new(k))),
-        "greedy-claim" => Ok(Box::new(Greedy::with_claims(k))),
-        "random" => Ok(Box::new(RandomController::new(seed))),
-        other => Err(format!("unknown controller `{other}` (known: {})", CONTROLLER_NAMES.join(", "))),
+        ControllerKind::Greedy => Ok(Box::new(Greedy::new(spec.greedy_radius))),
+        ControllerKind::GreedyClaim => Ok(Box::new(Greedy::with_claims(spec.greedy_radius))),
+        ControllerKind::Random => Ok(Box::new(RandomController::new(seed))),
     }
 }

@@ -1,0 +1,295 @@
+//! The wire contract: the protobuf messages generated from `proto/covplan/v1` (prost for gRPC, pbjson
+//! for their proto3 JSON mapping, which REST uses), and their one translation to and from the internal
+//! API, shared by both transports so that they cannot disagree.
+
+use std::time::Duration;
+
+use super::api::{NextActionsSpec, PlanSpec};
+use super::engine::{LoadedModel, NextActions, RoutePlan, SnapshotInput};
+use super::error::ServiceError;
+use super::jobs::{JobSpec, JobState, JobStatus};
+use super::missions::{MissionEvent, MissionInfo, MissionSpec, MissionStatus, SimulateSpec};
+use crate::control::ControllerKind;
+use crate::core::{RobotState, Snapshot, TaskKind, WaypointState};
+use crate::gnn::Architecture;
+use crate::routing::SolveStatus;
+
+/// The generated protobuf types and service traits, with serde in the proto3 JSON mapping.
+#[allow(missing_docs, unreachable_pub, clippy::all, clippy::pedantic)]
+pub mod pb {
+    tonic::include_proto!("covplan.v1");
+    include!(concat!(env!("OUT_DIR"), "/covplan.v1.serde.rs"));
+
+    /// The encoded file descriptor set, for server reflection and the OpenAPI document.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("covplan_descriptor");
+}
+
+/// A domain snapshot as the protobuf message a client sends (the load generator, `covplan request`, the
+/// tests).
+impl From<&Snapshot> for pb::Snapshot {
+    fn from(snap: &Snapshot) -> Self {
+        let input = SnapshotInput::from(snap);
+        pb::Snapshot {
+            waypoints: input
+                .waypoints
+                .iter()
+                .map(|w| pb::Waypoint {
+                    id: w.id,
+                    x: w.position[0],
+                    y: w.position[1],
+                    interest: w.interest,
+                    frontier: w.frontier,
+                })
+                .collect(),
+            edges: input.edges.iter().map(|&(a, b)| pb::Edge { a, b }).collect(),
+            robots: input.robots.iter().map(|r| pb::Robot { id: r.id, waypoint: r.waypoint }).collect(),
+        }
+    }
+}
+
+/// A required message field: absent is "missing".
+pub fn snapshot_input(snapshot: Option<pb::Snapshot>) -> Result<SnapshotInput, ServiceError> {
+    let s = snapshot.ok_or_else(|| ServiceError::invalid("snapshot", "missing"))?;
+    Ok(SnapshotInput {
+        waypoints: s
+            .waypoints
+            .iter()
+            .map(|w| WaypointState {
+                id: w.id,
+                position: [w.x, w.y],
+                interest: w.interest,
+                frontier: w.frontier,
+            })
+            .collect(),
+        edges: s.edges.iter().map(|e| (e.a, e.b)).collect(),
+        robots: s.robots.iter().map(|r| RobotState { id: r.id, waypoint: r.waypoint }).collect(),
+    })
+}
+
+/// An enum field's number as its proto enum: an unknown number names the field.
+fn known<E: TryFrom<i32>>(field: &str, value: i32) -> Result<E, ServiceError> {
+    E::try_from(value).map_err(|_| ServiceError::invalid(field, format!("unknown value {value}")))
+}
+
+fn task_of(value: i32) -> Result<TaskKind, ServiceError> {
+    Ok(match known::<pb::Task>("task", value)? {
+        pb::Task::Unspecified | pb::Task::Coverage => TaskKind::Coverage,
+        pb::Task::Exploration => TaskKind::Exploration,
+    })
+}
+
+fn task_pb(task: TaskKind) -> pb::Task {
+    match task {
+        TaskKind::Coverage => pb::Task::Coverage,
+        TaskKind::Exploration => pb::Task::Exploration,
+    }
+}
+
+fn controller_of(value: i32) -> Result<ControllerKind, ServiceError> {
+    Ok(match known::<pb::Controller>("controller", value)? {
+        pb::Controller::Unspecified | pb::Controller::Gnn => ControllerKind::Gnn,
+        pb::Controller::Greedy => ControllerKind::Greedy,
+        pb::Controller::GreedyClaim => ControllerKind::GreedyClaim,
+    })
+}
+
+/// A mission's controller on the wire; only the missions' kinds reach here.
+fn controller_pb(controller: ControllerKind) -> pb::Controller {
+    match controller {
+        ControllerKind::Gnn => pb::Controller::Gnn,
+        ControllerKind::Greedy => pb::Controller::Greedy,
+        ControllerKind::GreedyClaim => pb::Controller::GreedyClaim,
+        ControllerKind::Random | ControllerKind::Expert | ControllerKind::ExpertOpenLoop => {
+            pb::Controller::Unspecified
+        }
+    }
+}
+
+fn plan_status_pb(status: SolveStatus) -> pb::PlanStatus {
+    match status {
+        SolveStatus::Completed => pb::PlanStatus::Completed,
+        SolveStatus::TimeLimit => pb::PlanStatus::TimeLimit,
+        SolveStatus::Cancelled => pb::PlanStatus::Cancelled,
+    }
+}
+
+fn job_status_pb(status: JobStatus) -> pb::JobStatus {
+    match status {
+        JobStatus::Queued => pb::JobStatus::Queued,
+        JobStatus::Running => pb::JobStatus::Running,
+        JobStatus::Completed => pb::JobStatus::Completed,
+        JobStatus::TimeLimit => pb::JobStatus::TimeLimit,
+        JobStatus::Cancelled => pb::JobStatus::Cancelled,
+        JobStatus::Failed => pb::JobStatus::Failed,
+    }
+}
+
+fn mission_status_pb(status: MissionStatus) -> pb::MissionStatus {
+    match status {
+        MissionStatus::Active => pb::MissionStatus::Active,
+        MissionStatus::Completed => pb::MissionStatus::Completed,
+        MissionStatus::Deleted => pb::MissionStatus::Deleted,
+        MissionStatus::Failed => pb::MissionStatus::Failed,
+    }
+}
+
+fn millis(value: Option<u32>) -> Option<Duration> {
+    value.map(|ms| Duration::from_millis(u64::from(ms)))
+}
+
+/// A NextActions request in the API's terms.
+pub fn next_actions_spec(req: pb::NextActionsRequest) -> Result<NextActionsSpec, ServiceError> {
+    Ok(NextActionsSpec {
+        snapshot: snapshot_input(req.snapshot)?,
+        model: req.model,
+        mission_id: req.mission_id,
+    })
+}
+
+/// A PlanRoutes request in the API's terms.
+pub fn plan_spec(req: pb::PlanRoutesRequest) -> Result<PlanSpec, ServiceError> {
+    Ok(PlanSpec {
+        snapshot: snapshot_input(req.snapshot)?,
+        horizon: req.horizon,
+        time_limit: millis(req.time_limit_ms),
+        max_iterations: req.max_iterations,
+        seed: req.seed,
+    })
+}
+
+/// A CreatePlanJob request in the API's terms.
+pub fn job_spec(req: pb::CreatePlanJobRequest) -> Result<JobSpec, ServiceError> {
+    Ok(JobSpec {
+        snapshot: snapshot_input(req.snapshot)?,
+        horizon: req.horizon,
+        time_limit: millis(req.time_limit_ms),
+        max_iterations: req.max_iterations,
+        seed: req.seed,
+    })
+}
+
+/// A CreateMission request in the API's terms.
+pub fn mission_spec(req: pb::CreateMissionRequest) -> Result<MissionSpec, ServiceError> {
+    Ok(MissionSpec {
+        id: req.id,
+        task: task_of(req.task)?,
+        controller: controller_of(req.controller)?,
+        snapshot: snapshot_input(req.snapshot)?,
+        model: req.model,
+        simulate: req.simulate.map(|s| SimulateSpec { tick_hz: s.tick_hz, horizon: s.horizon }),
+        repeat: false,
+    })
+}
+
+/// The NextActions answer.
+pub fn next_actions_pb(out: NextActions) -> pb::NextActionsResponse {
+    pb::NextActionsResponse {
+        actions: out
+            .actions
+            .into_iter()
+            .map(|a| pb::RobotAction {
+                robot: a.robot,
+                next_waypoint: a.next_waypoint,
+                candidates: a
+                    .candidates
+                    .into_iter()
+                    .map(|(waypoint, score, probability)| pb::CandidateScore { waypoint, score, probability })
+                    .collect(),
+                held_back: a.held_back,
+            })
+            .collect(),
+        model: out.model,
+        model_version: out.model_version,
+        elapsed_ms: out.elapsed.as_secs_f64() * 1e3,
+    }
+}
+
+fn walks_pb(plan: &RoutePlan) -> Vec<pb::Walk> {
+    plan.walks
+        .iter()
+        .map(|(robot, waypoints)| pb::Walk { robot: *robot, waypoints: waypoints.clone() })
+        .collect()
+}
+
+/// The PlanRoutes answer.
+pub fn plan_pb(plan: &RoutePlan) -> pb::PlanRoutesResponse {
+    pb::PlanRoutesResponse {
+        walks: walks_pb(plan),
+        covered: plan.covered as u32,
+        upper_bound: plan.upper_bound as u32,
+        status: plan_status_pb(plan.status).into(),
+        elapsed_ms: plan.elapsed.as_secs_f64() * 1e3,
+    }
+}
+
+/// A plan job's state.
+pub fn job_pb(job: JobState) -> pb::PlanJob {
+    pb::PlanJob {
+        id: job.id,
+        status: job_status_pb(job.status).into(),
+        best_stops: job.best_stops as u32,
+        iterations: job.iterations,
+        elapsed_ms: job.elapsed.as_secs_f64() * 1e3,
+        result: job.result.map(|plan| pb::PlanJobResult {
+            walks: walks_pb(&plan),
+            covered: plan.covered as u32,
+            upper_bound: plan.upper_bound as u32,
+        }),
+        error: job.error,
+    }
+}
+
+/// One mission event.
+pub fn event_pb(e: MissionEvent) -> pb::MissionEvent {
+    pb::MissionEvent {
+        mission_id: e.mission_id,
+        step: e.step,
+        visited: e.visited as u32,
+        remaining: e.remaining as u32,
+        coverage: e.coverage,
+        robots: e.robots.into_iter().map(|(robot, waypoint)| pb::RobotPosition { robot, waypoint }).collect(),
+        newly_visited: e.newly_visited,
+        status: mission_status_pb(e.status).into(),
+    }
+}
+
+/// A mission.
+pub fn mission_pb(m: MissionInfo) -> pb::Mission {
+    pb::Mission {
+        id: m.id,
+        task: task_pb(m.task).into(),
+        controller: controller_pb(m.controller).into(),
+        model: m.model,
+        simulated: m.simulated,
+        state: Some(event_pb(m.state)),
+    }
+}
+
+/// A page of missions.
+pub fn missions_pb((page, next_page_token): (Vec<MissionInfo>, String)) -> pb::ListMissionsResponse {
+    pb::ListMissionsResponse { missions: page.into_iter().map(mission_pb).collect(), next_page_token }
+}
+
+/// The model list.
+pub fn models_pb((models, default): (&[LoadedModel], usize)) -> pb::ListModelsResponse {
+    pb::ListModelsResponse {
+        models: models
+            .iter()
+            .enumerate()
+            .map(|(i, m)| pb::Model {
+                name: m.name.clone(),
+                version: m.version.clone(),
+                task: task_pb(m.task).into(),
+                architecture: match m.architecture {
+                    Architecture::Linear => pb::Architecture::Linear,
+                    Architecture::NonLinear => pb::Architecture::NonLinear,
+                }
+                .into(),
+                k: m.k as u32,
+                parameters: m.parameters as u32,
+                is_default: i == default,
+                manifest_json: m.manifest.clone(),
+            })
+            .collect(),
+    }
+}
