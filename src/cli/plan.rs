@@ -31,6 +31,10 @@ pub(crate) struct PlanCmd {
     /// Ruin-and-recreate iterations per search (default: scaled to the instance).
     #[arg(long)]
     iterations: Option<u64>,
+    /// Search until the time limit: after the iterations, another annealing cycle of as many, reheated
+    /// from the best plan, and so on (as plan jobs do when they give no iteration budget).
+    #[arg(long)]
+    until_time_limit: bool,
     /// Moves per robot (default: each scenario's horizon).
     #[arg(long)]
     horizon: Option<u32>,
@@ -88,7 +92,7 @@ pub(crate) fn run(cmd: PlanCmd) -> anyhow::Result<()> {
         seed: cmd.seed,
         threads: cmd.threads,
         max_iterations: cmd.iterations,
-        until_stopped: false,
+        until_stopped: cmd.until_time_limit,
     };
     let bar = if cmd.quiet { ProgressBar::hidden() } else { ProgressBar::new(scenarios.len() as u64) };
     bar.set_style(ProgressStyle::with_template(

@@ -15,7 +15,7 @@
 use rayon::prelude::*;
 
 use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
-use super::kernel::{Cone, KERNEL_LATENTS, Kernel, Stack, axpy};
+use super::kernel::{Cone, KERNEL_LATENTS, Kernel, Stack, axpy, by_latent, mean_of_rows};
 use super::{GnnConfig, GnnError};
 
 pub use super::FlatParams;
@@ -383,19 +383,7 @@ impl<'a> Net<'a> {
                         node.resize(n_nodes * stride, 0.0);
                         for p in 0..n_nodes {
                             let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
-                            let mut mean = [0.0; L];
-                            for q in from..to {
-                                let e = row::<L>(&edge, stride, stride - L, q);
-                                for o in 0..L {
-                                    mean[o] += e[o];
-                                }
-                            }
-                            if to > from {
-                                let inv = 1.0 / (to - from) as f32;
-                                for v in mean.iter_mut() {
-                                    *v *= inv;
-                                }
-                            }
+                            let mean = mean_of_rows::<L>(&edge, stride, stride - L, from, to);
                             agg[p * L..(p + 1) * L].copy_from_slice(&mean);
                             let mut z = core_node.bias::<L>();
                             core_node.first_block(&mut z, 0, &mean);
@@ -412,18 +400,8 @@ impl<'a> Net<'a> {
                         node.resize(n_nodes * L, 0.0);
                         for p in 0..n_nodes {
                             let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
-                            if to > from {
-                                let inv = 1.0 / (to - from) as f32;
-                                let dst = &mut node[p * L..(p + 1) * L];
-                                for q in from..to {
-                                    for o in 0..L {
-                                        dst[o] += edge[q * L + o];
-                                    }
-                                }
-                                for v in dst.iter_mut() {
-                                    *v *= inv;
-                                }
-                            }
+                            let mean = mean_of_rows::<L>(&edge, L, 0, from, to);
+                            node[p * L..(p + 1) * L].copy_from_slice(&mean);
                         }
                     }
                 }
@@ -677,16 +655,8 @@ pub fn loss_and_grads(
     let robots: usize = graphs.iter().map(|(g, _)| g.n_robots).sum();
     let scale = 1.0 / robots.max(1) as f32;
     let net = Net::new(&kernel, params);
-    let (loss, grads) = match cfg.latent {
-        4 => net.batch::<4>(graphs, scale),
-        8 => net.batch::<8>(graphs, scale),
-        16 => net.batch::<16>(graphs, scale),
-        32 => net.batch::<32>(graphs, scale),
-        l => {
-            debug_assert!(KERNEL_LATENTS.contains(&l));
-            net.batch::<64>(graphs, scale)
-        }
-    };
+    debug_assert!(KERNEL_LATENTS.contains(&cfg.latent));
+    let (loss, grads) = by_latent!(cfg.latent, L => net.batch::<L>(graphs, scale));
     let mut out = FlatParams::new();
     let l = cfg.latent;
     grads.encoder_edge.export(net.encoder_edge.name, l, &mut out);

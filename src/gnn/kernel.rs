@@ -42,6 +42,37 @@ pub(super) struct Stack {
 /// `.cargo/config.toml` builds it here; aarch64 always). Elsewhere `mul_add` would be a library call about
 /// 50 times slower, so the portable fallback multiplies and adds separately (the results differ in the
 /// last bits, well within the kernel's 1e-4 agreement with the candle model).
+/// Evaluates `$body` with the constant `$L` bound to the latent width `$latent` (the loops are
+/// specialised per width, see [`KERNEL_LATENTS`]); the one place the kernel and the gradient pass
+/// dispatch on it. A width outside the list runs as 64 (configs are validated to the list).
+macro_rules! by_latent {
+    ($latent:expr, $L:ident => $body:expr) => {
+        match $latent {
+            4 => {
+                const $L: usize = 4;
+                $body
+            }
+            8 => {
+                const $L: usize = 8;
+                $body
+            }
+            16 => {
+                const $L: usize = 16;
+                $body
+            }
+            32 => {
+                const $L: usize = 32;
+                $body
+            }
+            _ => {
+                const $L: usize = 64;
+                $body
+            }
+        }
+    };
+}
+pub(super) use by_latent;
+
 #[inline(always)]
 pub(super) fn fma(a: f32, b: f32, c: f32) -> f32 {
     if cfg!(any(target_feature = "fma", target_arch = "aarch64")) { a.mul_add(b, c) } else { a * b + c }
@@ -262,13 +293,7 @@ impl Kernel {
 
     /// Candidate logits of `g` (grouped by `g.candidate_offsets`), valid until the next call on `ws`.
     pub fn logits<'w>(&self, g: &ObsGraph, ws: &'w mut Workspace) -> &'w [f32] {
-        match self.cfg.latent {
-            4 => self.run::<4>(g, ws),
-            8 => self.run::<8>(g, ws),
-            16 => self.run::<16>(g, ws),
-            32 => self.run::<32>(g, ws),
-            _ => self.run::<64>(g, ws),
-        }
+        by_latent!(self.cfg.latent, L => self.run::<L>(g, ws));
         &ws.logits
     }
 
@@ -520,10 +545,24 @@ fn proj_rows<const L: usize>(
 /// Mean of the rows `from..to` of `e` (zero for none).
 #[inline(always)]
 fn mean_rows<const L: usize>(e: &[f32], from: usize, to: usize) -> [f32; L] {
+    mean_of_rows::<L>(e, L, 0, from, to)
+}
+
+/// The mean of rows `from..to` of `data` (rows of `stride` floats, the value at `offset` in each): a node's
+/// aggregate of the edge states it receives (zero without any), for the kernel and the gradient pass.
+#[inline(always)]
+pub(super) fn mean_of_rows<const L: usize>(
+    data: &[f32],
+    stride: usize,
+    offset: usize,
+    from: usize,
+    to: usize,
+) -> [f32; L] {
     let mut out = [0.0; L];
     for q in from..to {
+        let row = &data[q * stride + offset..q * stride + offset + L];
         for o in 0..L {
-            out[o] += e[q * L + o];
+            out[o] += row[o];
         }
     }
     if to > from {

@@ -10,9 +10,9 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::budget::Reservation;
-use super::engine::{DefaultBudget, Engine, LoadedModel, NextActions, RoutePlan, SnapshotInput};
+use super::engine::{DefaultBudget, Engine, LoadedModel, NextActions, PlanSpec, RoutePlan, SnapshotInput};
 use super::error::ServiceError;
-use super::jobs::{JobRegistry, JobSpec, JobState};
+use super::jobs::{JobRegistry, JobState};
 use super::limits::Limits;
 use super::missions::{MissionEvent, MissionInfo, MissionRegistry, MissionSpec};
 
@@ -25,21 +25,6 @@ pub struct NextActionsSpec {
     pub model: Option<String>,
     /// The mission the snapshot updates.
     pub mission_id: Option<String>,
-}
-
-/// A PlanRoutes request.
-#[derive(Debug, Clone, Default)]
-pub struct PlanSpec {
-    /// The snapshot to plan for.
-    pub snapshot: SnapshotInput,
-    /// Moves per robot.
-    pub horizon: u32,
-    /// The solve's time limit (`None`: the server's default).
-    pub time_limit: Option<Duration>,
-    /// The search's iteration budget (`None`: scaled to the instance).
-    pub max_iterations: Option<u64>,
-    /// Seed of the search.
-    pub seed: u64,
 }
 
 /// The planner behind both transports: the engine (models, pools, budgets), the plan jobs and the
@@ -177,7 +162,7 @@ impl Planner {
     }
 
     /// Queues a plan job; returns at once with the job queued.
-    pub async fn create_plan_job(&self, spec: JobSpec, deadline: Instant) -> Result<JobState, ServiceError> {
+    pub async fn create_plan_job(&self, spec: PlanSpec, deadline: Instant) -> Result<JobState, ServiceError> {
         self.jobs.create(spec, deadline).await
     }
 

@@ -144,6 +144,22 @@ pub struct NextActions {
     pub elapsed: Duration,
 }
 
+/// A PlanRoutes request or a plan job's, as the client gave it.
+#[derive(Debug, Clone, Default)]
+pub struct PlanSpec {
+    /// The snapshot to plan for.
+    pub snapshot: SnapshotInput,
+    /// Moves per robot.
+    pub horizon: u32,
+    /// The solve's time limit (`None`: the server's default for PlanRoutes or for jobs).
+    pub time_limit: Option<Duration>,
+    /// The search's iteration budget (`None`: PlanRoutes scales it to the instance; a job searches
+    /// until its time limit).
+    pub max_iterations: Option<u64>,
+    /// Seed of the search.
+    pub seed: u64,
+}
+
 /// What an expert solve may spend: moves per robot, wall time and search iterations.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlanRequest {

@@ -9,7 +9,7 @@ use tokio::sync::{mpsc, watch};
 use dashmap::DashMap;
 use tokio::sync::Semaphore;
 
-use super::engine::{DefaultBudget, Engine, RoutePlan, SnapshotInput};
+use super::engine::{DefaultBudget, Engine, PlanSpec, RoutePlan};
 use super::error::{ServiceError, quoted};
 use crate::routing::{self, CancelToken, SolveStatus};
 
@@ -64,21 +64,6 @@ impl From<SolveStatus> for JobStatus {
             SolveStatus::Cancelled => Self::Cancelled,
         }
     }
-}
-
-/// What a client asks a plan job for.
-#[derive(Debug, Clone, Default)]
-pub struct JobSpec {
-    /// The snapshot to plan for.
-    pub snapshot: SnapshotInput,
-    /// Moves per robot.
-    pub horizon: u32,
-    /// The solve's time limit (`None`: the server's default job time).
-    pub time_limit: Option<Duration>,
-    /// The search's iteration budget (`None`: until the time limit).
-    pub max_iterations: Option<u64>,
-    /// Seed of the search.
-    pub seed: u64,
 }
 
 /// One stored job.
@@ -182,7 +167,7 @@ impl JobRegistry {
 
     /// Validates `spec` (on the worker pool, by `deadline`) and queues its solve; returns at once with
     /// the job queued.
-    pub async fn create(&self, spec: JobSpec, deadline: Instant) -> Result<JobState, ServiceError> {
+    pub async fn create(&self, spec: PlanSpec, deadline: Instant) -> Result<JobState, ServiceError> {
         let engine = &self.engine;
         engine.refuse_if_shutting_down()?;
         let request = engine.plan_request(

@@ -4,10 +4,10 @@
 
 use std::time::Duration;
 
-use super::api::{NextActionsSpec, PlanSpec};
-use super::engine::{LoadedModel, NextActions, RoutePlan, SnapshotInput};
+use super::api::NextActionsSpec;
+use super::engine::{LoadedModel, NextActions, PlanSpec, RoutePlan, SnapshotInput};
 use super::error::ServiceError;
-use super::jobs::{JobSpec, JobState, JobStatus};
+use super::jobs::{JobState, JobStatus};
 use super::missions::{MissionEvent, MissionInfo, MissionSpec, MissionStatus, SimulateSpec};
 use crate::control::ControllerKind;
 use crate::core::{RobotState, Snapshot, TaskKind, WaypointState};
@@ -158,8 +158,8 @@ pub fn plan_spec(req: pb::PlanRoutesRequest) -> Result<PlanSpec, ServiceError> {
 }
 
 /// A CreatePlanJob request in the API's terms.
-pub fn job_spec(req: pb::CreatePlanJobRequest) -> Result<JobSpec, ServiceError> {
-    Ok(JobSpec {
+pub fn job_spec(req: pb::CreatePlanJobRequest) -> Result<PlanSpec, ServiceError> {
+    Ok(PlanSpec {
         snapshot: snapshot_input(req.snapshot)?,
         horizon: req.horizon,
         time_limit: millis(req.time_limit_ms),
