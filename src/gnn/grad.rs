@@ -2,8 +2,9 @@
 //! weight for a batch, without candle's autograd graph.
 //!
 //! Each graph runs on its own (graphs of a batch are disjoint, so the batch gradient is the sum of the
-//! per-graph ones): the forward pass is the inference kernel's, over the same K-hop cone and with the same
-//! split first layer, keeping every layer's output; the backward pass walks the steps in reverse. Graphs
+//! per-graph ones). The forward pass computes its rows with the inference kernel's own row functions
+//! (`kernel::row`), over the same K-hop cone, with a hook that keeps every layer's output per step; the
+//! backward pass walks the steps in reverse. Graphs
 //! run in parallel and their gradients are added in batch order, so the result does not depend on the
 //! number of threads. Tests check loss and gradients against candle's autograd on the op-by-op model.
 //!
@@ -15,7 +16,7 @@
 use rayon::prelude::*;
 
 use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
-use super::kernel::{Cone, KERNEL_LATENTS, Kernel, Stack, axpy, by_latent, mean_of_rows};
+use super::kernel::{Cone, KERNEL_LATENTS, Kernel, Stack, axpy, by_latent, mean_of_rows, row, transpose};
 use super::{GnnConfig, GnnError};
 
 pub use super::FlatParams;
@@ -67,13 +68,7 @@ impl StackGrad {
     fn export(&self, name: &str, latent: usize, out: &mut FlatParams) {
         for (l, (w, b)) in self.w.iter().zip(&self.b).enumerate() {
             let fan_in = w.len() / latent;
-            let mut flat = vec![0.0; w.len()];
-            for i in 0..fan_in {
-                for o in 0..latent {
-                    flat[o * fan_in + i] = w[i * latent + o];
-                }
-            }
-            out.insert(format!("{name}.{l}.weight"), flat);
+            out.insert(format!("{name}.{l}.weight"), transpose(w, fan_in, latent));
             out.insert(format!("{name}.{l}.bias"), b.clone());
         }
     }
@@ -117,13 +112,14 @@ impl Grads {
     }
 }
 
-/// A row's cache: the output of every layer of a stack, `layers * L` values.
+/// The hook that fills a row's cache from the shared forward rows (`kernel::row`): the output of every
+/// layer of the row's stack, `layers * L` values.
 #[inline(always)]
-fn forward_row<const L: usize>(stack: &Stack, z: [f32; L], row: &mut [f32]) {
-    stack.finish_each(z, |li, out| row[li * L..(li + 1) * L].copy_from_slice(out));
+fn keep<const L: usize>(cache: &mut [f32]) -> impl FnMut(usize, &[f32; L]) + '_ {
+    move |li, out| cache[li * L..(li + 1) * L].copy_from_slice(out)
 }
 
-/// Back from `d` (the gradient of the stack's output) through a row cached by [`forward_row`]: adds the
+/// Back from `d` (the gradient of the stack's output) through a row cached by [`keep`]: adds the
 /// weight gradients of layers 1.. and every bias gradient, and returns the gradient of layer 0's
 /// pre-activation (the caller adds layer 0's weight gradient, whose input may be split in blocks).
 #[inline(always)]
@@ -210,7 +206,7 @@ fn add_row<const L: usize>(dst: &mut [f32], src: &[f32; L], scale: f32) {
 }
 
 #[inline(always)]
-fn row<const L: usize>(data: &[f32], stride: usize, offset: usize, i: usize) -> &[f32; L] {
+fn state<const L: usize>(data: &[f32], stride: usize, offset: usize, i: usize) -> &[f32; L] {
     (&data[i * stride + offset..i * stride + offset + L]).try_into().expect("state row")
 }
 
@@ -329,9 +325,7 @@ impl<'a> Net<'a> {
             buf.resize(rows * stride, 0.0);
             for (p, cache) in buf.chunks_exact_mut(stride).enumerate() {
                 let x = of[p] as usize;
-                let mut z = stack.bias::<L>();
-                stack.first_block(&mut z, 0, &feats[x * width..(x + 1) * width]);
-                forward_row(stack, z, cache);
+                row::encode::<L>(stack, &feats[x * width..(x + 1) * width], keep(cache));
             }
         }
         ws.edge.resize_with(k, Vec::new);
@@ -359,24 +353,17 @@ impl<'a> Net<'a> {
                 Some((core_edge, core_node)) => {
                     proj.clear();
                     for p in 0..n_feeding {
-                        let x = row::<L>(h_prev, hs, ho, p);
-                        let (mut r_acc, mut s_acc) = ([0.0; L], [0.0; L]);
-                        core_edge.first_block(&mut r_acc, L, x);
-                        core_edge.first_block(&mut s_acc, 2 * L, x);
+                        let (r_acc, s_acc) = row::project::<L>(core_edge, state::<L>(h_prev, hs, ho, p));
                         proj.extend_from_slice(&r_acc);
                         proj.extend_from_slice(&s_acc);
                     }
                     edge.resize(n_edges * stride, 0.0);
                     for (q, cache) in edge.chunks_exact_mut(stride).enumerate() {
                         let (s, r) = (cone.snd[q] as usize, cone.rcv[q] as usize);
-                        let mut z = core_edge.bias::<L>();
                         let (pr, ps) =
                             (&proj[r * 2 * L..r * 2 * L + L], &proj[s * 2 * L + L..(s + 1) * 2 * L]);
-                        for o in 0..L {
-                            z[o] += pr[o] + ps[o];
-                        }
-                        core_edge.first_block(&mut z, 0, row::<L>(e_prev, es, eo, q));
-                        forward_row(core_edge, z, cache);
+                        let own = state::<L>(e_prev, es, eo, q);
+                        row::core_edge::<L>(core_edge, own, pr, ps, keep(cache));
                     }
                     if j < k {
                         agg.resize(n_nodes * L, 0.0);
@@ -385,16 +372,19 @@ impl<'a> Net<'a> {
                             let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
                             let mean = mean_of_rows::<L>(&edge, stride, stride - L, from, to);
                             agg[p * L..(p + 1) * L].copy_from_slice(&mean);
-                            let mut z = core_node.bias::<L>();
-                            core_node.first_block(&mut z, 0, &mean);
-                            core_node.first_block(&mut z, L, row::<L>(h_prev, hs, ho, p));
-                            forward_row(core_node, z, &mut node[p * stride..(p + 1) * stride]);
+                            let own = state::<L>(h_prev, hs, ho, p);
+                            row::core_node::<L>(
+                                core_node,
+                                &mean,
+                                own,
+                                keep(&mut node[p * stride..(p + 1) * stride]),
+                            );
                         }
                     }
                 }
                 None => {
                     for q in 0..n_edges {
-                        edge.extend_from_slice(row::<L>(h_prev, hs, ho, cone.snd[q] as usize));
+                        edge.extend_from_slice(state::<L>(h_prev, hs, ho, cone.snd[q] as usize));
                     }
                     if j < k {
                         node.resize(n_nodes * L, 0.0);
@@ -425,10 +415,8 @@ impl<'a> Net<'a> {
         cache.clear();
         cache.resize(ws.cone.candidates.len() * stride, 0.0);
         for (c, rowc) in cache.chunks_exact_mut(stride).enumerate() {
-            let mut z = dec.bias::<L>();
-            dec.first_block(&mut z, 0, row::<L>(e, es, eo, ws.cone.candidates[c] as usize));
-            forward_row(dec, z, rowc);
-            logits[c] += rowc[stride - L..].iter().zip(w).map(|(a, b)| a * b).sum::<f32>();
+            let x = state::<L>(e, es, eo, ws.cone.candidates[c] as usize);
+            logits[c] += row::tap::<L>(dec, x, w, keep(rowc));
         }
         ws.dec[j] = cache;
         ws.logits = logits;
@@ -452,7 +440,7 @@ impl<'a> Net<'a> {
             add_row(&mut d, w, dl);
             let g0 = backward_row(dec, cache, d, &mut grads.decoder_edge);
             let q = q as usize;
-            outer_add(&mut grads.decoder_edge.w[0], 0, row::<L>(e, es, eo, q), &g0);
+            outer_add(&mut grads.decoder_edge.w[0], 0, state::<L>(e, es, eo, q), &g0);
             let dst: &mut [f32; L] = (&mut d_e[q * L..(q + 1) * L]).try_into().expect("edge row");
             input_grad_add(dst, dec.out_major[0], L, 0, &g0);
         }
@@ -491,7 +479,7 @@ impl<'a> Net<'a> {
                             let d: [f32; L] = d_h[p * L..(p + 1) * L].try_into().expect("node row");
                             let g0 = backward_row(core_node, &cache[p * stride..(p + 1) * stride], d, g_node);
                             outer_add(&mut g_node.w[0], 0, &agg[p * L..(p + 1) * L], &g0);
-                            outer_add(&mut g_node.w[0], L, row::<L>(h_prev, hs, ho, p), &g0);
+                            outer_add(&mut g_node.w[0], L, state::<L>(h_prev, hs, ho, p), &g0);
                             let mut d_agg = [0.0; L];
                             input_grad_add(&mut d_agg, core_node.out_major[0], 2 * L, 0, &g0);
                             let dst: &mut [f32; L] =
@@ -514,7 +502,7 @@ impl<'a> Net<'a> {
                     for q in 0..n_edges {
                         let d: [f32; L] = d_e[q * L..(q + 1) * L].try_into().expect("edge row");
                         let g0 = backward_row(core_edge, &cache[q * stride..(q + 1) * stride], d, g_edge);
-                        outer_add(&mut g_edge.w[0], 0, row::<L>(e_prev, es, eo, q), &g0);
+                        outer_add(&mut g_edge.w[0], 0, state::<L>(e_prev, es, eo, q), &g0);
                         let dst: &mut [f32; L] =
                             (&mut d_e_prev[q * L..(q + 1) * L]).try_into().expect("edge row");
                         input_grad_add(dst, w0, 3 * L, 0, &g0);
@@ -523,7 +511,7 @@ impl<'a> Net<'a> {
                         add_row(&mut d_proj[s * 2 * L + L..(s + 1) * 2 * L], &g0, 1.0);
                     }
                     for p in 0..n_feeding {
-                        let x = row::<L>(h_prev, hs, ho, p);
+                        let x = state::<L>(h_prev, hs, ho, p);
                         let dr: [f32; L] = d_proj[p * 2 * L..p * 2 * L + L].try_into().expect("proj row");
                         let ds: [f32; L] =
                             d_proj[p * 2 * L + L..(p + 1) * 2 * L].try_into().expect("proj row");

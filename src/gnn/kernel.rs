@@ -42,6 +42,18 @@ pub(super) struct Stack {
 /// `.cargo/config.toml` builds it here; aarch64 always). Elsewhere `mul_add` would be a library call about
 /// 50 times slower, so the portable fallback multiplies and adds separately (the results differ in the
 /// last bits, well within the kernel's 1e-4 agreement with the candle model).
+/// `m` (`rows x cols`, row-major) transposed: candle's out-major weights `[out][in]` to the kernel's
+/// input-major layout, and the kernel's input-major gradients back to candle's.
+pub(super) fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0; m.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = m[r * cols + c];
+        }
+    }
+    t
+}
+
 /// Evaluates `$body` with the constant `$L` bound to the latent width `$latent` (the loops are
 /// specialised per width, see [`KERNEL_LATENTS`]); the one place the kernel and the gradient pass
 /// dispatch on it. A width outside the list runs as 64 (configs are validated to the list).
@@ -115,14 +127,9 @@ impl Stack {
         matvec_add(acc, &self.layers[0].w[from * L..(from + x.len()) * L], x);
     }
 
-    /// The rest of the stack after layer 0's pre-activation `acc` (which already holds its bias).
-    #[inline(always)]
-    pub(super) fn finish<const L: usize>(&self, acc: [f32; L]) -> [f32; L] {
-        self.finish_each(acc, |_, _| {})
-    }
-
-    /// [`Stack::finish`], handing every layer's output (after its activation) to `each`: the training
-    /// pass caches them for its backward pass.
+    /// The rest of the stack after layer 0's pre-activation `acc` (which already holds its bias), handing
+    /// every layer's output (after its activation) to `each`: the training pass caches them for its
+    /// backward pass, inference passes a no-op.
     #[inline(always)]
     pub(super) fn finish_each<const L: usize>(
         &self,
@@ -155,13 +162,77 @@ impl Stack {
     pub(super) fn bias<const L: usize>(&self) -> [f32; L] {
         self.layers[0].b[..].try_into().expect("bias of the latent width")
     }
+}
 
-    /// The whole stack on one input row.
+/// The rows of one forward pass, written once for the inference kernel and the gradient pass. Each takes
+/// `each`, which sees every layer's output of the row's stack (the gradient pass caches them for its
+/// backward pass; inference passes a no-op that compiles away).
+pub(super) mod row {
+    use super::Stack;
+
+    /// An encoder row: the stack on one input feature row.
     #[inline(always)]
-    fn apply<const L: usize>(&self, x: &[f32]) -> [f32; L] {
-        let mut acc = self.bias::<L>();
-        self.first_block(&mut acc, 0, x);
-        self.finish(acc)
+    pub(in crate::gnn) fn encode<const L: usize>(
+        stack: &Stack,
+        x: &[f32],
+        each: impl FnMut(usize, &[f32; L]),
+    ) -> [f32; L] {
+        let mut z = stack.bias::<L>();
+        stack.first_block(&mut z, 0, x);
+        stack.finish_each(z, each)
+    }
+
+    /// The receiver and sender blocks of the edge MLP's first layer on one node state, once per node.
+    #[inline(always)]
+    pub(in crate::gnn) fn project<const L: usize>(core_edge: &Stack, h: &[f32]) -> ([f32; L], [f32; L]) {
+        let (mut r_acc, mut s_acc) = ([0.0; L], [0.0; L]);
+        core_edge.first_block(&mut r_acc, L, h);
+        core_edge.first_block(&mut s_acc, 2 * L, h);
+        (r_acc, s_acc)
+    }
+
+    /// A non-linear core's edge update from the edge's own state and its receiver's and sender's
+    /// projections.
+    #[inline(always)]
+    pub(in crate::gnn) fn core_edge<const L: usize>(
+        core_edge: &Stack,
+        own: &[f32],
+        receiver: &[f32],
+        sender: &[f32],
+        each: impl FnMut(usize, &[f32; L]),
+    ) -> [f32; L] {
+        let mut z = core_edge.bias::<L>();
+        for o in 0..L {
+            z[o] += receiver[o] + sender[o];
+        }
+        core_edge.first_block(&mut z, 0, own);
+        core_edge.finish_each(z, each)
+    }
+
+    /// A non-linear core's node update from the mean of its received edge states and its own state.
+    #[inline(always)]
+    pub(in crate::gnn) fn core_node<const L: usize>(
+        core_node: &Stack,
+        mean: &[f32; L],
+        own: &[f32],
+        each: impl FnMut(usize, &[f32; L]),
+    ) -> [f32; L] {
+        let mut z = core_node.bias::<L>();
+        core_node.first_block(&mut z, 0, mean);
+        core_node.first_block(&mut z, L, own);
+        core_node.finish_each(z, each)
+    }
+
+    /// A tap's contribution to one candidate's logit: the decoder on the edge state, weighted.
+    #[inline(always)]
+    pub(in crate::gnn) fn tap<const L: usize>(
+        decoder: &Stack,
+        e: &[f32],
+        w: &[f32],
+        each: impl FnMut(usize, &[f32; L]),
+    ) -> f32 {
+        let out = encode::<L>(decoder, e, each);
+        out.iter().zip(w).map(|(a, b)| a * b).sum::<f32>()
     }
 }
 
@@ -253,13 +324,8 @@ impl Kernel {
             let mut layers = Vec::new();
             for l in 0..cfg.mlp_layers {
                 let fan_in = if l == 0 { input } else { cfg.latent };
-                let w = get(&format!("{name}.{l}.weight"))?; // [out][in]
-                let mut wt = vec![0.0; fan_in * cfg.latent];
-                for o in 0..cfg.latent {
-                    for i in 0..fan_in {
-                        wt[i * cfg.latent + o] = w[o * fan_in + i];
-                    }
-                }
+                let w = get(&format!("{name}.{l}.weight"))?;
+                let wt = transpose(&w, cfg.latent, fan_in);
                 layers.push(Dense { w: wt, b: get(&format!("{name}.{l}.bias"))? });
             }
             Ok(Stack { layers, activate_final: cfg.activate_final() })
@@ -314,18 +380,16 @@ impl Kernel {
         // Encoders on the whole cone.
         {
             let node_of = &ws.cone.node_of;
-            par_rows::<L>(&mut ws.h[..], threads, |p, row| {
+            par_rows::<L>(&mut ws.h[..], threads, |p, out| {
                 let n = node_of[p] as usize;
-                *row = self
-                    .encoder_node
-                    .apply::<L>(&g.node_features[n * NODE_FEATURES..(n + 1) * NODE_FEATURES]);
+                let x = &g.node_features[n * NODE_FEATURES..(n + 1) * NODE_FEATURES];
+                *out = row::encode(&self.encoder_node, x, |_, _| {});
             });
             let edge_of = &ws.cone.edge_of;
-            par_rows::<L>(&mut ws.e[..], threads, |q, row| {
+            par_rows::<L>(&mut ws.e[..], threads, |q, out| {
                 let x = edge_of[q] as usize;
-                *row = self
-                    .encoder_edge
-                    .apply::<L>(&g.edge_features[x * EDGE_FEATURES..(x + 1) * EDGE_FEATURES]);
+                let x = &g.edge_features[x * EDGE_FEATURES..(x + 1) * EDGE_FEATURES];
+                *out = row::encode(&self.encoder_edge, x, |_, _| {});
             });
         }
         self.tap::<L>(0, ws);
@@ -341,37 +405,25 @@ impl Kernel {
                     {
                         let h = &ws.h;
                         proj_rows::<L>(&mut ws.proj[..n_feeding * 2 * L], threads, |p, r_part, s_part| {
-                            let x = &h[p * L..(p + 1) * L];
-                            let (mut r_acc, mut s_acc) = ([0.0; L], [0.0; L]);
-                            core_edge.first_block(&mut r_acc, L, x);
-                            core_edge.first_block(&mut s_acc, 2 * L, x);
-                            *r_part = r_acc;
-                            *s_part = s_acc;
+                            (*r_part, *s_part) = row::project(core_edge, &h[p * L..(p + 1) * L]);
                         });
                     }
                     {
                         let (snd, rcv, proj) = (&ws.cone.snd, &ws.cone.rcv, &ws.proj);
-                        par_rows::<L>(&mut ws.e[..n_edges * L], threads, |q, row| {
+                        par_rows::<L>(&mut ws.e[..n_edges * L], threads, |q, out| {
                             let (s, r) = (snd[q] as usize, rcv[q] as usize);
-                            let mut acc = core_edge.bias::<L>();
                             let (pr, ps) =
                                 (&proj[r * 2 * L..r * 2 * L + L], &proj[s * 2 * L + L..(s + 1) * 2 * L]);
-                            for o in 0..L {
-                                acc[o] += pr[o] + ps[o];
-                            }
-                            let own = *row;
-                            core_edge.first_block(&mut acc, 0, &own);
-                            *row = core_edge.finish(acc);
+                            let own = *out;
+                            *out = row::core_edge(core_edge, &own, pr, ps, |_, _| {});
                         });
                     }
                     if step < k {
                         let (e, in_start) = (&ws.e, &ws.cone.in_start);
-                        par_rows::<L>(&mut ws.h[..n_nodes * L], threads, |p, row| {
+                        par_rows::<L>(&mut ws.h[..n_nodes * L], threads, |p, out| {
                             let agg = mean_rows::<L>(e, in_start[p] as usize, in_start[p + 1] as usize);
-                            let mut acc = core_node.bias::<L>();
-                            core_node.first_block(&mut acc, 0, &agg);
-                            core_node.first_block(&mut acc, L, &row[..]);
-                            *row = core_node.finish(acc);
+                            let own = *out;
+                            *out = row::core_node(core_node, &agg, &own, |_, _| {});
                         });
                     }
                 }
@@ -401,8 +453,7 @@ impl Kernel {
         let w = &self.output_w[step * L..(step + 1) * L];
         for (c, &q) in ws.cone.candidates.iter().enumerate() {
             let q = q as usize;
-            let out = self.decoder_edge.apply::<L>(&ws.e[q * L..(q + 1) * L]);
-            ws.logits[c] += out.iter().zip(w).map(|(a, b)| a * b).sum::<f32>();
+            ws.logits[c] += row::tap::<L>(&self.decoder_edge, &ws.e[q * L..(q + 1) * L], w, |_, _| {});
         }
     }
 }
