@@ -119,7 +119,7 @@ async fn a_plan_too_large_for_the_memory_budget_is_refused_and_the_server_stays_
     assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
     assert!(status.message().contains("max_plan_memory"), "{}", status.message());
     let status = client
-        .create_plan_job(pb::CreatePlanJobRequest {
+        .create_plan_job(pb::PlanRoutesRequest {
             snapshot: Some(huge),
             horizon: 10_000,
             ..Default::default()
@@ -424,7 +424,7 @@ async fn finished_jobs_make_room_deleted_jobs_are_gone_and_429_says_when_to_retr
     let server = start(Limits { max_jobs: 3, ..Limits::default() }).await;
     let mut client = grpc(server.addr).await;
     let snapshot = pb_snapshot(&sub_map(1));
-    let job = |time_limit_ms| pb::CreatePlanJobRequest {
+    let job = |time_limit_ms| pb::PlanRoutesRequest {
         snapshot: Some(snapshot.clone()),
         horizon: 20,
         time_limit_ms: Some(time_limit_ms),

@@ -318,7 +318,7 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
     let mut client = grpc(server.addr).await;
     let snapshot = pb_snapshot(&sub_map(3));
     let job = client
-        .create_plan_job(pb::CreatePlanJobRequest {
+        .create_plan_job(pb::PlanRoutesRequest {
             snapshot: Some(snapshot.clone()),
             horizon: 49,
             time_limit_ms: Some(2000),
@@ -376,7 +376,7 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
     // A long solve, cancelled: the watcher gets the final `cancelled` state with the best plan so far.
     let long = pb_snapshot(&common::bench_scenarios("arl-explorefull-100r", 1).remove(0));
     let job = client
-        .create_plan_job(pb::CreatePlanJobRequest {
+        .create_plan_job(pb::PlanRoutesRequest {
             snapshot: Some(long),
             horizon: 49,
             time_limit_ms: Some(60_000),
@@ -426,7 +426,7 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
     let status = client.get_plan_job(pb::GetPlanJobRequest { id: "nope".into() }).await.unwrap_err();
     assert_eq!(status.code(), Code::NotFound);
     let status = client
-        .create_plan_job(pb::CreatePlanJobRequest {
+        .create_plan_job(pb::PlanRoutesRequest {
             snapshot: Some(snapshot),
             horizon: 0,
             time_limit_ms: None,
@@ -747,7 +747,7 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
     }
     assert_eq!(http.get(format!("{base}/readyz")).send().await.unwrap().status(), 503);
     let refused = client
-        .create_plan_job(pb::CreatePlanJobRequest {
+        .create_plan_job(pb::PlanRoutesRequest {
             snapshot: Some(snapshot),
             horizon: 5,
             time_limit_ms: None,
@@ -765,7 +765,7 @@ async fn shutdown_cancels_jobs_with_a_final_event_and_returns_in_time() {
     let mut client = grpc(server.addr).await;
     let long = pb_snapshot(&common::bench_scenarios("arl-explorefull-100r", 1).remove(0));
     let job = client
-        .create_plan_job(pb::CreatePlanJobRequest {
+        .create_plan_job(pb::PlanRoutesRequest {
             snapshot: Some(long),
             horizon: 49,
             time_limit_ms: Some(120_000),

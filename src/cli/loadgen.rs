@@ -260,7 +260,7 @@ async fn saturated(
     let mut client = PlannerClient::new(channels[0].clone()).max_encoding_message_size(64 << 20);
     let mut jobs = Vec::new();
     for seed in 0..2u64 {
-        let job = pb::CreatePlanJobRequest {
+        let job = pb::PlanRoutesRequest {
             snapshot: Some(grid.clone()),
             horizon: 49,
             time_limit_ms: Some(600_000),

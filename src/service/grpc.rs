@@ -127,10 +127,10 @@ impl pb::planner_server::Planner for GrpcPlanner {
 
     async fn create_plan_job(
         &self,
-        request: Request<pb::CreatePlanJobRequest>,
+        request: Request<pb::PlanRoutesRequest>,
     ) -> Result<Response<pb::PlanJob>, Status> {
         let deadline = deadline_of(&self.planner, &request)?;
-        let spec = m::job_spec(request.into_inner())?;
+        let spec = m::plan_spec(request.into_inner())?;
         Ok(Response::new(m::job_pb(self.planner.create_plan_job(spec, deadline).await?)))
     }
 

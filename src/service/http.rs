@@ -123,7 +123,7 @@ async fn create_plan_job(
     body: JsonBody,
 ) -> Result<Response, ServiceError> {
     let deadline = deadline_of(&planner, &headers)?;
-    let spec = m::job_spec(parse(body.bytes(), planner.limits().max_list_len())?)?;
+    let spec = m::plan_spec(parse(body.bytes(), planner.limits().max_list_len())?)?;
     Ok(Json(m::job_pb(planner.create_plan_job(spec, deadline).await?)).into_response())
 }
 

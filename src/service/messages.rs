@@ -146,19 +146,8 @@ pub fn next_actions_spec(req: pb::NextActionsRequest) -> Result<NextActionsSpec,
     })
 }
 
-/// A PlanRoutes request in the API's terms.
+/// A PlanRoutes or CreatePlanJob request in the API's terms.
 pub fn plan_spec(req: pb::PlanRoutesRequest) -> Result<PlanSpec, ServiceError> {
-    Ok(PlanSpec {
-        snapshot: snapshot_input(req.snapshot)?,
-        horizon: req.horizon,
-        time_limit: millis(req.time_limit_ms),
-        max_iterations: req.max_iterations,
-        seed: req.seed,
-    })
-}
-
-/// A CreatePlanJob request in the API's terms.
-pub fn job_spec(req: pb::CreatePlanJobRequest) -> Result<PlanSpec, ServiceError> {
     Ok(PlanSpec {
         snapshot: snapshot_input(req.snapshot)?,
         horizon: req.horizon,
