@@ -267,6 +267,13 @@ async fn openapi_json() -> Response {
     ([(header::CONTENT_TYPE, "application/json")], openapi_text()).into_response()
 }
 
+/// The paths of [`routes`], built once: the metrics label every request by them, and building the table
+/// (its handlers) per request would allocate on the hot path.
+pub fn route_paths() -> &'static [&'static str] {
+    static PATHS: OnceLock<Vec<&'static str>> = OnceLock::new();
+    PATHS.get_or_init(|| routes().iter().map(|r| r.path).collect())
+}
+
 /// A REST route with its handler.
 pub type RestRoute = Route<MethodRouter<Arc<Planner>>>;
 

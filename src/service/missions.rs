@@ -539,12 +539,17 @@ impl MissionRegistry {
     pub async fn create(&self, spec: MissionSpec, deadline: Instant) -> Result<MissionInfo, ServiceError> {
         self.engine.refuse_if_shutting_down()?;
         let (model, index, sim_steps) = self.check_spec(&spec)?;
-        let kernel = (spec.controller == ControllerKind::Gnn).then(|| self.engine.models().0[index].kernel());
         let (limits, task, controller) = (self.limits.clone(), spec.task.task(), spec.controller);
         let input = spec.snapshot;
+        let engine = self.engine.clone();
         let prepared = self
             .engine
-            .run(deadline, move || prepare(input, &limits, task, controller, kernel, model, sim_steps))
+            .run(deadline, move || {
+                // Only a simulated GNN mission owns a copy of the weights; it is made on the pool.
+                let gnn = controller == ControllerKind::Gnn && sim_steps.is_some();
+                let kernel = gnn.then(|| engine.models().0[index].kernel());
+                prepare(input, &limits, task, controller, kernel, model, sim_steps)
+            })
             .await??;
         let simulated = prepared.sim.is_some();
         let need = mission_bytes(

@@ -102,7 +102,7 @@ fn operation_of(request: &Request, grpc: bool) -> String {
         axum::http::Method::GET | axum::http::Method::POST | axum::http::Method::DELETE
     );
     match request.extensions().get::<MatchedPath>() {
-        Some(path) if known_method && http::routes().iter().any(|r| r.path == path.as_str()) => {
+        Some(path) if known_method && http::route_paths().contains(&path.as_str()) => {
             format!("{} {}", request.method(), path.as_str())
         }
         _ => "unknown".into(),
