@@ -2,9 +2,8 @@
 //! weight for a batch, without candle's autograd graph.
 //!
 //! Each graph runs on its own (graphs of a batch are disjoint, so the batch gradient is the sum of the
-//! per-graph ones). The forward pass computes its rows with the inference kernel's own row functions
-//! (`kernel::row`), over the same K-hop cone, with a hook that keeps every layer's output per step; the
-//! backward pass walks the steps in reverse. Graphs
+//! per-graph ones). The forward pass is the inference kernel's own (`Kernel::forward` with `KEEP`, which
+//! keeps every step's rows with every layer's output); this module walks the steps back from them. Graphs
 //! run in parallel and their gradients are added in batch order, so the result does not depend on the
 //! number of threads. Tests check loss and gradients against candle's autograd on the op-by-op model.
 //!
@@ -16,7 +15,7 @@
 use rayon::prelude::*;
 
 use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
-use super::kernel::{Cone, KERNEL_LATENTS, Kernel, Stack, axpy, by_latent, mean_of_rows, row, transpose};
+use super::kernel::{KERNEL_LATENTS, Kernel, Stack, Workspace, axpy, by_latent, transpose};
 use super::{GnnConfig, GnnError};
 
 pub use super::FlatParams;
@@ -112,14 +111,7 @@ impl Grads {
     }
 }
 
-/// The hook that fills a row's cache from the shared forward rows (`kernel::row`): the output of every
-/// layer of the row's stack, `layers * L` values.
-#[inline(always)]
-fn keep<const L: usize>(cache: &mut [f32]) -> impl FnMut(usize, &[f32; L]) + '_ {
-    move |li, out| cache[li * L..(li + 1) * L].copy_from_slice(out)
-}
-
-/// Back from `d` (the gradient of the stack's output) through a row cached by [`keep`]: adds the
+/// Back from `d` (the gradient of the stack's output) through a row kept by the forward pass: adds the
 /// weight gradients of layers 1.. and every bias gradient, and returns the gradient of layer 0's
 /// pre-activation (the caller adds layer 0's weight gradient, whose input may be split in blocks).
 #[inline(always)]
@@ -205,11 +197,6 @@ fn add_row<const L: usize>(dst: &mut [f32], src: &[f32; L], scale: f32) {
     }
 }
 
-#[inline(always)]
-fn state<const L: usize>(data: &[f32], stride: usize, offset: usize, i: usize) -> &[f32; L] {
-    (&data[i * stride + offset..i * stride + offset + L]).try_into().expect("state row")
-}
-
 /// Sum over robots of the cross-entropy of `logits` (grouped by `offsets`) against `labels`; with `d`,
 /// writes the gradient of `scale` times that sum at each logit.
 fn cross_entropy(
@@ -241,23 +228,11 @@ fn cross_entropy(
     loss
 }
 
-/// Buffers of one graph's pass, reused across graphs.
+/// Buffers of one graph's pass, reused across graphs: the kernel's forward buffers (kept rows) and the
+/// backward pass's gradients of the states.
 #[derive(Default)]
 struct GradWorkspace {
-    cone: Cone,
-    /// Row caches of the encoders, per cone node and edge.
-    enc_node: Vec<f32>,
-    enc_edge: Vec<f32>,
-    /// Per step j (index j - 1): the edge MLP's row caches (non-linear) or the edge states (linear).
-    edge: Vec<Vec<f32>>,
-    /// Per step j < K: the node MLP's row caches (non-linear) or the node states (linear).
-    node: Vec<Vec<f32>>,
-    /// Per step j < K, non-linear: the mean of each node's received edge states.
-    agg: Vec<Vec<f32>>,
-    /// Per tap: the decoder's row caches on the candidate edges.
-    dec: Vec<Vec<f32>>,
-    proj: Vec<f32>,
-    logits: Vec<f32>,
+    fwd: Workspace,
     d_logit: Vec<f32>,
     d_e: Vec<f32>,
     d_e_prev: Vec<f32>,
@@ -289,148 +264,15 @@ impl<'a> Net<'a> {
         }
     }
 
-    /// Where the state h_j (nodes) or e_j (edges) lives: buffer, row stride and offset of the output.
-    fn h_of<'w, const L: usize>(&self, ws: &'w GradWorkspace, j: usize) -> (&'w [f32], usize, usize) {
-        let stride = self.kernel.cfg.mlp_layers * L;
-        let out = stride - L;
-        match (j, self.core.is_some()) {
-            (0, _) => (&ws.enc_node, stride, out),
-            (_, true) => (&ws.node[j - 1], stride, out),
-            (_, false) => (&ws.node[j - 1], L, 0),
-        }
-    }
-
-    fn e_of<'w, const L: usize>(&self, ws: &'w GradWorkspace, j: usize) -> (&'w [f32], usize, usize) {
-        let stride = self.kernel.cfg.mlp_layers * L;
-        let out = stride - L;
-        match (j, self.core.is_some()) {
-            (0, _) => (&ws.enc_edge, stride, out),
-            (_, true) => (&ws.edge[j - 1], stride, out),
-            (_, false) => (&ws.edge[j - 1], L, 0),
-        }
-    }
-
-    /// Forward over the cone of `g`, caching every layer's output; fills `ws.logits`.
-    fn forward<const L: usize>(&self, g: &ObsGraph, ws: &mut GradWorkspace) {
-        let k = self.kernel.cfg.k;
-        let kernel = self.kernel;
-        ws.cone.build(g, k);
-        let stride = kernel.cfg.mlp_layers * L;
-        let (nv, ne, nc) = (ws.cone.node_of.len(), ws.cone.edge_of.len(), ws.cone.candidates.len());
-        for (buf, rows, stack, feats, width, of) in [
-            (&mut ws.enc_node, nv, &kernel.encoder_node, &g.node_features, NODE_FEATURES, &ws.cone.node_of),
-            (&mut ws.enc_edge, ne, &kernel.encoder_edge, &g.edge_features, EDGE_FEATURES, &ws.cone.edge_of),
-        ] {
-            buf.clear();
-            buf.resize(rows * stride, 0.0);
-            for (p, cache) in buf.chunks_exact_mut(stride).enumerate() {
-                let x = of[p] as usize;
-                row::encode::<L>(stack, &feats[x * width..(x + 1) * width], keep(cache));
-            }
-        }
-        ws.edge.resize_with(k, Vec::new);
-        ws.node.resize_with(k, Vec::new);
-        ws.agg.resize_with(k, Vec::new);
-        ws.dec.resize_with(k + 1, Vec::new);
-        ws.logits.clear();
-        ws.logits.resize(nc, kernel.output_b);
-        self.tap_forward::<L>(0, ws);
-        for j in 1..=k {
-            let reach = k - j;
-            let (n_edges, n_nodes) = (ws.cone.edges_within[reach], ws.cone.nodes_within[reach]);
-            let n_feeding = ws.cone.nodes_within[(reach + 1).min(k)];
-            let mut edge = std::mem::take(&mut ws.edge[j - 1]);
-            let mut node = std::mem::take(&mut ws.node[j - 1]);
-            let mut agg = std::mem::take(&mut ws.agg[j - 1]);
-            let mut proj = std::mem::take(&mut ws.proj);
-            let (h_prev, hs, ho) = self.h_of::<L>(ws, j - 1);
-            let (e_prev, es, eo) = self.e_of::<L>(ws, j - 1);
-            let cone = &ws.cone;
-            edge.clear();
-            node.clear();
-            agg.clear();
-            match &kernel.core {
-                Some((core_edge, core_node)) => {
-                    proj.clear();
-                    for p in 0..n_feeding {
-                        let (r_acc, s_acc) = row::project::<L>(core_edge, state::<L>(h_prev, hs, ho, p));
-                        proj.extend_from_slice(&r_acc);
-                        proj.extend_from_slice(&s_acc);
-                    }
-                    edge.resize(n_edges * stride, 0.0);
-                    for (q, cache) in edge.chunks_exact_mut(stride).enumerate() {
-                        let (s, r) = (cone.snd[q] as usize, cone.rcv[q] as usize);
-                        let (pr, ps) =
-                            (&proj[r * 2 * L..r * 2 * L + L], &proj[s * 2 * L + L..(s + 1) * 2 * L]);
-                        let own = state::<L>(e_prev, es, eo, q);
-                        row::core_edge::<L>(core_edge, own, pr, ps, keep(cache));
-                    }
-                    if j < k {
-                        agg.resize(n_nodes * L, 0.0);
-                        node.resize(n_nodes * stride, 0.0);
-                        for p in 0..n_nodes {
-                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
-                            let mean = mean_of_rows::<L>(&edge, stride, stride - L, from, to);
-                            agg[p * L..(p + 1) * L].copy_from_slice(&mean);
-                            let own = state::<L>(h_prev, hs, ho, p);
-                            row::core_node::<L>(
-                                core_node,
-                                &mean,
-                                own,
-                                keep(&mut node[p * stride..(p + 1) * stride]),
-                            );
-                        }
-                    }
-                }
-                None => {
-                    for q in 0..n_edges {
-                        edge.extend_from_slice(state::<L>(h_prev, hs, ho, cone.snd[q] as usize));
-                    }
-                    if j < k {
-                        node.resize(n_nodes * L, 0.0);
-                        for p in 0..n_nodes {
-                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
-                            let mean = mean_of_rows::<L>(&edge, L, 0, from, to);
-                            node[p * L..(p + 1) * L].copy_from_slice(&mean);
-                        }
-                    }
-                }
-            }
-            ws.edge[j - 1] = edge;
-            ws.node[j - 1] = node;
-            ws.agg[j - 1] = agg;
-            ws.proj = proj;
-            self.tap_forward::<L>(j, ws);
-        }
-    }
-
-    /// The decoder on the candidate edges of e_j, folded into the logits.
-    fn tap_forward<const L: usize>(&self, j: usize, ws: &mut GradWorkspace) {
-        let dec = &self.kernel.decoder_edge;
-        let stride = dec.layers.len() * L;
-        let mut cache = std::mem::take(&mut ws.dec[j]);
-        let mut logits = std::mem::take(&mut ws.logits);
-        let (e, es, eo) = self.e_of::<L>(ws, j);
-        let w = &self.kernel.output_w[j * L..(j + 1) * L];
-        cache.clear();
-        cache.resize(ws.cone.candidates.len() * stride, 0.0);
-        for (c, rowc) in cache.chunks_exact_mut(stride).enumerate() {
-            let x = state::<L>(e, es, eo, ws.cone.candidates[c] as usize);
-            logits[c] += row::tap::<L>(dec, x, w, keep(rowc));
-        }
-        ws.dec[j] = cache;
-        ws.logits = logits;
-    }
-
     /// Backward through tap j: output weights, decoder, and the gradient of e_j added to `d_e`.
     fn tap_backward<const L: usize>(&self, j: usize, ws: &GradWorkspace, d_e: &mut [f32], grads: &mut Grads) {
         let stride = self.kernel.decoder_edge.layers.len() * L;
-        let (e, es, eo) = self.e_of::<L>(ws, j);
+        let e = self.kernel.kept_edges::<L>(&ws.fwd, j);
         let w: &[f32; L] = self.kernel.output_w[j * L..(j + 1) * L].try_into().expect("tap weights");
         let dec = &self.decoder_edge;
-        for (c, &q) in ws.cone.candidates.iter().enumerate() {
+        for (c, &q) in ws.fwd.cone.candidates.iter().enumerate() {
             let dl = ws.d_logit[c];
-            let cache = &ws.dec[j][c * stride..(c + 1) * stride];
+            let cache = &ws.fwd.dec[j][c * stride..(c + 1) * stride];
             add_row::<L>(
                 &mut grads.output_w[j * L..(j + 1) * L],
                 cache[stride - L..].try_into().expect("tap"),
@@ -440,7 +282,7 @@ impl<'a> Net<'a> {
             add_row(&mut d, w, dl);
             let g0 = backward_row(dec, cache, d, &mut grads.decoder_edge);
             let q = q as usize;
-            outer_add(&mut grads.decoder_edge.w[0], 0, state::<L>(e, es, eo, q), &g0);
+            outer_add(&mut grads.decoder_edge.w[0], 0, e.state::<L>(q), &g0);
             let dst: &mut [f32; L] = (&mut d_e[q * L..(q + 1) * L]).try_into().expect("edge row");
             input_grad_add(dst, dec.out_major[0], L, 0, &g0);
         }
@@ -451,7 +293,7 @@ impl<'a> Net<'a> {
     fn backward<const L: usize>(&self, g: &ObsGraph, ws: &mut GradWorkspace, grads: &mut Grads) {
         let k = self.kernel.cfg.k;
         let stride = self.kernel.cfg.mlp_layers * L;
-        let (nv, ne) = (ws.cone.node_of.len(), ws.cone.edge_of.len());
+        let (nv, ne) = (ws.fwd.cone.node_of.len(), ws.fwd.cone.edge_of.len());
         let mut d_e = std::mem::take(&mut ws.d_e);
         let mut d_e_prev = std::mem::take(&mut ws.d_e_prev);
         let mut d_h = std::mem::take(&mut ws.d_h);
@@ -464,28 +306,31 @@ impl<'a> Net<'a> {
         self.tap_backward::<L>(k, ws, &mut d_e, grads);
         for j in (1..=k).rev() {
             let reach = k - j;
-            let cone = &ws.cone;
+            let cone = &ws.fwd.cone;
             let (n_edges, n_nodes) = (cone.edges_within[reach], cone.nodes_within[reach]);
             let n_feeding = cone.nodes_within[(reach + 1).min(k)];
             let n_prev_edges = if j == 1 { ne } else { cone.edges_within[(reach + 1).min(k - 1)] };
             d_h_prev[..n_feeding * L].fill(0.0);
             d_e_prev[..n_prev_edges * L].fill(0.0);
-            let (h_prev, hs, ho) = self.h_of::<L>(ws, j - 1);
+            let h_prev = self.kernel.kept_nodes::<L>(&ws.fwd, j - 1);
             match (&self.core, grads.core.as_mut()) {
                 (Some((core_edge, core_node)), Some((g_edge, g_node))) => {
                     if j < k {
-                        let (cache, agg) = (&ws.node[j - 1], &ws.agg[j - 1]);
+                        let (node, edge) = (
+                            self.kernel.kept_nodes::<L>(&ws.fwd, j),
+                            self.kernel.kept_edges::<L>(&ws.fwd, j),
+                        );
                         for p in 0..n_nodes {
+                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
                             let d: [f32; L] = d_h[p * L..(p + 1) * L].try_into().expect("node row");
-                            let g0 = backward_row(core_node, &cache[p * stride..(p + 1) * stride], d, g_node);
-                            outer_add(&mut g_node.w[0], 0, &agg[p * L..(p + 1) * L], &g0);
-                            outer_add(&mut g_node.w[0], L, state::<L>(h_prev, hs, ho, p), &g0);
+                            let g0 = backward_row(core_node, node.row(p), d, g_node);
+                            outer_add(&mut g_node.w[0], 0, &edge.mean::<L>(from, to), &g0);
+                            outer_add(&mut g_node.w[0], L, h_prev.state::<L>(p), &g0);
                             let mut d_agg = [0.0; L];
                             input_grad_add(&mut d_agg, core_node.out_major[0], 2 * L, 0, &g0);
                             let dst: &mut [f32; L] =
                                 (&mut d_h_prev[p * L..(p + 1) * L]).try_into().expect("node row");
                             input_grad_add(dst, core_node.out_major[0], 2 * L, L, &g0);
-                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
                             if to > from {
                                 let inv = 1.0 / (to - from) as f32;
                                 for q in from..to {
@@ -496,13 +341,13 @@ impl<'a> Net<'a> {
                     }
                     d_proj.clear();
                     d_proj.resize(n_feeding * 2 * L, 0.0);
-                    let (e_prev, es, eo) = self.e_of::<L>(ws, j - 1);
-                    let cache = &ws.edge[j - 1];
+                    let e_prev = self.kernel.kept_edges::<L>(&ws.fwd, j - 1);
+                    let edge = self.kernel.kept_edges::<L>(&ws.fwd, j);
                     let w0 = core_edge.out_major[0];
                     for q in 0..n_edges {
                         let d: [f32; L] = d_e[q * L..(q + 1) * L].try_into().expect("edge row");
-                        let g0 = backward_row(core_edge, &cache[q * stride..(q + 1) * stride], d, g_edge);
-                        outer_add(&mut g_edge.w[0], 0, state::<L>(e_prev, es, eo, q), &g0);
+                        let g0 = backward_row(core_edge, edge.row(q), d, g_edge);
+                        outer_add(&mut g_edge.w[0], 0, e_prev.state::<L>(q), &g0);
                         let dst: &mut [f32; L] =
                             (&mut d_e_prev[q * L..(q + 1) * L]).try_into().expect("edge row");
                         input_grad_add(dst, w0, 3 * L, 0, &g0);
@@ -511,7 +356,7 @@ impl<'a> Net<'a> {
                         add_row(&mut d_proj[s * 2 * L + L..(s + 1) * 2 * L], &g0, 1.0);
                     }
                     for p in 0..n_feeding {
-                        let x = state::<L>(h_prev, hs, ho, p);
+                        let x = h_prev.state::<L>(p);
                         let dr: [f32; L] = d_proj[p * 2 * L..p * 2 * L + L].try_into().expect("proj row");
                         let ds: [f32; L] =
                             d_proj[p * 2 * L + L..(p + 1) * 2 * L].try_into().expect("proj row");
@@ -552,20 +397,20 @@ impl<'a> Net<'a> {
             (
                 &self.encoder_edge,
                 &mut grads.encoder_edge,
-                &ws.enc_edge,
+                &ws.fwd.edges[0],
                 &d_e,
                 &g.edge_features,
                 EDGE_FEATURES,
-                &ws.cone.edge_of,
+                &ws.fwd.cone.edge_of,
             ),
             (
                 &self.encoder_node,
                 &mut grads.encoder_node,
-                &ws.enc_node,
+                &ws.fwd.nodes[0],
                 &d_h,
                 &g.node_features,
                 NODE_FEATURES,
-                &ws.cone.node_of,
+                &ws.fwd.cone.node_of,
             ),
         ] {
             for (p, cache_row) in cache.chunks_exact(stride).enumerate() {
@@ -590,9 +435,9 @@ impl<'a> Net<'a> {
         scale: f32,
         ws: &mut GradWorkspace,
     ) -> (f64, Grads) {
-        self.forward::<L>(g, ws);
+        self.kernel.forward::<L, true>(g, &mut ws.fwd);
         let mut d_logit = std::mem::take(&mut ws.d_logit);
-        let loss = cross_entropy(&ws.logits, &g.candidate_offsets, labels, scale, Some(&mut d_logit));
+        let loss = cross_entropy(&ws.fwd.logits, &g.candidate_offsets, labels, scale, Some(&mut d_logit));
         ws.d_logit = d_logit;
         let mut grads = Grads::zeros(self.kernel);
         self.backward::<L>(g, ws, &mut grads);
@@ -667,7 +512,7 @@ pub fn batch_loss(kernel: &Kernel, graphs: &[(&ObsGraph, &[u32])]) -> Result<f32
     let robots: usize = graphs.iter().map(|(g, _)| g.n_robots).sum();
     let sums: Vec<f64> = graphs
         .par_iter()
-        .map_init(super::Workspace::default, |ws, (g, labels)| {
+        .map_init(Workspace::default, |ws, (g, labels)| {
             cross_entropy(kernel.logits(g, ws), &g.candidate_offsets, labels, 1.0, None)
         })
         .collect();

@@ -276,15 +276,114 @@ pub(super) struct Cone {
     pub(super) candidates: Vec<u32>,
 }
 
-/// Reusable buffers of one inference, in the kernel's renumbered order.
+/// Reusable buffers of one forward pass, in the kernel's renumbered order.
+///
+/// Inference keeps one slot of node and edge rows and updates it in place, each row holding just the
+/// state. The gradient pass (`KEEP`) keeps slot j for step j, and a row of a step that ran a stack holds
+/// every layer's output, the state last, for its backward pass; it also keeps the decoder's rows per tap.
 #[derive(Debug, Default, Clone)]
 pub struct Workspace {
-    cone: Cone,
-    h: Vec<f32>,
-    e: Vec<f32>,
+    pub(super) cone: Cone,
+    pub(super) nodes: Vec<Vec<f32>>,
+    pub(super) edges: Vec<Vec<f32>>,
+    /// Per tap j (`KEEP` only): the decoder's rows on the candidate edges.
+    pub(super) dec: Vec<Vec<f32>>,
     /// Per node, the receiver block then the sender block of the edge MLP's first layer.
     proj: Vec<f32>,
-    logits: Vec<f32>,
+    pub(super) logits: Vec<f32>,
+}
+
+/// Rows of `stride` floats, each ending with an `L`-wide state.
+#[derive(Clone, Copy)]
+pub(super) struct Rows<'a> {
+    data: &'a [f32],
+    stride: usize,
+}
+
+impl<'a> Rows<'a> {
+    #[inline(always)]
+    pub(super) fn state<const L: usize>(&self, i: usize) -> &'a [f32; L] {
+        let end = (i + 1) * self.stride;
+        (&self.data[end - L..end]).try_into().expect("state row")
+    }
+
+    /// Row `i` whole: every layer's output of a kept row.
+    #[inline(always)]
+    pub(super) fn row(&self, i: usize) -> &'a [f32] {
+        &self.data[i * self.stride..(i + 1) * self.stride]
+    }
+
+    /// The mean of the states of rows `from..to` (zero for none): a node's aggregate of the edge states it
+    /// receives.
+    #[inline(always)]
+    pub(super) fn mean<const L: usize>(&self, from: usize, to: usize) -> [f32; L] {
+        let mut out = [0.0; L];
+        for q in from..to {
+            let state = self.state::<L>(q);
+            for o in 0..L {
+                out[o] += state[o];
+            }
+        }
+        if to > from {
+            let inv = 1.0 / (to - from) as f32;
+            for o in out.iter_mut() {
+                *o *= inv;
+            }
+        }
+        out
+    }
+}
+
+/// The hook that keeps a row's layer outputs when `KEEP` (and compiles away otherwise).
+#[inline(always)]
+fn record<const L: usize, const KEEP: bool>(row: &mut [f32]) -> impl FnMut(usize, &[f32; L]) + '_ {
+    move |li, out| {
+        if KEEP {
+            row[li * L..(li + 1) * L].copy_from_slice(out)
+        }
+    }
+}
+
+/// Writes a row's state (its last `L` values).
+#[inline(always)]
+fn set_state<const L: usize>(row: &mut [f32], state: &[f32; L]) {
+    let n = row.len();
+    row[n - L..].copy_from_slice(state);
+}
+
+/// The slot of step `j`'s rows: its own with `KEEP`, else the one slot inference updates in place.
+#[inline(always)]
+const fn slot<const KEEP: bool>(j: usize) -> usize {
+    if KEEP { j } else { 0 }
+}
+
+/// Step `step`'s rows to write and, with `KEEP`, the step before's to read. Without `KEEP` the rows are
+/// updated in place (a row's own state is read from it before it is written), which keeps inference's
+/// memory traffic to one buffer per kind.
+#[inline(always)]
+fn step_rows<const KEEP: bool>(v: &mut [Vec<f32>], step: usize) -> (Option<&[f32]>, &mut Vec<f32>) {
+    if KEEP {
+        let (a, b) = v.split_at_mut(step);
+        (Some(&a[step - 1]), &mut b[0])
+    } else {
+        (None, &mut v[0])
+    }
+}
+
+/// A row's own state before this step: from the kept rows of the step before, or (in place) the row itself.
+#[inline(always)]
+fn own_state<const L: usize>(before: Option<Rows<'_>>, i: usize, row: &[f32]) -> [f32; L] {
+    match before {
+        Some(rows) => *rows.state::<L>(i),
+        None => row[row.len() - L..].try_into().expect("state row"),
+    }
+}
+
+/// Grows `buf` to at least `len` values (every row a step reads was written by it first).
+fn grow(buf: &mut Vec<f32>, len: usize) {
+    if buf.len() < len {
+        buf.resize(len, 0.0);
+    }
 }
 
 impl Kernel {
@@ -359,18 +458,40 @@ impl Kernel {
 
     /// Candidate logits of `g` (grouped by `g.candidate_offsets`), valid until the next call on `ws`.
     pub fn logits<'w>(&self, g: &ObsGraph, ws: &'w mut Workspace) -> &'w [f32] {
-        by_latent!(self.cfg.latent, L => self.run::<L>(g, ws));
+        by_latent!(self.cfg.latent, L => self.forward::<L, false>(g, ws));
         &ws.logits
     }
 
-    fn run<const L: usize>(&self, g: &ObsGraph, ws: &mut Workspace) {
+    /// Row width of step `j`'s rows: every layer's output when `KEEP` and the step ran a stack (the
+    /// encoders at step 0, a non-linear core after), else the state alone.
+    #[inline(always)]
+    pub(super) fn stride<const L: usize, const KEEP: bool>(&self, j: usize) -> usize {
+        if KEEP && (j == 0 || self.core.is_some()) { self.cfg.mlp_layers * L } else { L }
+    }
+
+    /// The node rows of step `j` kept by a `KEEP` forward pass on `ws`.
+    pub(super) fn kept_nodes<'w, const L: usize>(&self, ws: &'w Workspace, j: usize) -> Rows<'w> {
+        Rows { data: &ws.nodes[j], stride: self.stride::<L, true>(j) }
+    }
+
+    /// The edge rows of step `j` kept by a `KEEP` forward pass on `ws`.
+    pub(super) fn kept_edges<'w, const L: usize>(&self, ws: &'w Workspace, j: usize) -> Rows<'w> {
+        Rows { data: &ws.edges[j], stride: self.stride::<L, true>(j) }
+    }
+
+    /// The one forward pass, for inference and (with `KEEP`) for the gradient pass, which reads the kept
+    /// rows back for its backward pass: fills `ws.logits`.
+    pub(super) fn forward<const L: usize, const KEEP: bool>(&self, g: &ObsGraph, ws: &mut Workspace) {
         let k = self.cfg.k;
         ws.cone.build(g, k);
+        let slots = if KEEP { k + 1 } else { 1 };
+        ws.nodes.resize_with(slots, Vec::new);
+        ws.edges.resize_with(slots, Vec::new);
+        ws.dec.resize_with(if KEEP { k + 1 } else { 0 }, Vec::new);
+        for buf in ws.nodes.iter_mut().chain(ws.edges.iter_mut()).chain(ws.dec.iter_mut()) {
+            buf.clear();
+        }
         let (nv, ne) = (ws.cone.node_of.len(), ws.cone.edge_of.len());
-        ws.h.clear();
-        ws.h.resize(nv * L, 0.0);
-        ws.e.clear();
-        ws.e.resize(ne * L, 0.0);
         ws.proj.clear();
         ws.proj.resize(nv * 2 * L, 0.0);
         ws.logits.clear();
@@ -379,81 +500,106 @@ impl Kernel {
 
         // Encoders on the whole cone.
         {
+            let s = self.stride::<L, KEEP>(0);
+            let (h, e) = (&mut ws.nodes[0], &mut ws.edges[0]);
+            grow(h, nv * s);
+            grow(e, ne * s);
             let node_of = &ws.cone.node_of;
-            par_rows::<L>(&mut ws.h[..], threads, |p, out| {
+            par_rows(h, s, threads, |p, out| {
                 let n = node_of[p] as usize;
                 let x = &g.node_features[n * NODE_FEATURES..(n + 1) * NODE_FEATURES];
-                *out = row::encode(&self.encoder_node, x, |_, _| {});
+                let state = row::encode(&self.encoder_node, x, record::<L, KEEP>(out));
+                set_state(out, &state);
             });
             let edge_of = &ws.cone.edge_of;
-            par_rows::<L>(&mut ws.e[..], threads, |q, out| {
+            par_rows(e, s, threads, |q, out| {
                 let x = edge_of[q] as usize;
                 let x = &g.edge_features[x * EDGE_FEATURES..(x + 1) * EDGE_FEATURES];
-                *out = row::encode(&self.encoder_edge, x, |_, _| {});
+                let state = row::encode(&self.encoder_edge, x, record::<L, KEEP>(out));
+                set_state(out, &state);
             });
         }
-        self.tap::<L>(0, ws);
+        self.tap::<L, KEEP>(0, ws);
         for step in 1..=k {
             let reach = k - step;
             let n_edges = ws.cone.edges_within[reach];
             let n_nodes = ws.cone.nodes_within[reach];
+            let s = self.stride::<L, KEEP>(step);
+            let before = self.stride::<L, KEEP>(step - 1);
+            let cone = &ws.cone;
+            let h_prev = Rows { data: &ws.nodes[slot::<KEEP>(step - 1)], stride: before };
             match &self.core {
                 Some((core_edge, core_node)) => {
                     // Receiver and sender blocks of the edge MLP's first layer, once per node that feeds an
                     // active edge (senders may be one hop further out than receivers).
-                    let n_feeding = ws.cone.nodes_within[(reach + 1).min(k)];
-                    {
-                        let h = &ws.h;
-                        proj_rows::<L>(&mut ws.proj[..n_feeding * 2 * L], threads, |p, r_part, s_part| {
-                            (*r_part, *s_part) = row::project(core_edge, &h[p * L..(p + 1) * L]);
-                        });
-                    }
-                    {
-                        let (snd, rcv, proj) = (&ws.cone.snd, &ws.cone.rcv, &ws.proj);
-                        par_rows::<L>(&mut ws.e[..n_edges * L], threads, |q, out| {
-                            let (s, r) = (snd[q] as usize, rcv[q] as usize);
-                            let (pr, ps) =
-                                (&proj[r * 2 * L..r * 2 * L + L], &proj[s * 2 * L + L..(s + 1) * 2 * L]);
-                            let own = *out;
-                            *out = row::core_edge(core_edge, &own, pr, ps, |_, _| {});
-                        });
-                    }
+                    let n_feeding = cone.nodes_within[(reach + 1).min(k)];
+                    proj_rows::<L>(&mut ws.proj[..n_feeding * 2 * L], threads, |p, r_part, s_part| {
+                        (*r_part, *s_part) = row::project(core_edge, h_prev.state::<L>(p));
+                    });
+                    let proj = &ws.proj;
+                    let (e_prev, e_next) = step_rows::<KEEP>(&mut ws.edges, step);
+                    let e_prev = e_prev.map(|data| Rows { data, stride: before });
+                    grow(e_next, n_edges * s);
+                    par_rows(&mut e_next[..n_edges * s], s, threads, |q, out| {
+                        let (snd, rcv) = (cone.snd[q] as usize, cone.rcv[q] as usize);
+                        let (pr, ps) =
+                            (&proj[rcv * 2 * L..rcv * 2 * L + L], &proj[snd * 2 * L + L..(snd + 1) * 2 * L]);
+                        let own = own_state::<L>(e_prev, q, out);
+                        let state = row::core_edge(core_edge, &own, pr, ps, record::<L, KEEP>(out));
+                        set_state(out, &state);
+                    });
                     if step < k {
-                        let (e, in_start) = (&ws.e, &ws.cone.in_start);
-                        par_rows::<L>(&mut ws.h[..n_nodes * L], threads, |p, out| {
-                            let agg = mean_rows::<L>(e, in_start[p] as usize, in_start[p + 1] as usize);
-                            let own = *out;
-                            *out = row::core_node(core_node, &agg, &own, |_, _| {});
+                        let e_next = Rows { data: &ws.edges[slot::<KEEP>(step)], stride: s };
+                        let (h_prev, h_next) = step_rows::<KEEP>(&mut ws.nodes, step);
+                        let h_prev = h_prev.map(|data| Rows { data, stride: before });
+                        grow(h_next, n_nodes * s);
+                        par_rows(&mut h_next[..n_nodes * s], s, threads, |p, out| {
+                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
+                            let agg = e_next.mean::<L>(from, to);
+                            let own = own_state::<L>(h_prev, p, out);
+                            let state = row::core_node(core_node, &agg, &own, record::<L, KEEP>(out));
+                            set_state(out, &state);
                         });
                     }
                 }
                 None => {
                     // Each edge takes its sender's state; each node the mean of what it receives.
-                    {
-                        let (snd, h) = (&ws.cone.snd, &ws.h);
-                        par_rows::<L>(&mut ws.e[..n_edges * L], threads, |q, row| {
-                            let s = snd[q] as usize;
-                            row.copy_from_slice(&h[s * L..(s + 1) * L]);
-                        });
-                    }
+                    let (_, e_next) = step_rows::<KEEP>(&mut ws.edges, step);
+                    grow(e_next, n_edges * s);
+                    par_rows(&mut e_next[..n_edges * s], s, threads, |q, out| {
+                        out.copy_from_slice(h_prev.state::<L>(cone.snd[q] as usize));
+                    });
                     if step < k {
-                        let (e, in_start) = (&ws.e, &ws.cone.in_start);
-                        par_rows::<L>(&mut ws.h[..n_nodes * L], threads, |p, row| {
-                            *row = mean_rows::<L>(e, in_start[p] as usize, in_start[p + 1] as usize);
+                        let e_next = Rows { data: &ws.edges[slot::<KEEP>(step)], stride: s };
+                        let (_, h_next) = step_rows::<KEEP>(&mut ws.nodes, step);
+                        grow(h_next, n_nodes * s);
+                        par_rows(&mut h_next[..n_nodes * s], s, threads, |p, out| {
+                            let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
+                            out.copy_from_slice(&e_next.mean::<L>(from, to));
                         });
                     }
                 }
             }
-            self.tap::<L>(step, ws);
+            self.tap::<L, KEEP>(step, ws);
         }
     }
 
     /// Folds tap `step` (the decoder on the candidate edges) into the logits.
-    fn tap<const L: usize>(&self, step: usize, ws: &mut Workspace) {
+    fn tap<const L: usize, const KEEP: bool>(&self, step: usize, ws: &mut Workspace) {
         let w = &self.output_w[step * L..(step + 1) * L];
+        let e = Rows { data: &ws.edges[slot::<KEEP>(step)], stride: self.stride::<L, KEEP>(step) };
+        let kept = if KEEP { self.decoder_edge.layers.len() * L } else { 0 };
+        let cache: &mut [f32] = match ws.dec.get_mut(step) {
+            Some(buf) => {
+                grow(buf, ws.cone.candidates.len() * kept);
+                buf
+            }
+            None => &mut [],
+        };
         for (c, &q) in ws.cone.candidates.iter().enumerate() {
-            let q = q as usize;
-            ws.logits[c] += row::tap::<L>(&self.decoder_edge, &ws.e[q * L..(q + 1) * L], w, |_, _| {});
+            let rows = &mut cache[c * kept..(c + 1) * kept];
+            ws.logits[c] +=
+                row::tap::<L>(&self.decoder_edge, e.state::<L>(q as usize), w, record::<L, KEEP>(rows));
         }
     }
 }
@@ -546,24 +692,20 @@ impl Cone {
     }
 }
 
-/// Runs `f(row_index, row)` over the `W`-wide rows of `data`, on rayon's pool for large inputs. Every row
-/// is computed by the same code whichever thread runs it, so the result does not depend on the split.
-fn par_rows<const W: usize>(
-    data: &mut [f32],
-    threads: usize,
-    f: impl Fn(usize, &mut [f32; W]) + Sync + Send,
-) {
-    let rows = data.len() / W;
+/// Runs `f(row_index, row)` over the `stride`-wide rows of `data`, on rayon's pool for large inputs. Every
+/// row is computed by the same code whichever thread runs it, so the result does not depend on the split.
+fn par_rows(data: &mut [f32], stride: usize, threads: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    let rows = data.len() / stride;
     if threads <= 1 || rows < PARALLEL_ROWS {
-        for (i, row) in data.chunks_exact_mut(W).enumerate() {
-            f(i, row.try_into().expect("row of the block width"));
+        for (i, row) in data.chunks_exact_mut(stride).enumerate() {
+            f(i, row);
         }
         return;
     }
     let per = rows.div_ceil(threads * 4).max(64);
-    data.par_chunks_mut(per * W).enumerate().for_each(|(c, chunk)| {
-        for (i, row) in chunk.chunks_exact_mut(W).enumerate() {
-            f(c * per + i, row.try_into().expect("row of the block width"));
+    data.par_chunks_mut(per * stride).enumerate().for_each(|(c, chunk)| {
+        for (i, row) in chunk.chunks_exact_mut(stride).enumerate() {
+            f(c * per + i, row);
         }
     });
 }
@@ -591,36 +733,4 @@ fn proj_rows<const L: usize>(
             body(c * per + i, row);
         }
     });
-}
-
-/// Mean of the rows `from..to` of `e` (zero for none).
-#[inline(always)]
-fn mean_rows<const L: usize>(e: &[f32], from: usize, to: usize) -> [f32; L] {
-    mean_of_rows::<L>(e, L, 0, from, to)
-}
-
-/// The mean of rows `from..to` of `data` (rows of `stride` floats, the value at `offset` in each): a node's
-/// aggregate of the edge states it receives (zero without any), for the kernel and the gradient pass.
-#[inline(always)]
-pub(super) fn mean_of_rows<const L: usize>(
-    data: &[f32],
-    stride: usize,
-    offset: usize,
-    from: usize,
-    to: usize,
-) -> [f32; L] {
-    let mut out = [0.0; L];
-    for q in from..to {
-        let row = &data[q * stride + offset..q * stride + offset + L];
-        for o in 0..L {
-            out[o] += row[o];
-        }
-    }
-    if to > from {
-        let inv = 1.0 / (to - from) as f32;
-        for o in out.iter_mut() {
-            *o *= inv;
-        }
-    }
-    out
 }
