@@ -22,11 +22,15 @@ RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin covp
 COPY --from=build /covplan /usr/local/bin/covplan
 # The models are embedded in the binary; their manifests and README ship alongside for reference.
 COPY models /usr/share/covplan/models
-USER 10001
+# Missions and plan jobs live in /var/lib/covplan (covplan.db, SQLite): mount a volume there.
+RUN mkdir -p /var/lib/covplan && chown 10001 /var/lib/covplan
+VOLUME /var/lib/covplan
 # gRPC and REST share this port. Listening on all interfaces needs a token
 # (COVPLAN_AUTH_TOKEN_FILE=/run/secrets/covplan-token) or, knowingly, COVPLAN_INSECURE=true.
 ENV COVPLAN_ADDR=0.0.0.0:8080 \
-    COVPLAN_LOG_FORMAT=json
+    COVPLAN_LOG_FORMAT=json \
+    COVPLAN_DATA_DIR=/var/lib/covplan
+USER 10001
 EXPOSE 8080
 HEALTHCHECK --interval=10s --timeout=3s --start-period=5s --retries=3 CMD ["covplan", "healthcheck"]
 ENTRYPOINT ["covplan"]

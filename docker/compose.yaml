@@ -13,8 +13,14 @@ services:
       COVPLAN_LOG_FORMAT: json
     secrets:
       - covplan-token
+    volumes:
+      # Missions and plan jobs (SQLite) outlive the container.
+      - covplan-data:/var/lib/covplan
     restart: unless-stopped
     stop_grace_period: 10s
+
+volumes:
+  covplan-data:
 
 secrets:
   covplan-token:

@@ -360,8 +360,9 @@ fn serve_runs_from_a_config_file_with_a_token_and_the_demo_and_stops_on_sigterm(
     std::fs::write(
         &config,
         format!(
-            "addr: {addr}\nauth_token_file: {}\ndemo: true\nmax_robots: 50\n",
-            dir.path().join("token").display()
+            "addr: {addr}\nauth_token_file: {}\ndemo: true\nmax_robots: 50\ndata_dir: {}\n",
+            dir.path().join("token").display(),
+            dir.path().join("data").display()
         ),
     )
     .unwrap();

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Args;
 use covplan::service::settings::{LogFormat, Settings, TABLE};
-use covplan::service::{self, Planner, missions};
+use covplan::service::{self, Planner, missions, store};
 
 /// Options of `covplan serve`: the config file, `--print-config`, and one flag per setting of the
 /// service's settings table (`covplan::service::settings`), each also read from `COVPLAN_<NAME>` and from
@@ -126,7 +126,11 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
         n => n,
     };
     let connections = settings.connection_limits();
-    let planner = Arc::new(Planner::new(settings.default_model.as_deref(), workers, settings.limits())?);
+    let data_dir = settings.data_dir.clone().unwrap_or_else(store::default_data_dir);
+    let store = service::open_store(&settings.store, &data_dir).context("invalid setting store")?;
+    let store_name = store.describe();
+    let planner =
+        Arc::new(Planner::with_store(settings.default_model.as_deref(), workers, settings.limits(), store)?);
     let demo = settings.demo;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -137,7 +141,9 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
     runtime.block_on(async move {
         let listener =
             tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
-        if demo {
+        let (missions_back, jobs_back) = planner.restore().await?;
+        // The demo mission comes back from a durable store like any other.
+        if demo && planner.get_mission("demo").is_err() {
             planner.create_mission(missions::demo_spec(2.0)?, planner.deadline(None)).await?;
         }
         let (models, default) = planner.models();
@@ -147,6 +153,9 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
             workers,
             auth = token.is_some(),
             demo,
+            store = %store_name,
+            restored_missions = missions_back,
+            restored_jobs = jobs_back,
             ready_ms = started.elapsed().as_millis() as u64,
             "covplan serving gRPC and REST"
         );

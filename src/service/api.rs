@@ -3,6 +3,7 @@
 //! three parts and joins them where a request needs two (a NextActions call that updates a mission); each
 //! part owns its own state.
 
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -15,6 +16,27 @@ use super::error::ServiceError;
 use super::jobs::{JobRegistry, JobState};
 use super::limits::Limits;
 use super::missions::{MissionEvent, MissionInfo, MissionRegistry, MissionSpec};
+use super::sqlite::SqliteStore;
+use super::store::{MemoryStore, Store, StoreError};
+
+/// The store `--store` names: `memory`, `sqlite` (the file `covplan.db` in `data_dir`) or
+/// `sqlite:PATH` (that file).
+pub fn open_store(url: &str, data_dir: &Path) -> Result<Arc<dyn Store>, StoreError> {
+    let path: PathBuf = match url {
+        "memory" => return Ok(Arc::new(MemoryStore)),
+        "sqlite" => data_dir.join("covplan.db"),
+        other => match other.strip_prefix("sqlite:") {
+            Some(path) if !path.is_empty() => PathBuf::from(path.trim_start_matches("//")),
+            _ => {
+                return Err(StoreError::Open {
+                    url: url.into(),
+                    reason: "not a store this build knows (memory, sqlite, sqlite:PATH)".into(),
+                });
+            }
+        },
+    };
+    Ok(Arc::new(SqliteStore::open(&path)?))
+}
 
 /// A NextActions request.
 #[derive(Debug, Clone, Default)]
@@ -38,14 +60,45 @@ pub struct Planner {
 
 impl Planner {
     /// Loads every shipped model (the default is `default_model`, or the coverage default), with
-    /// `workers` threads for inference.
+    /// `workers` threads for inference; nothing outlives the process (the memory store).
     pub fn new(default_model: Option<&str>, workers: usize, limits: Limits) -> Result<Self, ServiceError> {
-        let engine = Arc::new(Engine::new(default_model, workers, limits)?);
+        Self::with_store(default_model, workers, limits, Arc::new(MemoryStore))
+    }
+
+    /// Like [`Planner::new`], writing missions and plan jobs through to `store`; call
+    /// [`Planner::restore`] before serving to bring back what it holds.
+    pub fn with_store(
+        default_model: Option<&str>,
+        workers: usize,
+        limits: Limits,
+        store: Arc<dyn Store>,
+    ) -> Result<Self, ServiceError> {
+        let engine = Arc::new(Engine::new(default_model, workers, limits, store)?);
         Ok(Self {
             jobs: JobRegistry::new(engine.clone()),
             missions: MissionRegistry::new(engine.clone()),
             engine,
         })
+    }
+
+    /// Brings back the store's missions (simulated ones tick on) and plan jobs (unfinished ones run
+    /// again from the start); returns how many of each.
+    pub async fn restore(&self) -> Result<(usize, usize), ServiceError> {
+        let missions = self.missions.restore().await?;
+        let jobs = self.jobs.restore().await?;
+        Ok((missions, jobs))
+    }
+
+    /// What the state store is (`memory`, `sqlite:PATH`).
+    pub fn store_description(&self) -> String {
+        self.engine.store().describe()
+    }
+
+    /// Whether the state store answers (within a second): readiness.
+    pub async fn store_ready(&self) -> bool {
+        let store = self.engine.store().clone();
+        let ping = self.engine.blocking(move || store.ping());
+        matches!(tokio::time::timeout(Duration::from_secs(1), ping).await, Ok(Ok(Ok(()))))
     }
 
     /// The limits in force.
@@ -138,11 +191,7 @@ impl Planner {
                 index,
                 deadline,
                 move |snapshot| admitting.map_or(Ok(()), |m| m.admit(snapshot, max_interest)),
-                move |snapshot| {
-                    if let Some(m) = committing {
-                        m.observe_snapshot(snapshot);
-                    }
-                },
+                move |snapshot| committing.map_or(Ok(()), |m| m.observe_snapshot(snapshot)),
             )
             .await
     }
@@ -205,8 +254,8 @@ impl Planner {
     }
 
     /// Removes the mission, answering with its last state.
-    pub fn delete_mission(&self, id: &str) -> Result<MissionInfo, ServiceError> {
-        self.missions.delete(id)
+    pub async fn delete_mission(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+        self.missions.delete(id).await
     }
 
     /// The mission's state now, then one event per step.

@@ -14,6 +14,7 @@ use super::budget::{MemoryBudget, Reservation, mib};
 use super::error::{ServiceError, quoted};
 use super::limits::Limits;
 use super::metrics::Metrics;
+use super::store::{Store, StoredSnapshot};
 use crate::clock::Deadline;
 use crate::core::snapshot::{RobotState, Snapshot, WaypointId, WaypointState};
 use crate::core::{CoreError, TaskKind};
@@ -29,6 +30,39 @@ pub struct SnapshotInput {
     pub edges: Vec<(WaypointId, WaypointId)>,
     /// Robots.
     pub robots: Vec<RobotState>,
+}
+
+impl From<&SnapshotInput> for StoredSnapshot {
+    fn from(s: &SnapshotInput) -> Self {
+        Self {
+            waypoints: s
+                .waypoints
+                .iter()
+                .map(|w| (w.id, w.position[0], w.position[1], w.interest, w.frontier))
+                .collect(),
+            edges: s.edges.clone(),
+            robots: s.robots.iter().map(|r| (r.id, r.waypoint)).collect(),
+        }
+    }
+}
+
+impl From<StoredSnapshot> for SnapshotInput {
+    fn from(s: StoredSnapshot) -> Self {
+        Self {
+            waypoints: s
+                .waypoints
+                .into_iter()
+                .map(|(id, x, y, interest, frontier)| WaypointState {
+                    id,
+                    position: [x, y],
+                    interest,
+                    frontier,
+                })
+                .collect(),
+            edges: s.edges,
+            robots: s.robots.into_iter().map(|(id, waypoint)| RobotState { id, waypoint }).collect(),
+        }
+    }
 }
 
 /// A domain snapshot in transport terms, for clients: the demo mission and the wire conversions.
@@ -231,6 +265,8 @@ pub struct Engine {
     solves: routing::CancelToken,
     metrics: Metrics,
     next_id: AtomicU64,
+    /// Where missions and plan jobs outlive the process (or [`super::store::MemoryStore`]: nowhere).
+    store: Arc<dyn Store>,
 }
 
 impl std::fmt::Debug for Engine {
@@ -241,8 +277,13 @@ impl std::fmt::Debug for Engine {
 
 impl Engine {
     /// Loads every shipped model (the default is `default_model`, or the coverage default), with
-    /// `workers` threads for inference.
-    pub fn new(default_model: Option<&str>, workers: usize, limits: Limits) -> Result<Self, ServiceError> {
+    /// `workers` threads for inference; missions and jobs are written through to `store`.
+    pub fn new(
+        default_model: Option<&str>,
+        workers: usize,
+        limits: Limits,
+        store: Arc<dyn Store>,
+    ) -> Result<Self, ServiceError> {
         let models = SHIPPED_MODELS.iter().map(LoadedModel::load).collect::<Result<Vec<_>, _>>()?;
         let default_name = default_model.unwrap_or(ShippedModel::default_for(TaskKind::Coverage).name);
         let default_model = models.iter().position(|m| m.name == default_name).ok_or_else(|| {
@@ -269,6 +310,7 @@ impl Engine {
             metrics: Metrics::default(),
             next_id: AtomicU64::new(1),
             limits,
+            store,
         })
     }
 
@@ -280,6 +322,21 @@ impl Engine {
     /// Every model, and which is the default.
     pub fn models(&self) -> (&[LoadedModel], usize) {
         (&self.models, self.default_model)
+    }
+
+    /// The state store.
+    pub fn store(&self) -> &Arc<dyn Store> {
+        &self.store
+    }
+
+    /// Runs `work` (a store call: it blocks on the database) on tokio's blocking threads.
+    pub async fn blocking<T: Send + 'static>(
+        &self,
+        work: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        tokio::task::spawn_blocking(work)
+            .await
+            .map_err(|e| ServiceError::Internal(format!("store call: {e}")))
     }
 
     /// The metrics registry.
@@ -412,7 +469,7 @@ impl Engine {
         index: usize,
         deadline: Instant,
         admit: impl FnOnce(&Snapshot) -> Result<(), ServiceError> + Send + 'static,
-        commit: impl FnOnce(&Snapshot) + Send + 'static,
+        commit: impl FnOnce(&Snapshot) -> Result<(), ServiceError> + Send + 'static,
     ) -> Result<NextActions, ServiceError> {
         let started = Instant::now();
         let loaded = &self.models[index];
@@ -430,7 +487,7 @@ impl Engine {
                 let inference = t.elapsed();
                 let actions = actions_of(&snapshot, decision);
                 // Only a request that succeeded updates its mission: a rejected one changes nothing.
-                commit(&snapshot);
+                commit(&snapshot)?;
                 Ok((actions, inference))
             })
             .await??;

@@ -186,7 +186,7 @@ impl pb::planner_server::Planner for GrpcPlanner {
         &self,
         request: Request<pb::GetMissionRequest>,
     ) -> Result<Response<pb::Mission>, Status> {
-        Ok(Response::new(m::mission_pb(self.planner.delete_mission(&request.into_inner().id)?)))
+        Ok(Response::new(m::mission_pb(self.planner.delete_mission(&request.into_inner().id).await?)))
     }
 
     async fn watch_mission(

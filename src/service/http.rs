@@ -203,7 +203,7 @@ async fn delete_mission(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(Json(m::mission_pb(planner.delete_mission(&id)?)).into_response())
+    Ok(Json(m::mission_pb(planner.delete_mission(&id).await?)).into_response())
 }
 
 async fn mission_events(
@@ -239,13 +239,19 @@ async fn list_models(State(planner): State<Arc<Planner>>) -> Response {
     Json(m::models_pb(planner.models())).into_response()
 }
 
-/// Ready once the models are loaded (the planner exists only then); 503 once shutting down.
+/// Ready once the models are loaded (the planner exists only then) and while the state store answers;
+/// 503 once shutting down or while the store is unreachable.
 async fn readyz(State(planner): State<Arc<Planner>>) -> Response {
     if planner.is_shutting_down() {
         return (StatusCode::SERVICE_UNAVAILABLE, Json(json!({ "status": "shutting_down" }))).into_response();
     }
+    if !planner.store_ready().await {
+        let body = json!({ "status": "store_unavailable", "store": planner.store_description() });
+        return (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response();
+    }
     let (models, default) = planner.models();
-    Json(json!({ "status": "ready", "default_model": models[default].name })).into_response()
+    let body = json!({ "status": "ready", "default_model": models[default].name, "store": planner.store_description() });
+    Json(body).into_response()
 }
 
 /// The OpenAPI document, generated once from the route table and the proto's descriptors.

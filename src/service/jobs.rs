@@ -1,5 +1,10 @@
 //! Plan jobs: expert solves that outlive a request. Queued, solved on the job pool, watched through a
 //! `watch` channel (every change, then the final state), cancelled cooperatively, expired after a while.
+//!
+//! With a durable store a job is stored before it is acknowledged, and its start and its end are written
+//! as they happen. On start, [`JobRegistry::restore`] brings finished jobs back with their results and
+//! queues unfinished ones again from the start (a solve is seeded, so the rerun finds what the lost one
+//! would have, given the same time). Shutdown's cancellation is not stored: those jobs run again too.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -7,14 +12,18 @@ use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
 
 use dashmap::DashMap;
+use serde::{Deserialize, Serialize};
 use tokio::sync::Semaphore;
 
-use super::engine::{DefaultBudget, Engine, PlanSpec, RoutePlan};
+use super::engine::{DefaultBudget, Engine, PlanRequest, PlanSpec, RoutePlan};
 use super::error::{ServiceError, quoted};
+use super::store::{JobRow, Store, StoredSnapshot, decode, encode};
+use crate::core::Snapshot;
 use crate::routing::{self, CancelToken, SolveStatus};
 
 /// Where a plan job is in its life.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum JobStatus {
     /// Waiting for a job slot.
     Queued,
@@ -63,6 +72,93 @@ impl From<SolveStatus> for JobStatus {
             SolveStatus::TimeLimit => Self::TimeLimit,
             SolveStatus::Cancelled => Self::Cancelled,
         }
+    }
+}
+
+/// A job's request as stored.
+#[derive(Serialize, Deserialize)]
+struct StoredSpec {
+    snapshot: StoredSnapshot,
+    horizon: u32,
+    time_limit_ms: Option<u64>,
+    max_iterations: Option<u64>,
+    seed: u64,
+}
+
+/// A job's state as stored.
+#[derive(Serialize, Deserialize)]
+struct StoredState {
+    status: JobStatus,
+    best_stops: usize,
+    iterations: u64,
+    elapsed_ms: u64,
+    result: Option<StoredPlan>,
+    error: Option<String>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct StoredPlan {
+    walks: Vec<(u64, Vec<u64>)>,
+    covered: usize,
+    upper_bound: usize,
+    status: SolveStatus,
+    iterations: u64,
+    elapsed_ms: u64,
+}
+
+fn millis(d: Duration) -> u64 {
+    u64::try_from(d.as_millis()).unwrap_or(u64::MAX)
+}
+
+impl StoredState {
+    fn of(s: &JobState) -> Self {
+        Self {
+            status: s.status,
+            best_stops: s.best_stops,
+            iterations: s.iterations,
+            elapsed_ms: millis(s.elapsed),
+            result: s.result.as_deref().map(|p| StoredPlan {
+                walks: p.walks.clone(),
+                covered: p.covered,
+                upper_bound: p.upper_bound,
+                status: p.status,
+                iterations: p.iterations,
+                elapsed_ms: millis(p.elapsed),
+            }),
+            error: s.error.clone(),
+        }
+    }
+
+    fn into_state(self, id: String) -> JobState {
+        JobState {
+            id,
+            status: self.status,
+            best_stops: self.best_stops,
+            iterations: self.iterations,
+            elapsed: Duration::from_millis(self.elapsed_ms),
+            result: self.result.map(|p| {
+                Arc::new(RoutePlan {
+                    walks: p.walks,
+                    covered: p.covered,
+                    upper_bound: p.upper_bound,
+                    status: p.status,
+                    iterations: p.iterations,
+                    elapsed: Duration::from_millis(p.elapsed_ms),
+                })
+            }),
+            error: self.error,
+        }
+    }
+}
+
+/// Writes the job's state (a no-op without a durable store). The solve goes on if the write fails: the
+/// job then runs again after a restart.
+fn store_state(store: &dyn Store, s: &JobState) {
+    if !store.is_durable() {
+        return;
+    }
+    if let Err(e) = store.update_job(&s.id, &encode(&StoredState::of(s)), s.status.is_final()) {
+        tracing::warn!(job = %s.id, error = %e, "plan job state not stored");
     }
 }
 
@@ -177,9 +273,10 @@ impl JobRegistry {
             spec.seed,
             (self.default_time, self.max_time, DefaultBudget::UntilTimeLimit),
         )?;
+        let stored = engine.store().is_durable().then(|| StoredSnapshot::from(&spec.snapshot));
         let snapshot = engine.validate(spec.snapshot, deadline).await?;
         let need = engine.check_plan_memory(&snapshot)?;
-        self.make_room()?;
+        let evicted = self.make_room()?;
         let id = engine.new_id("job");
         let initial = JobState {
             id: id.clone(),
@@ -190,14 +287,52 @@ impl JobRegistry {
             result: None,
             error: None,
         };
+        if let Some(snapshot) = stored {
+            let stored = StoredSpec {
+                snapshot,
+                horizon: spec.horizon,
+                time_limit_ms: spec.time_limit.map(millis),
+                max_iterations: spec.max_iterations,
+                seed: spec.seed,
+            };
+            let row = JobRow {
+                id: id.clone(),
+                spec: encode(&stored),
+                state: encode(&StoredState::of(&initial)),
+                finished: false,
+            };
+            let store = engine.store().clone();
+            engine
+                .blocking(move || {
+                    for id in evicted {
+                        store.delete_job(&id)?;
+                    }
+                    store.insert_job(&row)
+                })
+                .await??;
+        }
+        self.enqueue(initial.clone(), Instant::now(), request, snapshot, need);
+        Ok(initial)
+    }
+
+    /// Stores the job in the registry and starts its life: waiting for a slot and for plan memory, then
+    /// solving on the job pool.
+    fn enqueue(
+        &self,
+        initial: JobState,
+        created: Instant,
+        request: PlanRequest,
+        snapshot: Snapshot,
+        need: usize,
+    ) {
         let job = Arc::new(Job {
-            created: Instant::now(),
+            created,
             cancel: CancelToken::new(),
             state: watch::Sender::new(initial.clone()),
             finished: std::sync::Mutex::new(None),
         });
-        self.jobs.insert(id, job.clone());
-        let (engine, slots) = (engine.clone(), self.slots.clone());
+        self.jobs.insert(initial.id, job.clone());
+        let (engine, slots) = (self.engine.clone(), self.slots.clone());
         tokio::spawn(async move {
             let Ok(slot) = slots.acquire_owned().await else { return };
             // A job whose solve does not fit the plan memory budget now waits, queued, until it does.
@@ -222,6 +357,8 @@ impl JobRegistry {
             }
             let worker = engine.clone();
             engine.spawn_job(move || {
+                let store = worker.store().clone();
+                store_state(&*store, &job.snapshot());
                 let created = job.created;
                 let progress = |p: &routing::Progress| {
                     job.state.send_modify(|s| {
@@ -232,6 +369,7 @@ impl JobRegistry {
                 };
                 let outcome = worker.solve(&snapshot, &request, Some(job.cancel.clone()), &progress);
                 drop(reservation);
+                let mut last = None;
                 // Finished (evictable, expiring) before watchers hear of it, so that a client that saw the
                 // final state finds the job counted as finished.
                 job.mark_finished();
@@ -249,18 +387,107 @@ impl JobRegistry {
                             s.error = Some(e.to_string());
                         }
                     }
+                    last = Some(s.clone());
                 });
+                // A job that shutdown cancelled stays stored as running, to run again after the restart.
+                if let Some(last) =
+                    last.filter(|s| !(s.status == JobStatus::Cancelled && worker.is_shutting_down()))
+                {
+                    store_state(&*store, &last);
+                }
                 drop(slot);
             });
         });
-        Ok(initial)
+    }
+
+    /// Brings back the store's jobs (at start, before serving): finished ones with their results,
+    /// unfinished ones queued again from the start. A job whose request no longer passes this server's
+    /// limits is stored as failed, saying why. Returns how many came back.
+    pub async fn restore(&self) -> Result<usize, ServiceError> {
+        let store = self.engine.store().clone();
+        if !store.is_durable() {
+            return Ok(0);
+        }
+        let rows = self.engine.blocking(move || store.jobs()).await??;
+        let mut restored = 0;
+        for row in rows {
+            let id = row.id.clone();
+            match self.restore_one(row).await {
+                Ok(()) => restored += 1,
+                Err(e) => tracing::error!(job = %id, error = %e, "stored plan job not restored"),
+            }
+        }
+        Ok(restored)
+    }
+
+    async fn restore_one(&self, row: JobRow) -> Result<(), ServiceError> {
+        let state: StoredState = decode("plan job state", &row.state)?;
+        let mut state = state.into_state(row.id.clone());
+        let created = Instant::now().checked_sub(state.elapsed).unwrap_or_else(Instant::now);
+        if row.finished {
+            let job = Arc::new(Job {
+                created,
+                cancel: CancelToken::new(),
+                state: watch::Sender::new(state),
+                finished: std::sync::Mutex::new(None),
+            });
+            job.mark_finished();
+            self.jobs.insert(row.id, job);
+            return Ok(());
+        }
+        let spec: StoredSpec = decode("plan job request", &row.spec)?;
+        let engine = &self.engine;
+        let checked = async {
+            let request = engine.plan_request(
+                spec.horizon,
+                spec.time_limit_ms.map(Duration::from_millis),
+                spec.max_iterations,
+                spec.seed,
+                (self.default_time, self.max_time, DefaultBudget::UntilTimeLimit),
+            )?;
+            let deadline = Instant::now() + Duration::from_secs(60);
+            let snapshot = engine.validate(spec.snapshot.into(), deadline).await?;
+            let need = engine.check_plan_memory(&snapshot)?;
+            Ok::<_, ServiceError>((request, snapshot, need))
+        };
+        match checked.await {
+            Ok((request, snapshot, need)) => {
+                // From the start: its progress went with the process that ran it.
+                state.status = JobStatus::Queued;
+                state.best_stops = 0;
+                state.iterations = 0;
+                self.enqueue(state, Instant::now(), request, snapshot, need);
+            }
+            Err(e) => {
+                state.status = JobStatus::Failed;
+                state.error = Some(format!("not restarted after a restart of the server: {e}"));
+                let (store, stored) = (engine.store().clone(), state.clone());
+                engine.blocking(move || store_state(&*store, &stored)).await?;
+                let job = Arc::new(Job {
+                    created,
+                    cancel: CancelToken::new(),
+                    state: watch::Sender::new(state),
+                    finished: std::sync::Mutex::new(None),
+                });
+                job.mark_finished();
+                self.jobs.insert(row.id, job);
+            }
+        }
+        Ok(())
     }
 
     /// Drops expired jobs, then, when the store is full, the finished job that ended first; refuses only
-    /// when every stored job is queued or running.
-    fn make_room(&self) -> Result<(), ServiceError> {
+    /// when every stored job is queued or running. Returns the ids dropped (for the state store).
+    fn make_room(&self) -> Result<Vec<String>, ServiceError> {
         let ttl = self.ttl;
-        self.jobs.retain(|_, j| !j.expired(ttl));
+        let mut dropped = Vec::new();
+        self.jobs.retain(|id, j| {
+            let keep = !j.expired(ttl);
+            if !keep {
+                dropped.push(id.clone());
+            }
+            keep
+        });
         while self.jobs.len() >= self.max_jobs {
             let oldest = self
                 .jobs
@@ -271,6 +498,7 @@ impl JobRegistry {
             match oldest {
                 Some(id) => {
                     self.jobs.remove(&id);
+                    dropped.push(id);
                 }
                 None => {
                     return Err(ServiceError::ResourceExhausted(format!(
@@ -280,7 +508,7 @@ impl JobRegistry {
                 }
             }
         }
-        Ok(())
+        Ok(dropped)
     }
 
     /// The job's state now.
@@ -291,6 +519,12 @@ impl JobRegistry {
     /// Cancels the job, waits up to a second for it to stop and removes it (its storage is free at once;
     /// watchers still get its final state); returns its state then. Afterwards the job is not found.
     pub async fn cancel(&self, id: &str) -> Result<JobState, ServiceError> {
+        self.job(id)?;
+        let store = self.engine.store().clone();
+        if store.is_durable() {
+            let id = id.to_string();
+            self.engine.blocking(move || store.delete_job(&id)).await??;
+        }
         let (_, job) = self
             .jobs
             .remove(id)

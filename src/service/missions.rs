@@ -2,6 +2,12 @@
 //! either from the snapshots of NextActions calls that carry its id or from the server's own simulator
 //! (`simulate`), and streams one event per step to its watchers.
 //!
+//! Durable state: with a durable store (`--store`), a mission's creation, every step and its deletion are
+//! written through before they are acknowledged (a driven step whose write fails is undone and the call
+//! answers `UNAVAILABLE`). On start, [`MissionRegistry::restore`] brings every stored mission back: a
+//! driven one from its stored sets, a simulated one by replaying its deterministic episode to the stored
+//! step, then ticking on.
+//!
 //! Visits: a waypoint counts as visited once a robot stands on it in a snapshot (or a simulated step),
 //! or once a snapshot reports a known interest waypoint as no longer of interest. Interest waypoints that
 //! first appear in later snapshots (exploration) join the mission's interest set.
@@ -14,11 +20,13 @@ use tokio::sync::{broadcast, mpsc};
 use tokio_util::sync::CancellationToken;
 
 use dashmap::DashMap;
+use serde::{Deserialize, Serialize};
 
 use super::budget::{MemoryBudget, Reservation, mib};
 use super::engine::{Engine, SnapshotInput};
 use super::error::{ServiceError, quoted};
 use super::limits::Limits;
+use super::store::{MissionRow, Store, StoredSnapshot, decode, encode};
 use crate::control::{Controller, ControllerKind};
 use crate::core::{Scenario, Simulator, Snapshot, Task, TaskKind};
 use crate::registry::{ControllerSpec, build_controller};
@@ -34,7 +42,8 @@ pub const DEFAULT_PAGE_SIZE: usize = 50;
 pub const DEFAULT_SIM_STEPS: u32 = 200;
 
 /// Where a mission is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum MissionStatus {
     /// Still running.
     Active,
@@ -47,7 +56,7 @@ pub enum MissionStatus {
 }
 
 /// One step of a mission (also its current state).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MissionEvent {
     /// The mission's id.
     pub mission_id: String,
@@ -119,7 +128,7 @@ const BYTES_PER_INTEREST: usize = 64;
 /// the graph, the simulator and the controller's workspace (the GNN's K-hop cone can span the graph).
 fn mission_bytes(snapshot: &Snapshot, interest: usize, simulated: bool, gnn: bool) -> usize {
     let (n, e, r) = (snapshot.len(), snapshot.graph().num_edges(), snapshot.num_robots());
-    let tracker = 1024 + r * 64 + interest * BYTES_PER_INTEREST;
+    let tracker = tracker_bytes(r, interest);
     if !simulated {
         return tracker;
     }
@@ -127,6 +136,11 @@ fn mission_bytes(snapshot: &Snapshot, interest: usize, simulated: bool, gnn: boo
     // Node and edge latents (16 floats), the observation graph's features and the cone's renumbering.
     let controller = if gnn { n * 16 * 4 * 3 + e * 2 * 16 * 4 + n * 64 + e * 32 } else { n * 16 };
     tracker + graph_and_sim + controller
+}
+
+/// The memory of a mission's tracker alone (a driven mission).
+fn tracker_bytes(robots: usize, interest: usize) -> usize {
+    1024 + robots * 64 + interest * BYTES_PER_INTEREST
 }
 
 #[derive(Debug)]
@@ -140,7 +154,45 @@ struct Tracker {
     /// Interest ids `memory` has room for.
     interest_room: usize,
     last: MissionEvent,
+    /// Events so far (the sequence number of `last`), for the stored event log.
+    seq: u64,
     updated: Instant,
+}
+
+/// What a step changed, so that it can be undone when its write to the store fails.
+struct Undo {
+    last: MissionEvent,
+    added_interest: Vec<u64>,
+}
+
+/// A mission's progress as stored: the tracked sets (sorted, so the row is deterministic) and the last
+/// event.
+#[derive(Serialize, Deserialize)]
+struct StoredProgress {
+    interest: Vec<u64>,
+    visited: Vec<u64>,
+    starts: Vec<u64>,
+    interest_room: usize,
+    last: MissionEvent,
+}
+
+/// What a mission was created with, as stored (the snapshot only for a simulated one, which replays
+/// from it).
+#[derive(Serialize, Deserialize)]
+struct StoredSpec {
+    task: String,
+    controller: String,
+    model: String,
+    /// `(steps, tick_hz)`.
+    simulate: Option<(u32, f64)>,
+    repeat: bool,
+    snapshot: Option<StoredSnapshot>,
+}
+
+fn sorted(set: &HashSet<u64>) -> Vec<u64> {
+    let mut v: Vec<u64> = set.iter().copied().collect();
+    v.sort_unstable();
+    v
 }
 
 impl Tracker {
@@ -171,8 +223,45 @@ impl Tracker {
             memory,
             interest_room,
             last,
+            seq: 1,
             updated: Instant::now(),
         }
+    }
+
+    fn progress_json(&self) -> String {
+        encode(&StoredProgress {
+            interest: sorted(&self.interest),
+            visited: sorted(&self.visited),
+            starts: sorted(&self.starts),
+            interest_room: self.interest_room,
+            last: self.last.clone(),
+        })
+    }
+
+    /// A tracker as stored, holding `memory`.
+    fn from_stored(p: StoredProgress, seq: u64, memory: Reservation) -> Self {
+        Self {
+            interest: p.interest.into_iter().collect(),
+            visited: p.visited.into_iter().collect(),
+            starts: p.starts.into_iter().collect(),
+            interest_room: p.interest_room,
+            memory,
+            last: p.last,
+            seq,
+            updated: Instant::now(),
+        }
+    }
+
+    /// Takes back a step (its write to the store failed).
+    fn undo(&mut self, undo: Undo) {
+        for id in &self.last.newly_visited {
+            self.visited.remove(id);
+        }
+        for id in &undo.added_interest {
+            self.interest.remove(id);
+        }
+        self.last = undo.last;
+        self.seq -= 1;
     }
 
     /// Interest waypoints of `snap` the mission does not track yet.
@@ -190,8 +279,9 @@ impl Tracker {
         robots: Vec<(u64, u64)>,
         known: Option<&Snapshot>,
         out_of_steps: bool,
-    ) -> MissionEvent {
+    ) -> (MissionEvent, Undo) {
         let mut newly = Vec::new();
+        let mut added_interest = Vec::new();
         if let Some(snap) = known {
             for v in 0..snap.len() as u32 {
                 let id = snap.id(v);
@@ -199,8 +289,12 @@ impl Tracker {
                     // Admission (`Mission::admit`) reserved room for these; the cap holds even if two
                     // updates raced past it.
                     let room = self.interest.len() < self.interest_room;
-                    if room && !self.visited.contains(&id) && !self.starts.contains(&id) {
-                        self.interest.insert(id);
+                    if room
+                        && !self.visited.contains(&id)
+                        && !self.starts.contains(&id)
+                        && self.interest.insert(id)
+                    {
+                        added_interest.push(id);
                     }
                 } else if self.interest.contains(&id) && self.visited.insert(id) {
                     newly.push(id);
@@ -217,6 +311,7 @@ impl Tracker {
         let remaining = self.interest.len() - visited;
         let status =
             if remaining == 0 || out_of_steps { MissionStatus::Completed } else { MissionStatus::Active };
+        let before = self.last.clone();
         self.last = MissionEvent {
             mission_id: self.last.mission_id.clone(),
             step: self.last.step + 1,
@@ -231,8 +326,9 @@ impl Tracker {
             newly_visited: newly,
             status,
         };
+        self.seq += 1;
         self.updated = Instant::now();
-        self.last.clone()
+        (self.last.clone(), Undo { last: before, added_interest })
     }
 }
 
@@ -242,9 +338,10 @@ impl Tracker {
         let id = self.last.mission_id.clone();
         let empty = self.memory.empty();
         let memory = std::mem::replace(&mut self.memory, empty);
-        let room = self.interest_room;
+        let (room, seq) = (self.interest_room, self.seq);
         *self = Self::new(&id, snapshot, memory);
         self.interest_room = self.interest_room.max(room);
+        self.seq = seq + 1;
     }
 }
 
@@ -265,6 +362,7 @@ pub struct Mission {
     tracker: Mutex<Tracker>,
     events: broadcast::Sender<MissionEvent>,
     stop: CancellationToken,
+    store: Arc<dyn Store>,
 }
 
 impl Mission {
@@ -347,16 +445,40 @@ impl Mission {
         Ok(())
     }
 
-    /// A NextActions call for this mission succeeded on `snapshot`.
-    pub fn observe_snapshot(&self, snapshot: &Snapshot) {
+    /// A NextActions call for this mission succeeded on `snapshot`: the step is applied and, with a
+    /// durable store, written; a failed write undoes the step and fails the call.
+    pub fn observe_snapshot(&self, snapshot: &Snapshot) -> Result<(), ServiceError> {
         let event = {
             let mut t = self.lock();
             if t.last.status != MissionStatus::Active {
-                return;
+                return Ok(());
             }
-            t.step(robot_positions(snapshot), Some(snapshot), false)
+            let (event, undo) = t.step(robot_positions(snapshot), Some(snapshot), false);
+            if let Err(e) = self.persist(&t) {
+                t.undo(undo);
+                return Err(e.into());
+            }
+            event
         };
         self.publish(event);
+        Ok(())
+    }
+
+    /// Writes the tracker's progress and last event (a no-op without a durable store). Called under the
+    /// tracker's lock, so the stored steps of one mission are in order.
+    fn persist(&self, t: &Tracker) -> Result<(), super::store::StoreError> {
+        if !self.store.is_durable() {
+            return Ok(());
+        }
+        self.store.update_mission(&self.id, &t.progress_json(), t.seq, &encode(&t.last))
+    }
+
+    /// [`Self::persist`] for the server's own steps (simulation), which no client waits on: a failure is
+    /// logged and the next step's write carries the whole state again.
+    fn persist_or_warn(&self, t: &Tracker) {
+        if let Err(e) = self.persist(t) {
+            tracing::warn!(mission = %self.id, error = %e, "mission step not stored");
+        }
     }
 
     fn idle_for(&self) -> Duration {
@@ -482,15 +604,28 @@ impl MissionRegistry {
 
     fn expire(&self) {
         let ttl = self.limits.mission_ttl;
-        self.missions.retain(|_, m| {
+        let mut expired = Vec::new();
+        self.missions.retain(|id, m| {
             let keep = m.idle_for() < ttl;
             if !keep {
                 m.stop.cancel();
                 let mut t = m.lock();
                 t.memory = t.memory.empty();
+                expired.push(id.clone());
             }
             keep
         });
+        let store = self.engine.store().clone();
+        if store.is_durable() && !expired.is_empty() {
+            // Best effort: a mission that stays stored is expired again after the next restart.
+            tokio::task::spawn_blocking(move || {
+                for id in expired {
+                    if let Err(e) = store.delete_mission(&id) {
+                        tracing::warn!(mission = %id, error = %e, "expired mission not removed from the store");
+                    }
+                }
+            });
+        }
     }
 
     /// Checks what needs no snapshot: id, controller, model and simulation settings. Returns the model
@@ -579,6 +714,29 @@ impl MissionRegistry {
             Some(id) => id.clone(),
             None => self.engine.new_id("mission"),
         };
+        if self.missions.contains_key(&id) {
+            return Err(ServiceError::AlreadyExists(format!("a mission `{id}` already exists")));
+        }
+        let tracker = Tracker::new(&id, &prepared.snapshot, memory);
+        let store = self.engine.store().clone();
+        if store.is_durable() {
+            let stored = StoredSpec {
+                task: spec.task.name().into(),
+                controller: controller.name().into(),
+                model: prepared.model.clone(),
+                simulate: sim_steps,
+                repeat: spec.repeat,
+                snapshot: simulated.then(|| StoredSnapshot::from(&SnapshotInput::from(&*prepared.snapshot))),
+            };
+            let row = MissionRow {
+                id: id.clone(),
+                spec: encode(&stored),
+                progress: tracker.progress_json(),
+                seq: 1,
+            };
+            let (event, store) = (encode(&tracker.last), store.clone());
+            self.engine.blocking(move || store.insert_mission(&row, &event)).await??;
+        }
         let mission = Arc::new(Mission {
             id: id.clone(),
             task: prepared.task,
@@ -586,9 +744,10 @@ impl MissionRegistry {
             model: prepared.model,
             simulated,
             repeat: spec.repeat && simulated,
-            tracker: Mutex::new(Tracker::new(&id, &prepared.snapshot, memory)),
+            tracker: Mutex::new(tracker),
             events: broadcast::channel(64).0,
             stop: self.engine.shutdown_token().child_token(),
+            store,
         });
         match self.missions.entry(id.clone()) {
             dashmap::Entry::Occupied(_) => {
@@ -602,6 +761,110 @@ impl MissionRegistry {
             tokio::spawn(simulate(self.engine.clone(), mission.clone(), state, tick_hz, spec.repeat));
         }
         Ok(mission.info())
+    }
+
+    /// Brings back every stored mission (at start, before serving): a driven one from its stored sets, a
+    /// simulated one by replaying its deterministic episode to the stored step, then ticking on. A mission
+    /// that cannot come back (a model no longer served, a budget too small) is logged and stays stored.
+    /// Returns how many came back.
+    pub async fn restore(&self) -> Result<usize, ServiceError> {
+        let store = self.engine.store().clone();
+        if !store.is_durable() {
+            return Ok(0);
+        }
+        let rows = self.engine.blocking(move || store.missions()).await??;
+        let mut restored = 0;
+        for row in rows {
+            let id = row.id.clone();
+            match self.restore_one(row).await {
+                Ok(()) => restored += 1,
+                Err(e) => tracing::error!(mission = %id, error = %e, "stored mission not restored"),
+            }
+        }
+        Ok(restored)
+    }
+
+    async fn restore_one(&self, row: MissionRow) -> Result<(), ServiceError> {
+        let spec: StoredSpec = decode("mission spec", &row.spec)?;
+        let progress: StoredProgress = decode("mission progress", &row.progress)?;
+        let bad = |what: &str, name: &str| {
+            ServiceError::Internal(format!("stored mission: unknown {what} `{name}`"))
+        };
+        let kind = TaskKind::parse(&spec.task).ok_or_else(|| bad("task", &spec.task))?;
+        let controller =
+            ControllerKind::parse(&spec.controller).ok_or_else(|| bad("controller", &spec.controller))?;
+        let index = self.engine.model_index(Some(&spec.model), None)?;
+        let status = progress.last.status;
+        // A finished episode of a repeating mission starts over, as it would have a few seconds later.
+        let restart = status == MissionStatus::Completed && spec.repeat;
+        let (prepared, need) = match (spec.simulate, spec.snapshot) {
+            (None, _) => (None, tracker_bytes(progress.last.robots.len(), progress.interest_room)),
+            (Some(_), None) => {
+                return Err(ServiceError::Internal("stored simulated mission without its snapshot".into()));
+            }
+            (Some(sim_steps), Some(snapshot)) => {
+                let replay_to = if status == MissionStatus::Active { progress.last.step } else { 0 };
+                let (limits, engine, model) = (self.limits.clone(), self.engine.clone(), spec.model.clone());
+                let prepared = self
+                    .engine
+                    .run_sim(move || -> Result<Prepared, ServiceError> {
+                        let gnn = controller == ControllerKind::Gnn;
+                        let kernel = gnn.then(|| engine.models().0[index].kernel());
+                        let input = SnapshotInput::from(snapshot);
+                        let mut p =
+                            prepare(input, &limits, kind.task(), controller, kernel, model, Some(sim_steps))?;
+                        if let Some((state, _)) = p.sim.as_mut() {
+                            for _ in 0..replay_to {
+                                state.step().map_err(ServiceError::Internal)?;
+                            }
+                        }
+                        Ok(p)
+                    })
+                    .await??;
+                let need = mission_bytes(
+                    &prepared.snapshot,
+                    prepared.interest,
+                    true,
+                    controller == ControllerKind::Gnn,
+                );
+                (Some(prepared), need)
+            }
+        };
+        let memory = self.memory.try_reserve(need).map_err(|_| {
+            ServiceError::ResourceExhausted(format!(
+                "the mission memory budget has no {} MiB left",
+                mib(need)
+            ))
+        })?;
+        let mut tracker = Tracker::from_stored(progress, row.seq, memory);
+        let (task, model, sim) = match prepared {
+            Some(p) => {
+                if restart {
+                    tracker.restart(&p.snapshot);
+                }
+                (p.task, p.model, p.sim)
+            }
+            None => (kind.task(), spec.model, None),
+        };
+        let simulated = sim.is_some();
+        let mission = Arc::new(Mission {
+            id: row.id.clone(),
+            task,
+            controller,
+            model,
+            simulated,
+            repeat: spec.repeat && simulated,
+            tracker: Mutex::new(tracker),
+            events: broadcast::channel(64).0,
+            stop: self.engine.shutdown_token().child_token(),
+            store: self.engine.store().clone(),
+        });
+        self.missions.insert(row.id, mission.clone());
+        let runs = status == MissionStatus::Active || restart;
+        if let (Some((state, tick_hz)), true) = (sim, runs) {
+            tokio::spawn(simulate(self.engine.clone(), mission, state, tick_hz, spec.repeat));
+        }
+        Ok(())
     }
 
     /// The mission's state now.
@@ -648,8 +911,15 @@ impl MissionRegistry {
         Ok((page, next))
     }
 
-    /// Removes the mission, stops its simulation and ends its watchers' streams with a `deleted` event.
-    pub fn delete(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+    /// Removes the mission (from the store first: a failed removal changes nothing), stops its
+    /// simulation and ends its watchers' streams with a `deleted` event.
+    pub async fn delete(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+        self.mission(id)?;
+        let store = self.engine.store().clone();
+        if store.is_durable() {
+            let id = id.to_string();
+            self.engine.blocking(move || store.delete_mission(&id)).await??;
+        }
         let (_, mission) = self
             .missions
             .remove(id)
@@ -801,16 +1071,32 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
         let event = match outcome {
             Ok((robots, out_of_steps)) => {
                 let m = mission.clone();
-                match engine.run_sim(move || m.lock().step(robots, None, out_of_steps)).await {
+                let stepped = engine.run_sim(move || {
+                    let mut t = m.lock();
+                    let (event, _) = t.step(robots, None, out_of_steps);
+                    m.persist_or_warn(&t);
+                    event
+                });
+                match stepped.await {
                     Ok(event) => event,
                     Err(_) => return,
                 }
             }
             Err(reason) => {
                 tracing::warn!(mission = %mission.id, %reason, "simulated mission failed");
-                let mut t = mission.lock();
-                t.last.status = MissionStatus::Failed;
-                t.last.clone()
+                // The store write blocks: on the simulation pool, like the steps'.
+                let m = mission.clone();
+                let failed = engine.run_sim(move || {
+                    let mut t = m.lock();
+                    t.last.status = MissionStatus::Failed;
+                    t.seq += 1;
+                    m.persist_or_warn(&t);
+                    t.last.clone()
+                });
+                match failed.await {
+                    Ok(event) => event,
+                    Err(_) => return,
+                }
             }
         };
         let status = event.status;
@@ -836,6 +1122,7 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
                     .run_sim(move || {
                         let mut t = m.lock();
                         t.restart(&initial);
+                        m.persist_or_warn(&t);
                         t.last.clone()
                     })
                     .await

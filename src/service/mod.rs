@@ -16,6 +16,8 @@ pub mod metrics;
 pub mod missions;
 pub mod openapi;
 pub mod settings;
+mod sqlite;
+pub mod store;
 mod wire;
 
 use std::future::Future;
@@ -27,7 +29,7 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use tokio::net::TcpListener;
 
-pub use api::Planner;
+pub use api::{Planner, open_store};
 pub use conn::{ConnectionLimits, SHUTDOWN_GRACE};
 pub use engine::SnapshotInput;
 pub use error::ServiceError;

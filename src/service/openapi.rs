@@ -338,7 +338,10 @@ fn operation<H>(d: &Descriptors, route: &Route<H>) -> Result<Value, String> {
             };
             responses.insert("200".into(), ok);
             if route.path == "/readyz" {
-                responses.insert("503".into(), json!({ "description": "Not ready: shutting down." }));
+                responses.insert(
+                    "503".into(),
+                    json!({ "description": "Not ready: shutting down, or the state store is unreachable." }),
+                );
             }
             // Health probes and the document are open; metrics follow the token like the API.
             op.insert("security".into(), json!([{}]));

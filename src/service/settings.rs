@@ -116,6 +116,15 @@ impl Setting for Bytes {
     }
 }
 
+impl Setting for String {
+    fn parse(text: &str) -> Result<Self, String> {
+        Ok(text.trim().to_string())
+    }
+    fn show(&self) -> String {
+        self.clone()
+    }
+}
+
 /// Empty text is none.
 impl Setting for Option<String> {
     fn parse(text: &str) -> Result<Self, String> {
@@ -272,6 +281,12 @@ settings! {
     demo ("demo"): bool = "false", switch;
     /// Log format: text or json.
     log_format ("log-format"): LogFormat = "text";
+    /// Where missions and plan jobs are kept: `sqlite` (covplan.db in the data directory), `sqlite:PATH`,
+    /// or `memory` (nothing outlives the process).
+    store ("store"): String = "sqlite";
+    /// The data directory of the `sqlite` store (empty: $XDG_DATA_HOME/covplan, else
+    /// ~/.local/share/covplan).
+    data_dir ("data-dir"): Option<PathBuf> = "";
     /// Most waypoints in a snapshot.
     max_waypoints ("max-waypoints"): usize = "100000";
     /// Most robots in a snapshot.
