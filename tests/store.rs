@@ -1,5 +1,6 @@
-//! Durable state on the embedded store: missions (driven and simulated) and plan jobs outlive a server
-//! killed with SIGKILL, on real `covplan serve` processes sharing one SQLite file.
+//! Durable state: missions (driven and simulated) and plan jobs outlive a server killed with SIGKILL, on
+//! real `covplan serve` processes and a real store: a SQLite file, and this machine's PostgreSQL (each
+//! test in a schema of its own, dropped afterwards).
 
 mod common;
 
@@ -44,7 +45,8 @@ async fn serve(store: &str, http: &reqwest::Client) -> Served {
             && r.status() == 200
         {
             let body: Value = r.json().await.unwrap();
-            assert_eq!(body["store"], store, "{body}");
+            let kind = store.split(':').next().unwrap();
+            assert!(body["store"].as_str().unwrap().starts_with(kind), "{body}");
             return served;
         }
         assert!(start.elapsed() < Duration::from_secs(60), "the server never became ready");
@@ -96,10 +98,63 @@ fn sqlite_url(dir: &Path) -> String {
     format!("sqlite:{}", dir.join("covplan.db").display())
 }
 
+/// A schema of its own on this machine's PostgreSQL (`COVPLAN_TEST_POSTGRES` overrides the server),
+/// dropped when the guard goes.
+struct PgSchema {
+    admin: String,
+    name: String,
+}
+
+impl PgSchema {
+    fn new(tag: &str) -> Self {
+        let admin = std::env::var("COVPLAN_TEST_POSTGRES")
+            .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
+        let name = format!("covplan_{tag}_{}", std::process::id());
+        let schema = Self { admin, name };
+        schema.run(&format!("DROP SCHEMA IF EXISTS {0} CASCADE; CREATE SCHEMA {0}", schema.name));
+        schema
+    }
+
+    /// The store URL for the service: the schema as the connection's search path.
+    fn url(&self) -> String {
+        format!("{}?options=-csearch_path%3D{}", self.admin, self.name)
+    }
+
+    /// Runs `sql` on a thread of its own (the sync client must not run on the test's runtime).
+    fn run(&self, sql: &str) {
+        let (admin, sql) = (self.admin.clone(), sql.to_string());
+        std::thread::spawn(move || {
+            let mut client = postgres::Client::connect(&admin, postgres::NoTls)
+                .unwrap_or_else(|e| panic!("PostgreSQL at {admin} (.ci/run starts it): {e}"));
+            client.batch_execute(&sql).unwrap();
+        })
+        .join()
+        .unwrap();
+    }
+}
+
+impl Drop for PgSchema {
+    fn drop(&mut self) {
+        self.run(&format!("DROP SCHEMA IF EXISTS {} CASCADE", self.name));
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn missions_and_jobs_outlive_a_killed_server_on_sqlite() {
     let dir = tempfile::tempdir().unwrap();
-    let store = sqlite_url(dir.path());
+    outlive_a_kill(&sqlite_url(dir.path())).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn missions_and_jobs_outlive_a_killed_server_on_postgres() {
+    let schema = PgSchema::new("restart");
+    outlive_a_kill(&schema.url()).await;
+}
+
+/// Creates missions and jobs, kills the server, starts another on the same store and checks that
+/// nothing accepted was lost.
+async fn outlive_a_kill(store: &str) {
+    let store = store.to_string();
     let http = reqwest::Client::new();
     let scenario = sub_map(0);
     let start = pb_snapshot(&scenario);
@@ -184,4 +239,134 @@ async fn missions_and_jobs_outlive_a_killed_server_on_sqlite() {
     let gone = http.get(format!("{}/v1/missions/driven", third.base)).send().await.unwrap();
     assert_eq!(gone.status(), 404);
     assert_eq!(get(&http, format!("{}/v1/missions/sim", third.base)).await["state"], end["state"]);
+}
+
+/// A TCP proxy to PostgreSQL that the test can cut: the service sees its store go away (connections
+/// reset, new ones refused) and come back, while the machine's PostgreSQL keeps serving other tests.
+struct Proxy {
+    port: u16,
+    up: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    links: std::sync::Arc<std::sync::Mutex<Vec<tokio::task::AbortHandle>>>,
+}
+
+impl Proxy {
+    async fn to(target: &'static str) -> Self {
+        use std::sync::atomic::Ordering;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let up = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let links = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let (up2, links2) = (up.clone(), links.clone());
+        tokio::spawn(async move {
+            while let Ok((mut inbound, _)) = listener.accept().await {
+                if !up2.load(Ordering::SeqCst) {
+                    continue; // dropped: the connection is refused after accept
+                }
+                let link = tokio::spawn(async move {
+                    if let Ok(mut outbound) = tokio::net::TcpStream::connect(target).await {
+                        let _ = tokio::io::copy_bidirectional(&mut inbound, &mut outbound).await;
+                    }
+                });
+                links2.lock().unwrap().push(link.abort_handle());
+            }
+        });
+        Self { port, up, links }
+    }
+
+    fn cut(&self) {
+        self.up.store(false, std::sync::atomic::Ordering::SeqCst);
+        for link in self.links.lock().unwrap().drain(..) {
+            link.abort();
+        }
+    }
+
+    fn restore(&self) {
+        self.up.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+async fn ready_status(http: &reqwest::Client, base: &str) -> u16 {
+    http.get(format!("{base}/readyz")).send().await.unwrap().status().as_u16()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn losing_postgres_fails_calls_cleanly_and_the_service_recovers_without_a_restart() {
+    let schema = PgSchema::new("outage");
+    let proxy = Proxy::to("127.0.0.1:5432").await;
+    let url = schema.url().replace("127.0.0.1:5432", &format!("127.0.0.1:{}", proxy.port));
+    let http = reqwest::Client::new();
+    let mut served = serve(&url, &http).await;
+    let base = served.base.clone();
+    let start = pb_snapshot(&sub_map(1));
+    post(&http, format!("{base}/v1/missions"), &json!({ "id": "m", "snapshot": json_snapshot(&start) }))
+        .await;
+    let mut fleet = start.clone();
+    drive(&http, &base, "m", &mut fleet).await;
+
+    // Load through the outage: clients driving the mission and asking without one.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut load = Vec::new();
+    for i in 0..4 {
+        let (http, base, stop, snapshot) = (http.clone(), base.clone(), stop.clone(), start.clone());
+        load.push(tokio::spawn(async move {
+            let mut codes = std::collections::BTreeMap::<(bool, u16), u32>::new();
+            while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                let with_mission = i % 2 == 0;
+                let mut body = json!({ "snapshot": json_snapshot(&snapshot) });
+                if with_mission {
+                    body["missionId"] = json!("m");
+                }
+                let r = http.post(format!("{base}/v1/next-actions")).json(&body).send().await.unwrap();
+                let code = r.status().as_u16();
+                let answer: Value = r.json().await.unwrap();
+                if code != 200 {
+                    assert_eq!(answer["error"]["code"], "UNAVAILABLE", "{answer}");
+                }
+                *codes.entry((with_mission, code)).or_default() += 1;
+            }
+            codes
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    proxy.cut();
+    wait_for("readiness to drop", async || ready_status(&http, &base).await == 503).await;
+    let body: Value = http.get(format!("{base}/readyz")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(body["status"], "store_unavailable", "{body}");
+    // A call that must write fails with UNAVAILABLE and changes nothing.
+    let before = get(&http, format!("{base}/v1/missions/m")).await;
+    let refused = http
+        .post(format!("{base}/v1/missions"))
+        .json(&json!({ "id": "n", "snapshot": json_snapshot(&start) }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(refused.status(), 503);
+    let body = json!({ "snapshot": json_snapshot(&fleet), "missionId": "m" });
+    let refused = http.post(format!("{base}/v1/next-actions")).json(&body).send().await.unwrap();
+    assert_eq!(refused.status(), 503);
+    assert_eq!(get(&http, format!("{base}/v1/missions/m")).await["state"]["step"], before["state"]["step"]);
+    assert_eq!(http.get(format!("{base}/v1/missions/n")).send().await.unwrap().status(), 404);
+    // Stateless NextActions keeps working.
+    let stateless = json!({ "snapshot": json_snapshot(&start) });
+    assert_eq!(
+        http.post(format!("{base}/v1/next-actions")).json(&stateless).send().await.unwrap().status(),
+        200
+    );
+
+    proxy.restore();
+    wait_for("readiness to come back", async || ready_status(&http, &base).await == 200).await;
+    post(&http, format!("{base}/v1/missions"), &json!({ "id": "n", "snapshot": json_snapshot(&start) }))
+        .await;
+    drive(&http, &base, "m", &mut fleet).await;
+    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    let mut codes = std::collections::BTreeMap::<(bool, u16), u32>::new();
+    for task in load {
+        for (k, v) in task.await.unwrap() {
+            *codes.entry(k).or_default() += v;
+        }
+    }
+    // Stateless calls never failed; mission calls failed only as UNAVAILABLE (checked above), and some did.
+    assert!(!codes.contains_key(&(false, 503)), "{codes:?}");
+    assert!(codes.contains_key(&(true, 503)) && codes.contains_key(&(true, 200)), "{codes:?}");
+    assert!(served.child.try_wait().unwrap().is_none(), "the server died");
 }

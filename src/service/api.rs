@@ -16,12 +16,16 @@ use super::error::ServiceError;
 use super::jobs::{JobRegistry, JobState};
 use super::limits::Limits;
 use super::missions::{MissionEvent, MissionInfo, MissionRegistry, MissionSpec};
+use super::postgres::PostgresStore;
 use super::sqlite::SqliteStore;
 use super::store::{MemoryStore, Store, StoreError};
 
-/// The store `--store` names: `memory`, `sqlite` (the file `covplan.db` in `data_dir`) or
-/// `sqlite:PATH` (that file).
+/// The store `--store` names: `memory`, `sqlite` (the file `covplan.db` in `data_dir`), `sqlite:PATH`
+/// (that file) or a `postgres://` URL; opening one migrates its schema.
 pub fn open_store(url: &str, data_dir: &Path) -> Result<Arc<dyn Store>, StoreError> {
+    if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+        return Ok(Arc::new(PostgresStore::open(url)?));
+    }
     let path: PathBuf = match url {
         "memory" => return Ok(Arc::new(MemoryStore)),
         "sqlite" => data_dir.join("covplan.db"),
@@ -30,7 +34,8 @@ pub fn open_store(url: &str, data_dir: &Path) -> Result<Arc<dyn Store>, StoreErr
             _ => {
                 return Err(StoreError::Open {
                     url: url.into(),
-                    reason: "not a store this build knows (memory, sqlite, sqlite:PATH)".into(),
+                    reason: "not a store this build knows (memory, sqlite, sqlite:PATH, postgres://...)"
+                        .into(),
                 });
             }
         },

@@ -15,6 +15,7 @@ pub mod messages;
 pub mod metrics;
 pub mod missions;
 pub mod openapi;
+mod postgres;
 pub mod settings;
 mod sqlite;
 pub mod store;

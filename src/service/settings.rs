@@ -282,7 +282,7 @@ settings! {
     /// Log format: text or json.
     log_format ("log-format"): LogFormat = "text";
     /// Where missions and plan jobs are kept: `sqlite` (covplan.db in the data directory), `sqlite:PATH`,
-    /// or `memory` (nothing outlives the process).
+    /// `postgres://user:password@host:port/db`, or `memory` (nothing outlives the process).
     store ("store"): String = "sqlite";
     /// The data directory of the `sqlite` store (empty: $XDG_DATA_HOME/covplan, else
     /// ~/.local/share/covplan).
