@@ -549,8 +549,11 @@ async fn shutdown_answers_running_solves_fails_readiness_first_and_ends_streams_
         })
         .await
         .unwrap();
-    let mut watch =
-        client.watch_mission(pb::GetMissionRequest { id: "watched".into() }).await.unwrap().into_inner();
+    let mut watch = client
+        .watch_mission(pb::WatchMissionRequest { id: "watched".into(), after_event_id: None })
+        .await
+        .unwrap()
+        .into_inner();
     assert!(watch.message().await.unwrap().is_some());
     let http = reqwest::Client::new();
     let base = format!("http://{}", server.addr);

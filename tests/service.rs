@@ -458,8 +458,11 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     assert_eq!(mission.model, "coverage-nl19");
     let state = mission.state.unwrap();
     assert_eq!((state.step, state.visited, state.status()), (0, 0, pb::MissionStatus::Active));
-    let mut watch =
-        client.watch_mission(pb::GetMissionRequest { id: "site-a".into() }).await.unwrap().into_inner();
+    let mut watch = client
+        .watch_mission(pb::WatchMissionRequest { id: "site-a".into(), after_event_id: None })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(watch.message().await.unwrap().unwrap().step, 0);
 
     // The fleet drives with NextActions, naming the mission; the simulator stands in for the robots.

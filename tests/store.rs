@@ -94,6 +94,37 @@ async fn wait_for(what: &str, mut done: impl AsyncFnMut() -> bool) {
     }
 }
 
+/// Reads the Server-Sent Events of `response` as `(id, data)` into `into` until the stream ends (the
+/// server went away) or an event says the mission is no longer active.
+async fn read_events(
+    mut response: reqwest::Response,
+    into: std::sync::Arc<std::sync::Mutex<Vec<(u64, Value)>>>,
+) {
+    let mut buffer = String::new();
+    while let Ok(Some(chunk)) = response.chunk().await {
+        buffer.push_str(std::str::from_utf8(&chunk).unwrap());
+        while let Some(end) = buffer.find("\n\n") {
+            let block: String = buffer.drain(..end + 2).collect();
+            let (mut id, mut data) = (None, String::new());
+            for line in block.lines() {
+                if let Some(v) = line.strip_prefix("id:") {
+                    id = v.trim().parse::<u64>().ok();
+                } else if let Some(v) = line.strip_prefix("data:") {
+                    data.push_str(v.trim());
+                }
+            }
+            let Some(id) = id else { continue }; // a keep-alive comment
+            let value: Value = serde_json::from_str(&data).unwrap();
+            assert_eq!(int(&value["eventId"]), id, "the SSE id is the event id");
+            let done = value["status"] != "MISSION_STATUS_ACTIVE";
+            into.lock().unwrap().push((id, value));
+            if done {
+                return;
+            }
+        }
+    }
+}
+
 fn sqlite_url(dir: &Path) -> String {
     format!("sqlite:{}", dir.join("covplan.db").display())
 }
@@ -177,6 +208,10 @@ async fn outlive_a_kill(store: &str) {
         "simulate": { "tickHz": 20.0, "horizon": horizon },
     });
     post(&http, format!("{base}/v1/missions"), &sim).await;
+    // A watcher on the simulated mission, cut off when the server dies.
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let watch = http.get(format!("{base}/v1/missions/sim/events")).send().await.unwrap();
+    let watcher = tokio::spawn(read_events(watch, seen.clone()));
     // A finished job and one still running when the server dies.
     let short = json!({ "snapshot": json_snapshot(&start), "horizon": 10, "timeLimitMs": 300, "seed": 1 });
     let short_id =
@@ -198,6 +233,9 @@ async fn outlive_a_kill(store: &str) {
     .await;
     assert_eq!(get(&http, format!("{base}/v1/plan-jobs/{long_id}")).await["status"], "JOB_STATUS_RUNNING");
     drop(first); // SIGKILL: no shutdown, nothing flushed on the way out.
+    watcher.await.unwrap();
+    let before: Vec<(u64, Value)> = seen.lock().unwrap().clone();
+    let last_seen = before.last().unwrap().0;
 
     let second = serve(&store, &http).await;
     let base = second.base.clone();
@@ -217,12 +255,24 @@ async fn outlive_a_kill(store: &str) {
     // where an uninterrupted run ends: the replay to the stored step is exact.
     let resumed = get(&http, format!("{base}/v1/missions/sim")).await;
     assert!(int(&resumed["state"]["step"]) >= int(&sim_before["state"]["step"]), "{resumed} {sim_before}");
-    let mut end = Value::Null;
-    wait_for("the simulation to complete", async || {
-        end = get(&http, format!("{base}/v1/missions/sim")).await;
-        end["state"]["status"] == "MISSION_STATUS_COMPLETED"
-    })
-    .await;
+    // The watcher reconnects after the last event it saw and misses none: event ids and steps run on
+    // without a gap or a repeat, across the restart.
+    let after = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let watch = http
+        .get(format!("{base}/v1/missions/sim/events"))
+        .header("Last-Event-ID", last_seen.to_string())
+        .send()
+        .await
+        .unwrap();
+    read_events(watch, after.clone()).await;
+    let all: Vec<(u64, Value)> = before.iter().chain(after.lock().unwrap().iter()).cloned().collect();
+    let ids: Vec<u64> = all.iter().map(|(id, _)| *id).collect();
+    assert!(ids.windows(2).all(|w| w[1] == w[0] + 1), "{ids:?}");
+    let steps: Vec<u64> = all.iter().map(|(_, e)| int(&e["step"])).collect();
+    assert!(steps.windows(2).all(|w| w[1] == w[0] + 1), "{steps:?}");
+    let end = get(&http, format!("{base}/v1/missions/sim")).await;
+    assert_eq!(end["state"]["status"], "MISSION_STATUS_COMPLETED");
+    assert_eq!(end["state"], all.last().unwrap().1);
     assert_eq!(int(&end["state"]["step"]), u64::from(horizon));
     let mut own = Simulator::new(&scenario, Task::Coverage).unwrap();
     let mut greedy = covplan::control::Greedy::new(None);

@@ -263,11 +263,12 @@ impl Planner {
         self.missions.delete(id).await
     }
 
-    /// The mission's state now, then one event per step.
-    pub fn watch_mission(
+    /// The mission's state now (or its stored events after `after`), then one event per step.
+    pub async fn watch_mission(
         &self,
         id: &str,
+        after: Option<u64>,
     ) -> Result<mpsc::Receiver<Result<MissionEvent, ServiceError>>, ServiceError> {
-        self.missions.watch(id)
+        self.missions.watch(id, after).await
     }
 }

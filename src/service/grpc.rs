@@ -191,9 +191,10 @@ impl pb::planner_server::Planner for GrpcPlanner {
 
     async fn watch_mission(
         &self,
-        request: Request<pb::GetMissionRequest>,
+        request: Request<pb::WatchMissionRequest>,
     ) -> Result<Response<Self::WatchMissionStream>, Status> {
-        let rx = self.planner.watch_mission(&request.into_inner().id)?;
+        let request = request.into_inner();
+        let rx = self.planner.watch_mission(&request.id, request.after_event_id).await?;
         Ok(Response::new(Box::pin(
             ReceiverStream::new(rx).map(|item| item.map(m::event_pb).map_err(Status::from)),
         )))

@@ -206,14 +206,46 @@ async fn delete_mission(
     Ok(Json(m::mission_pb(planner.delete_mission(&id).await?)).into_response())
 }
 
+/// `WatchMission`'s query: its request message's field beside the path's id.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct WatchQuery {
+    #[serde(default, alias = "after_event_id")]
+    #[serde(rename = "afterEventId")]
+    after_event_id: Option<String>,
+}
+
+/// An event id from the query or the SSE `Last-Event-ID` header (the query wins).
+fn after_event_id(query: Option<&str>, headers: &HeaderMap) -> Result<Option<u64>, ServiceError> {
+    let (field, text) = match (query, headers.get("last-event-id")) {
+        (Some(text), _) => ("after_event_id", text),
+        (None, Some(header)) => (
+            "Last-Event-ID",
+            header.to_str().map_err(|_| ServiceError::invalid("Last-Event-ID", "not visible ASCII"))?,
+        ),
+        (None, None) => return Ok(None),
+    };
+    text.trim().parse::<u64>().map(Some).map_err(|_| {
+        ServiceError::invalid(field, "expected an event id, a whole number from 0 to 18446744073709551615")
+    })
+}
+
 async fn mission_events(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
+    query: Result<Query<WatchQuery>, axum::extract::rejection::QueryRejection>,
+    headers: HeaderMap,
 ) -> Result<Response, ServiceError> {
-    let rx = planner.watch_mission(&id)?;
-    // A final `error` event (the documented error body) tells a watcher why the stream ends early.
+    let Query(query) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
+    let after = after_event_id(query.after_event_id.as_deref(), &headers)?;
+    let rx = planner.watch_mission(&id, after).await?;
+    // A final `error` event (the documented error body) tells a watcher why the stream ends early. Each
+    // step carries its event id as the SSE id, so a reconnecting EventSource resumes after it.
     let stream = ReceiverStream::new(rx).map(|item| match item {
-        Ok(e) => event_of("step", &m::event_pb(e)),
+        Ok(e) => {
+            let id = e.event_id.to_string();
+            event_of("step", &m::event_pb(e)).map(|event| event.id(id))
+        }
         Err(e) => Event::default().event("error").json_data(error_json(&e)),
     });
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())

@@ -239,6 +239,7 @@ pub fn event_pb(e: MissionEvent) -> pb::MissionEvent {
         robots: e.robots.into_iter().map(|(robot, waypoint)| pb::RobotPosition { robot, waypoint }).collect(),
         newly_visited: e.newly_visited,
         status: mission_status_pb(e.status).into(),
+        event_id: e.event_id,
     }
 }
 

@@ -26,7 +26,7 @@ use super::budget::{MemoryBudget, Reservation, mib};
 use super::engine::{Engine, SnapshotInput};
 use super::error::{ServiceError, quoted};
 use super::limits::Limits;
-use super::store::{MissionRow, Store, StoredSnapshot, decode, encode};
+use super::store::{EVENT_LOG_LEN, MissionRow, Store, StoredSnapshot, decode, encode};
 use crate::control::{Controller, ControllerKind};
 use crate::core::{Scenario, Simulator, Snapshot, Task, TaskKind};
 use crate::registry::{ControllerSpec, build_controller};
@@ -74,6 +74,9 @@ pub struct MissionEvent {
     pub newly_visited: Vec<u64>,
     /// The mission's status after this step.
     pub status: MissionStatus,
+    /// Its number in the mission's event log (1 at creation, one more per event).
+    #[serde(default)]
+    pub event_id: u64,
 }
 
 /// What a client asks for.
@@ -154,8 +157,6 @@ struct Tracker {
     /// Interest ids `memory` has room for.
     interest_room: usize,
     last: MissionEvent,
-    /// Events so far (the sequence number of `last`), for the stored event log.
-    seq: u64,
     updated: Instant,
 }
 
@@ -214,6 +215,7 @@ impl Tracker {
             robots,
             newly_visited: Vec::new(),
             status: if interest.is_empty() { MissionStatus::Completed } else { MissionStatus::Active },
+            event_id: 1,
         };
         let interest_room = interest.len();
         Self {
@@ -223,7 +225,6 @@ impl Tracker {
             memory,
             interest_room,
             last,
-            seq: 1,
             updated: Instant::now(),
         }
     }
@@ -239,7 +240,7 @@ impl Tracker {
     }
 
     /// A tracker as stored, holding `memory`.
-    fn from_stored(p: StoredProgress, seq: u64, memory: Reservation) -> Self {
+    fn from_stored(p: StoredProgress, memory: Reservation) -> Self {
         Self {
             interest: p.interest.into_iter().collect(),
             visited: p.visited.into_iter().collect(),
@@ -247,7 +248,6 @@ impl Tracker {
             interest_room: p.interest_room,
             memory,
             last: p.last,
-            seq,
             updated: Instant::now(),
         }
     }
@@ -261,7 +261,6 @@ impl Tracker {
             self.interest.remove(id);
         }
         self.last = undo.last;
-        self.seq -= 1;
     }
 
     /// Interest waypoints of `snap` the mission does not track yet.
@@ -325,8 +324,8 @@ impl Tracker {
             robots,
             newly_visited: newly,
             status,
+            event_id: before.event_id + 1,
         };
-        self.seq += 1;
         self.updated = Instant::now();
         (self.last.clone(), Undo { last: before, added_interest })
     }
@@ -338,10 +337,10 @@ impl Tracker {
         let id = self.last.mission_id.clone();
         let empty = self.memory.empty();
         let memory = std::mem::replace(&mut self.memory, empty);
-        let (room, seq) = (self.interest_room, self.seq);
+        let (room, event_id) = (self.interest_room, self.last.event_id);
         *self = Self::new(&id, snapshot, memory);
         self.interest_room = self.interest_room.max(room);
-        self.seq = seq + 1;
+        self.last.event_id = event_id + 1;
     }
 }
 
@@ -470,7 +469,7 @@ impl Mission {
         if !self.store.is_durable() {
             return Ok(());
         }
-        self.store.update_mission(&self.id, &t.progress_json(), t.seq, &encode(&t.last))
+        self.store.update_mission(&self.id, &t.progress_json(), t.last.event_id, &encode(&t.last))
     }
 
     /// [`Self::persist`] for the server's own steps (simulation), which no client waits on: a failure is
@@ -732,7 +731,7 @@ impl MissionRegistry {
                 id: id.clone(),
                 spec: encode(&stored),
                 progress: tracker.progress_json(),
-                seq: 1,
+                seq: tracker.last.event_id,
             };
             let (event, store) = (encode(&tracker.last), store.clone());
             self.engine.blocking(move || store.insert_mission(&row, &event)).await??;
@@ -836,7 +835,7 @@ impl MissionRegistry {
                 mib(need)
             ))
         })?;
-        let mut tracker = Tracker::from_stored(progress, row.seq, memory);
+        let mut tracker = Tracker::from_stored(progress, memory);
         let (task, model, sim) = match prepared {
             Some(p) => {
                 if restart {
@@ -931,6 +930,7 @@ impl MissionRegistry {
             t.memory = t.memory.empty();
             t.last.status = MissionStatus::Deleted;
             t.last.newly_visited.clear();
+            t.last.event_id += 1;
             t.last.clone()
         };
         mission.publish(event);
@@ -938,23 +938,58 @@ impl MissionRegistry {
     }
 
     /// The mission's state now, then one event per step, until it completes, fails or is deleted, or
-    /// the server shuts down.
+    /// the server shuts down. With `after` (an `event_id` a watcher saw last), the stored events after it
+    /// come first instead of the state now (a durable store keeps the last [`EVENT_LOG_LEN`]; without
+    /// one, or when `after` is older than the log, the stream starts from the oldest event there is,
+    /// which is the state now without a store): a reconnecting watcher misses nothing the store kept and
+    /// sees nothing twice.
     /// When the server shuts down, the last item is `Unavailable`, so clients know to reconnect elsewhere.
-    pub fn watch(
+    pub async fn watch(
         &self,
         id: &str,
+        after: Option<u64>,
     ) -> Result<mpsc::Receiver<Result<MissionEvent, ServiceError>>, ServiceError> {
         let mission = self.mission(id)?;
-        // Subscribe before reading the state, so no step falls between the two.
+        // Subscribe before reading the state (and the log), so no step falls between them; the live
+        // loop skips what was already sent by event id.
         let mut events = mission.events.subscribe();
-        let first = mission.lock().last.clone();
+        let now = mission.lock().last.clone();
+        let mut first = vec![now.clone()];
+        if let Some(after) = after.filter(|&a| a < now.event_id) {
+            let store = self.engine.store().clone();
+            if store.is_durable() {
+                let id = id.to_string();
+                let rows = self
+                    .engine
+                    .blocking(move || store.events_after(&id, after, EVENT_LOG_LEN as usize))
+                    .await??;
+                let logged = rows
+                    .iter()
+                    .map(|(_, json)| decode::<MissionEvent>("mission event", json))
+                    .collect::<Result<Vec<_>, _>>()?;
+                if !logged.is_empty() {
+                    first = logged;
+                }
+            }
+        } else if after.is_some() {
+            // Nothing after what the watcher saw: go on live.
+            first.clear();
+        }
         let shutdown = self.engine.shutdown_token();
+        let repeat = mission.repeat;
+        let ends = move |e: &MissionEvent| {
+            matches!(e.status, MissionStatus::Deleted | MissionStatus::Failed)
+                || (e.status == MissionStatus::Completed && !repeat)
+        };
         let (tx, rx) = mpsc::channel(16);
         tokio::spawn(async move {
-            let mut last_step = first.step;
-            let mut last_status = first.status;
-            if tx.send(Ok(first)).await.is_err() {
-                return;
+            let mut last_id = after.unwrap_or(0);
+            for e in first {
+                last_id = e.event_id;
+                let end = ends(&e);
+                if tx.send(Ok(e)).await.is_err() || end {
+                    return;
+                }
             }
             loop {
                 let event = tokio::select! {
@@ -970,15 +1005,11 @@ impl MissionRegistry {
                     // A slow watcher skips steps rather than holding the mission back.
                     Err(broadcast::error::RecvError::Lagged(_)) => continue,
                     Err(broadcast::error::RecvError::Closed) => break,
+                    // Already sent (the first items): skip.
+                    Ok(e) if e.event_id <= last_id => continue,
                     Ok(e) => {
-                        // Already sent as the first item (or an older step): skip.
-                        if e.step <= last_step && e.status == last_status && e.step != 0 {
-                            continue;
-                        }
-                        last_step = e.step;
-                        last_status = e.status;
-                        let end = matches!(e.status, MissionStatus::Deleted | MissionStatus::Failed)
-                            || (e.status == MissionStatus::Completed && !mission.repeat);
+                        last_id = e.event_id;
+                        let end = ends(&e);
                         if tx.send(Ok(e)).await.is_err() || end {
                             break;
                         }
@@ -1089,7 +1120,7 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
                 let failed = engine.run_sim(move || {
                     let mut t = m.lock();
                     t.last.status = MissionStatus::Failed;
-                    t.seq += 1;
+                    t.last.event_id += 1;
                     m.persist_or_warn(&t);
                     t.last.clone()
                 });
