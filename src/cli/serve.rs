@@ -129,8 +129,13 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
     let data_dir = settings.data_dir.clone().unwrap_or_else(store::default_data_dir);
     let store = service::open_store(&settings.store, &data_dir).context("invalid setting store")?;
     let store_name = store.describe();
-    let planner =
-        Arc::new(Planner::with_store(settings.default_model.as_deref(), workers, settings.limits(), store)?);
+    let planner = Arc::new(Planner::with_store(
+        settings.default_model.as_deref(),
+        settings.model_dir.clone(),
+        workers,
+        settings.limits(),
+        store,
+    )?);
     let demo = settings.demo;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -146,10 +151,13 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
         if demo && planner.get_mission("demo").is_err() {
             planner.create_mission(missions::demo_spec(2.0)?, planner.deadline(None)).await?;
         }
-        let (models, default) = planner.models();
+        let models = planner.models();
+        #[cfg(unix)]
+        tokio::spawn(reload_on_hangup(planner.clone()));
         tracing::info!(
             addr = %listener.local_addr()?,
-            default_model = %models[default].name,
+            default_model = %models.models[models.default].name,
+            models = models.models.len(),
             workers,
             auth = token.is_some(),
             demo,
@@ -165,6 +173,22 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
         tracing::info!("stopped");
         Ok(())
     })
+}
+
+/// Reloads the model repository on every SIGHUP (as Triton and most daemons do), logging the outcome.
+#[cfg(unix)]
+async fn reload_on_hangup(planner: Arc<Planner>) {
+    let Ok(mut hangups) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) else {
+        return;
+    };
+    while hangups.recv().await.is_some() {
+        match planner.reload_models().await {
+            Ok(set) => {
+                tracing::info!(models = set.models.len(), load_errors = set.errors.len(), "models reloaded")
+            }
+            Err(e) => tracing::error!(error = %e, "models not reloaded"),
+        }
+    }
 }
 
 /// Resolves on SIGTERM or Ctrl-C.

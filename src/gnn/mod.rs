@@ -236,6 +236,94 @@ impl ShippedModel {
     }
 }
 
+/// A model directory as `covplan package` writes it, loaded: the kernel, the manifest's text and task,
+/// and the weights' version (the first 12 hex digits of their sha256).
+#[derive(Debug, Clone)]
+pub struct PackagedModel {
+    pub kernel: Kernel,
+    pub manifest: String,
+    pub task: TaskKind,
+    pub weights_version: String,
+}
+
+/// Loads a packaged model directory: `config.json`, `model.safetensors` and `manifest.json` (whose
+/// `task` says what the model is for). Errors name the file.
+pub fn load_package(dir: &Path) -> Result<PackagedModel, GnnError> {
+    let read = |name: &str| {
+        let path = dir.join(name);
+        std::fs::read(&path)
+            .map_err(|e| GnnError::Io { file: path.display().to_string(), reason: e.to_string() })
+    };
+    let (config, weights, manifest) =
+        (read("config.json")?, read("model.safetensors")?, read("manifest.json")?);
+    let file = |name: &str| dir.join(name).display().to_string();
+    let config = String::from_utf8(config)
+        .map_err(|_| GnnError::Config { file: file("config.json"), reason: "not UTF-8".into() })?;
+    let manifest = String::from_utf8(manifest)
+        .map_err(|_| GnnError::Config { file: file("manifest.json"), reason: "not UTF-8".into() })?;
+    let kernel = kernel_from_files(&config, &file("config.json"), &weights, &file("model.safetensors"))?;
+    let bad = |reason: String| GnnError::Config { file: file("manifest.json"), reason };
+    let value: serde_json::Value = serde_json::from_str(&manifest).map_err(|e| bad(e.to_string()))?;
+    let task = value["task"].as_str().ok_or_else(|| bad("no `task` (coverage or exploration)".into()))?;
+    let task =
+        TaskKind::parse(task).ok_or_else(|| bad(format!("task `{task}` is not coverage or exploration")))?;
+    Ok(PackagedModel { kernel, manifest, task, weights_version: sha256_hex(&weights)[..12].to_string() })
+}
+
+/// A repository entry that did not load: its name (or `name@version`) and why.
+pub type LoadError = (String, String);
+
+/// One model a model repository holds: its name, its version directory (none for a model directory
+/// directly under the repository) and where it is.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RepositoryEntry {
+    pub name: String,
+    pub version: Option<String>,
+    pub dir: std::path::PathBuf,
+}
+
+/// The models of a repository directory, as Triton lays one out: `DIR/NAME/` holding a packaged model,
+/// or `DIR/NAME/VERSION/` holding one per version. Entries by name, then version; hidden entries are
+/// skipped. A directory that is neither is reported by name.
+pub fn scan_repository(dir: &Path) -> Result<(Vec<RepositoryEntry>, Vec<LoadError>), GnnError> {
+    let io = |path: &Path, e: std::io::Error| GnnError::Io {
+        file: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let subdirs = |path: &Path| -> Result<Vec<(String, std::path::PathBuf)>, GnnError> {
+        let mut out = Vec::new();
+        for entry in std::fs::read_dir(path).map_err(|e| io(path, e))? {
+            let entry = entry.map_err(|e| io(path, e))?;
+            let name = entry.file_name().to_string_lossy().to_string();
+            if !name.starts_with('.') && entry.path().is_dir() {
+                out.push((name, entry.path()));
+            }
+        }
+        out.sort();
+        Ok(out)
+    };
+    let (mut entries, mut errors) = (Vec::new(), Vec::new());
+    for (name, path) in subdirs(dir)? {
+        if path.join("config.json").exists() {
+            entries.push(RepositoryEntry { name, version: None, dir: path });
+            continue;
+        }
+        let versions: Vec<_> =
+            subdirs(&path)?.into_iter().filter(|(_, p)| p.join("config.json").exists()).collect();
+        if versions.is_empty() {
+            errors.push((
+                name,
+                format!("{}: no config.json, and no version directory with one", path.display()),
+            ));
+            continue;
+        }
+        for (version, dir) in versions {
+            entries.push(RepositoryEntry { name: name.clone(), version: Some(version), dir });
+        }
+    }
+    Ok((entries, errors))
+}
+
 /// The lowercase hex sha256 of `bytes`: model manifests record it, and its first 12 digits are a model's
 /// version.
 pub fn sha256_hex(bytes: &[u8]) -> String {

@@ -11,7 +11,7 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::budget::Reservation;
-use super::engine::{DefaultBudget, Engine, LoadedModel, NextActions, PlanSpec, RoutePlan, SnapshotInput};
+use super::engine::{DefaultBudget, Engine, ModelSet, NextActions, PlanSpec, RoutePlan, SnapshotInput};
 use super::error::ServiceError;
 use super::jobs::{JobRegistry, JobState};
 use super::limits::Limits;
@@ -67,18 +67,20 @@ impl Planner {
     /// Loads every shipped model (the default is `default_model`, or the coverage default), with
     /// `workers` threads for inference; nothing outlives the process (the memory store).
     pub fn new(default_model: Option<&str>, workers: usize, limits: Limits) -> Result<Self, ServiceError> {
-        Self::with_store(default_model, workers, limits, Arc::new(MemoryStore))
+        Self::with_store(default_model, None, workers, limits, Arc::new(MemoryStore))
     }
 
-    /// Like [`Planner::new`], writing missions and plan jobs through to `store`; call
-    /// [`Planner::restore`] before serving to bring back what it holds.
+    /// Like [`Planner::new`], also serving the model repository `model_dir` and writing missions and
+    /// plan jobs through to `store`; call [`Planner::restore`] before serving to bring back what it
+    /// holds.
     pub fn with_store(
         default_model: Option<&str>,
+        model_dir: Option<PathBuf>,
         workers: usize,
         limits: Limits,
         store: Arc<dyn Store>,
     ) -> Result<Self, ServiceError> {
-        let engine = Arc::new(Engine::new(default_model, workers, limits, store)?);
+        let engine = Arc::new(Engine::new(default_model, model_dir, workers, limits, store)?);
         Ok(Self {
             jobs: JobRegistry::new(engine.clone()),
             missions: MissionRegistry::new(engine.clone()),
@@ -111,9 +113,16 @@ impl Planner {
         self.engine.limits()
     }
 
-    /// Every model, and which is the default.
-    pub fn models(&self) -> (&[LoadedModel], usize) {
+    /// Every model now, and which is the default.
+    pub fn models(&self) -> Arc<ModelSet> {
         self.engine.models()
+    }
+
+    /// Reads the model repository again and serves what it holds now (SIGHUP, `ReloadModels`); requests
+    /// in flight finish on the models they started with. Returns the new set.
+    pub async fn reload_models(&self) -> Result<Arc<ModelSet>, ServiceError> {
+        let engine = self.engine.clone();
+        self.engine.blocking(move || engine.reload_models()).await?
     }
 
     /// A fresh random id with `prefix`.
@@ -187,13 +196,13 @@ impl Planner {
         deadline: Instant,
     ) -> Result<NextActions, ServiceError> {
         let mission = spec.mission_id.as_deref().map(|id| self.missions.driven(id)).transpose()?;
-        let index = self.engine.model_index(spec.model.as_deref(), mission.as_ref().map(|m| m.model()))?;
+        let model = self.engine.model(spec.model.as_deref(), mission.as_ref().map(|m| m.model()))?;
         let max_interest = self.missions.max_interest();
         let (admitting, committing) = (mission.clone(), mission);
         self.engine
             .next_actions(
                 spec.snapshot,
-                index,
+                model,
                 deadline,
                 move |snapshot| admitting.map_or(Ok(()), |m| m.admit(snapshot, max_interest)),
                 move |snapshot| committing.map_or(Ok(()), |m| m.observe_snapshot(snapshot)),

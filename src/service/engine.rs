@@ -18,7 +18,7 @@ use super::store::{Store, StoredSnapshot};
 use crate::clock::Deadline;
 use crate::core::snapshot::{RobotState, Snapshot, WaypointId, WaypointState};
 use crate::core::{CoreError, TaskKind};
-use crate::gnn::{Architecture, Decision, Kernel, SHIPPED_MODELS, ShippedModel, Workspace};
+use crate::gnn::{Architecture, Decision, Kernel, RepositoryEntry, SHIPPED_MODELS, ShippedModel, Workspace};
 use crate::routing::{self, SolveStatus, SolverOptions};
 
 /// A snapshot as the transports deliver it, before validation.
@@ -143,9 +143,110 @@ impl LoadedModel {
         })
     }
 
+    /// A model of the `--model-dir` repository.
+    fn from_package(entry: &RepositoryEntry) -> Result<Self, crate::gnn::GnnError> {
+        let p = crate::gnn::load_package(&entry.dir)?;
+        let cfg = p.kernel.config().clone();
+        Ok(Self {
+            name: entry.name.clone(),
+            version: entry.version.clone().unwrap_or(p.weights_version),
+            task: p.task,
+            architecture: cfg.architecture,
+            k: cfg.k,
+            parameters: cfg.parameter_count(),
+            manifest: p.manifest,
+            wide: Arc::new(p.kernel.clone().with_threads(2)),
+            kernel: Arc::new(p.kernel),
+        })
+    }
+
     /// A copy of the weights on one thread, for a controller that owns them (a simulated mission).
     pub fn kernel(&self) -> Kernel {
         (*self.kernel).clone()
+    }
+}
+
+/// Version order: numerically when both are numbers (Triton's version directories), else as text.
+fn version_order(a: &str, b: &str) -> std::cmp::Ordering {
+    match (a.parse::<u64>(), b.parse::<u64>()) {
+        (Ok(x), Ok(y)) => x.cmp(&y),
+        _ => a.cmp(b),
+    }
+}
+
+/// The models the server answers with: the shipped ones, then the `--model-dir` repository's. Swapped
+/// whole on a reload, so a request resolves its model in one set and keeps it (an `Arc`) to the end.
+#[derive(Debug)]
+pub struct ModelSet {
+    /// Every model, each version its own entry.
+    pub models: Vec<Arc<LoadedModel>>,
+    /// Which is the default.
+    pub default: usize,
+    /// Repository entries that did not load, `(name or name@version, why)`; the others are served.
+    pub errors: Vec<(String, String)>,
+}
+
+impl ModelSet {
+    /// `name@version`, or `name`: its latest version.
+    fn find(&self, name: &str) -> Option<&Arc<LoadedModel>> {
+        match name.split_once('@') {
+            Some((name, version)) => self.models.iter().find(|m| m.name == name && m.version == version),
+            None => self
+                .models
+                .iter()
+                .filter(|m| m.name == name)
+                .max_by(|a, b| version_order(&a.version, &b.version)),
+        }
+    }
+
+    /// The shipped models and those of `dir`. A repository model that fails to load is reported and, if
+    /// `previous` served that name and version, still served from there.
+    fn load(
+        default: &str,
+        dir: Option<&std::path::Path>,
+        previous: Option<&ModelSet>,
+    ) -> Result<Self, ServiceError> {
+        let mut models: Vec<Arc<LoadedModel>> =
+            SHIPPED_MODELS.iter().map(|m| LoadedModel::load(m).map(Arc::new)).collect::<Result<_, _>>()?;
+        let mut errors = Vec::new();
+        if let Some(dir) = dir {
+            let (entries, bad) = crate::gnn::scan_repository(dir)
+                .map_err(|e| ServiceError::Internal(format!("model directory: {e}")))?;
+            errors.extend(bad);
+            for entry in entries {
+                let label = match &entry.version {
+                    Some(v) => format!("{}@{v}", entry.name),
+                    None => entry.name.clone(),
+                };
+                if models.iter().any(|m| m.name == entry.name && entry.version.is_none()) {
+                    errors.push((label, "the name of a shipped model".into()));
+                    continue;
+                }
+                match LoadedModel::from_package(&entry) {
+                    Ok(m) => models.push(Arc::new(m)),
+                    Err(e) => {
+                        let kept = previous.and_then(|p| {
+                            p.models.iter().find(|m| {
+                                m.name == entry.name && entry.version.as_ref().is_none_or(|v| *v == m.version)
+                            })
+                        });
+                        if let Some(m) = kept {
+                            models.push(m.clone());
+                        }
+                        errors.push((label, e.to_string()));
+                    }
+                }
+            }
+        }
+        let set = Self { models, default: 0, errors };
+        let default_model = set.find(default).ok_or_else(|| {
+            ServiceError::NotFound(format!(
+                "default model `{}` is not a model this server has",
+                quoted(default)
+            ))
+        })?;
+        let default = set.models.iter().position(|m| Arc::ptr_eq(m, default_model)).unwrap_or(0);
+        Ok(Self { default, ..set })
     }
 }
 
@@ -242,8 +343,10 @@ thread_local! {
 
 /// The models, pools and budgets every part of the service shares.
 pub struct Engine {
-    models: Vec<LoadedModel>,
-    default_model: usize,
+    models: std::sync::RwLock<Arc<ModelSet>>,
+    default_name: String,
+    /// The model repository, read again on reload.
+    model_dir: Option<std::path::PathBuf>,
     limits: Limits,
     /// Inference (NextActions) and request validation, with the `max_in_flight` admission bound.
     pool: rayon::ThreadPool,
@@ -271,32 +374,39 @@ pub struct Engine {
 
 impl std::fmt::Debug for Engine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Engine").field("models", &self.models.len()).field("limits", &self.limits).finish()
+        f.debug_struct("Engine")
+            .field("models", &self.models().models.len())
+            .field("limits", &self.limits)
+            .finish()
     }
 }
 
 impl Engine {
-    /// Loads every shipped model (the default is `default_model`, or the coverage default), with
-    /// `workers` threads for inference; missions and jobs are written through to `store`.
+    /// Loads every shipped model and those of the repository `model_dir` (the default is `default_model`,
+    /// or the coverage default), with `workers` threads for inference; missions and jobs are written
+    /// through to `store`.
     pub fn new(
         default_model: Option<&str>,
+        model_dir: Option<std::path::PathBuf>,
         workers: usize,
         limits: Limits,
         store: Arc<dyn Store>,
     ) -> Result<Self, ServiceError> {
-        let models = SHIPPED_MODELS.iter().map(LoadedModel::load).collect::<Result<Vec<_>, _>>()?;
-        let default_name = default_model.unwrap_or(ShippedModel::default_for(TaskKind::Coverage).name);
-        let default_model = models.iter().position(|m| m.name == default_name).ok_or_else(|| {
-            ServiceError::NotFound(format!("default model `{}` is not a shipped model", quoted(default_name)))
-        })?;
+        let default_name =
+            default_model.unwrap_or(ShippedModel::default_for(TaskKind::Coverage).name).to_string();
+        let models = ModelSet::load(&default_name, model_dir.as_deref(), None)?;
+        for (model, error) in &models.errors {
+            tracing::error!(%model, %error, "model not loaded");
+        }
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(workers.max(1))
             .thread_name(|i| format!("covplan-worker-{i}"))
             .build()
             .map_err(|e| ServiceError::Internal(e.to_string()))?;
         Ok(Self {
-            models,
-            default_model,
+            models: std::sync::RwLock::new(Arc::new(models)),
+            default_name,
+            model_dir,
             pool,
             permits: Arc::new(Semaphore::new(limits.max_in_flight.max(1))),
             plan_pool: background_pool("plan", limits.plan_workers)?,
@@ -319,9 +429,23 @@ impl Engine {
         &self.limits
     }
 
-    /// Every model, and which is the default.
-    pub fn models(&self) -> (&[LoadedModel], usize) {
-        (&self.models, self.default_model)
+    /// The models now (a reload swaps in a new set; this one stays valid for its holder).
+    pub fn models(&self) -> Arc<ModelSet> {
+        self.models.read().unwrap_or_else(std::sync::PoisonError::into_inner).clone()
+    }
+
+    /// Reads the shipped models and the repository again and swaps the new set in; requests in flight
+    /// finish on the models they resolved. A repository model that no longer loads is reported and, when
+    /// it was served before, still served. Blocking file I/O: call it from a blocking thread.
+    pub fn reload_models(&self) -> Result<Arc<ModelSet>, ServiceError> {
+        let previous = self.models();
+        let next = Arc::new(ModelSet::load(&self.default_name, self.model_dir.as_deref(), Some(&previous))?);
+        for (model, error) in &next.errors {
+            tracing::error!(%model, %error, "model not loaded");
+        }
+        *self.models.write().unwrap_or_else(std::sync::PoisonError::into_inner) = next.clone();
+        self.metrics.observe_model_reload();
+        Ok(next)
     }
 
     /// The state store.
@@ -344,25 +468,41 @@ impl Engine {
         &self.metrics
     }
 
-    /// The model index for `name` (`None`: `fallback`, else the default).
-    pub fn model_index(&self, name: Option<&str>, fallback: Option<&str>) -> Result<usize, ServiceError> {
+    /// The model `name` names (`name@version`, or `name`: its latest version; `None`: `fallback`, else
+    /// the default).
+    pub fn model(
+        &self,
+        name: Option<&str>,
+        fallback: Option<&str>,
+    ) -> Result<Arc<LoadedModel>, ServiceError> {
+        let set = self.models();
         let Some(name) = name.or(fallback) else {
-            return Ok(self.default_model);
+            return Ok(set.models[set.default].clone());
         };
-        self.models.iter().position(|m| m.name == name).ok_or_else(|| {
-            let known: Vec<&str> = self.models.iter().map(|m| m.name.as_str()).collect();
+        set.find(name).cloned().ok_or_else(|| {
+            let mut known: Vec<&str> = set.models.iter().map(|m| m.name.as_str()).collect();
+            known.dedup();
             ServiceError::invalid(
                 "model",
-                format!("unknown model `{}` (known: {})", quoted(name), known.join(", ")),
+                format!(
+                    "unknown model `{}` (known: {}; `name@version` picks a version)",
+                    quoted(name),
+                    known.join(", ")
+                ),
             )
         })
     }
 
     /// The model a mission of `task` runs when it names none: the server's default when it serves that
     /// task, else the task's shipped default.
-    pub fn default_model_for(&self, task: TaskKind) -> &str {
-        let default = &self.models[self.default_model];
-        if default.task == task { &default.name } else { ShippedModel::default_for(task).name }
+    pub fn default_model_for(&self, task: TaskKind) -> String {
+        let set = self.models();
+        let default = &set.models[set.default];
+        if default.task == task {
+            default.name.clone()
+        } else {
+            ShippedModel::default_for(task).name.to_string()
+        }
     }
 
     /// A fresh, unguessable id such as `job-5f0c...` (128 random bits): ids never repeat across
@@ -461,18 +601,17 @@ impl Engine {
     }
 
     /// Validates `input`, passes the snapshot to `admit` (a refusal ends the call, with nothing changed),
-    /// scores it with model `index` and decides each robot's move, then hands the snapshot to `commit`:
-    /// all on the worker pool.
+    /// scores it with `loaded` and decides each robot's move, then hands the snapshot to `commit`: all on
+    /// the worker pool.
     pub async fn next_actions(
         &self,
         input: SnapshotInput,
-        index: usize,
+        loaded: Arc<LoadedModel>,
         deadline: Instant,
         admit: impl FnOnce(&Snapshot) -> Result<(), ServiceError> + Send + 'static,
         commit: impl FnOnce(&Snapshot) -> Result<(), ServiceError> + Send + 'static,
     ) -> Result<NextActions, ServiceError> {
         let started = Instant::now();
-        let loaded = &self.models[index];
         // Shared, not cloned: a clone would copy every weight on each request.
         let (narrow, wide) = (loaded.kernel.clone(), loaded.wide.clone());
         let limits = self.limits.clone();

@@ -204,7 +204,15 @@ impl pb::planner_server::Planner for GrpcPlanner {
         &self,
         _request: Request<pb::ListModelsRequest>,
     ) -> Result<Response<pb::ListModelsResponse>, Status> {
-        Ok(Response::new(m::models_pb(self.planner.models())))
+        Ok(Response::new(m::models_pb(&self.planner.models())))
+    }
+
+    async fn reload_models(
+        &self,
+        _request: Request<pb::ReloadModelsRequest>,
+    ) -> Result<Response<pb::ListModelsResponse>, Status> {
+        let set = self.planner.reload_models().await?;
+        Ok(Response::new(m::models_pb(&set)))
     }
 }
 

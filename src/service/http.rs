@@ -268,7 +268,16 @@ async fn metrics(State(planner): State<Arc<Planner>>, headers: HeaderMap) -> Res
 }
 
 async fn list_models(State(planner): State<Arc<Planner>>) -> Response {
-    Json(m::models_pb(planner.models())).into_response()
+    Json(m::models_pb(&planner.models())).into_response()
+}
+
+async fn reload_models(
+    State(planner): State<Arc<Planner>>,
+    body: JsonBody,
+) -> Result<Response, ServiceError> {
+    let _: pb::ReloadModelsRequest = parse(body.bytes(), planner.limits().max_list_len())?;
+    let set = planner.reload_models().await?;
+    Ok(Json(m::models_pb(&set)).into_response())
 }
 
 /// Ready once the models are loaded (the planner exists only then) and while the state store answers;
@@ -281,8 +290,9 @@ async fn readyz(State(planner): State<Arc<Planner>>) -> Response {
         let body = json!({ "status": "store_unavailable", "store": planner.store_description() });
         return (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response();
     }
-    let (models, default) = planner.models();
-    let body = json!({ "status": "ready", "default_model": models[default].name, "store": planner.store_description() });
+    let models = planner.models();
+    let default = &models.models[models.default].name;
+    let body = json!({ "status": "ready", "default_model": default, "store": planner.store_description() });
     Json(body).into_response()
 }
 
@@ -350,6 +360,7 @@ pub fn routes() -> Vec<RestRoute> {
         rpc(Delete, "/v1/missions/{id}", "DeleteMission", Message, false, delete(delete_mission)),
         rpc(Get, "/v1/missions/{id}/events", "WatchMission", Events("step"), false, get(mission_events)),
         rpc(Get, "/v1/models", "ListModels", Message, false, get(list_models)),
+        rpc(Post, "/v1/models/reload", "ReloadModels", Message, false, post(reload_models)),
         probe(
             "/healthz",
             "Liveness: the process answers.",
@@ -360,7 +371,7 @@ pub fn routes() -> Vec<RestRoute> {
             "/readyz",
             "Readiness: the models are loaded and the server is not shutting down.",
             Probe(
-                r#"{"type": "object", "properties": {"status": {"enum": ["ready", "shutting_down"]}, "default_model": {"type": "string"}}}"#,
+                r#"{"type": "object", "properties": {"status": {"enum": ["ready"]}, "default_model": {"type": "string"}, "store": {"type": "string"}}}"#,
             ),
             get(readyz),
         ),

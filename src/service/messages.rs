@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use super::api::NextActionsSpec;
-use super::engine::{LoadedModel, NextActions, PlanSpec, RoutePlan, SnapshotInput};
+use super::engine::{ModelSet, NextActions, PlanSpec, RoutePlan, SnapshotInput};
 use super::error::ServiceError;
 use super::jobs::{JobState, JobStatus};
 use super::missions::{MissionEvent, MissionInfo, MissionSpec, MissionStatus, SimulateSpec};
@@ -261,9 +261,16 @@ pub fn missions_pb((page, next_page_token): (Vec<MissionInfo>, String)) -> pb::L
 }
 
 /// The model list.
-pub fn models_pb((models, default): (&[LoadedModel], usize)) -> pb::ListModelsResponse {
+pub fn models_pb(set: &ModelSet) -> pb::ListModelsResponse {
+    let default = set.default;
     pb::ListModelsResponse {
-        models: models
+        load_errors: set
+            .errors
+            .iter()
+            .map(|(model, error)| pb::ModelLoadError { model: model.clone(), error: error.clone() })
+            .collect(),
+        models: set
+            .models
             .iter()
             .enumerate()
             .map(|(i, m)| pb::Model {

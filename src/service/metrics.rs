@@ -50,6 +50,7 @@ pub struct Metrics {
     missions: Gauge,
     unauthenticated: Counter,
     sim_steps: Counter,
+    model_reloads: Counter,
 }
 
 impl Default for Metrics {
@@ -85,6 +86,12 @@ impl Default for Metrics {
         );
         let sim_steps = Counter::default();
         registry.register("simulation_steps", "Steps of simulated missions started", sim_steps.clone());
+        let model_reloads = Counter::default();
+        registry.register(
+            "model_reloads",
+            "Reloads of the model set (SIGHUP or ReloadModels)",
+            model_reloads.clone(),
+        );
         Self {
             registry,
             requests,
@@ -95,6 +102,7 @@ impl Default for Metrics {
             missions,
             unauthenticated,
             sim_steps,
+            model_reloads,
         }
     }
 }
@@ -116,6 +124,11 @@ impl Metrics {
     /// Counts one simulated mission step.
     pub fn observe_sim_step(&self) {
         self.sim_steps.inc();
+    }
+
+    /// Counts one reload of the model set.
+    pub fn observe_model_reload(&self) {
+        self.model_reloads.inc();
     }
 
     /// Counts one request refused by authentication.

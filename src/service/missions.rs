@@ -23,7 +23,7 @@ use dashmap::DashMap;
 use serde::{Deserialize, Serialize};
 
 use super::budget::{MemoryBudget, Reservation, mib};
-use super::engine::{Engine, SnapshotInput};
+use super::engine::{Engine, LoadedModel, SnapshotInput};
 use super::error::{ServiceError, quoted};
 use super::limits::Limits;
 use super::store::{EVENT_LOG_LEN, MissionRow, Store, StoredSnapshot, decode, encode};
@@ -530,8 +530,8 @@ fn check_id(id: &str) -> Result<(), ServiceError> {
     }
 }
 
-/// A mission spec's model name and index, and its simulated steps and tick rate.
-type CheckedSpec = (String, usize, Option<(u32, f64)>);
+/// A mission spec's model name and model, and its simulated steps and tick rate.
+type CheckedSpec = (String, Arc<LoadedModel>, Option<(u32, f64)>);
 
 /// A mission ready to be stored: checked, priced and, when simulated, its episode built.
 struct Prepared {
@@ -628,7 +628,7 @@ impl MissionRegistry {
     }
 
     /// Checks what needs no snapshot: id, controller, model and simulation settings. Returns the model
-    /// (for a GNN, its index) and the simulated steps and rate.
+    /// (resolved now) and the simulated steps and rate.
     fn check_spec(&self, spec: &MissionSpec) -> Result<CheckedSpec, ServiceError> {
         if let Some(id) = &spec.id {
             check_id(id)?;
@@ -642,9 +642,9 @@ impl MissionRegistry {
         }
         let model = match &spec.model {
             Some(model) => model.clone(),
-            None => self.engine.default_model_for(spec.task).to_string(),
+            None => self.engine.default_model_for(spec.task),
         };
-        let index = self.engine.model_index(Some(&model), None)?;
+        let loaded = self.engine.model(Some(&model), None)?;
         let sim = match spec.simulate {
             None => None,
             Some(s) => {
@@ -665,23 +665,22 @@ impl MissionRegistry {
                 Some((steps, s.tick_hz))
             }
         };
-        Ok((model, index, sim))
+        Ok((model, loaded, sim))
     }
 
     /// Creates a mission (and starts its simulation when asked); every field is checked first, the
     /// snapshot and the simulation are built on the worker pool by `deadline`.
     pub async fn create(&self, spec: MissionSpec, deadline: Instant) -> Result<MissionInfo, ServiceError> {
         self.engine.refuse_if_shutting_down()?;
-        let (model, index, sim_steps) = self.check_spec(&spec)?;
+        let (model, loaded, sim_steps) = self.check_spec(&spec)?;
         let (limits, task, controller) = (self.limits.clone(), spec.task.task(), spec.controller);
         let input = spec.snapshot;
-        let engine = self.engine.clone();
         let prepared = self
             .engine
             .run(deadline, move || {
                 // Only a simulated GNN mission owns a copy of the weights; it is made on the pool.
                 let gnn = controller == ControllerKind::Gnn && sim_steps.is_some();
-                let kernel = gnn.then(|| engine.models().0[index].kernel());
+                let kernel = gnn.then(|| loaded.kernel());
                 prepare(input, &limits, task, controller, kernel, model, sim_steps)
             })
             .await??;
@@ -792,7 +791,7 @@ impl MissionRegistry {
         let kind = TaskKind::parse(&spec.task).ok_or_else(|| bad("task", &spec.task))?;
         let controller =
             ControllerKind::parse(&spec.controller).ok_or_else(|| bad("controller", &spec.controller))?;
-        let index = self.engine.model_index(Some(&spec.model), None)?;
+        let loaded = self.engine.model(Some(&spec.model), None)?;
         let status = progress.last.status;
         // A finished episode of a repeating mission starts over, as it would have a few seconds later.
         let restart = status == MissionStatus::Completed && spec.repeat;
@@ -803,12 +802,12 @@ impl MissionRegistry {
             }
             (Some(sim_steps), Some(snapshot)) => {
                 let replay_to = if status == MissionStatus::Active { progress.last.step } else { 0 };
-                let (limits, engine, model) = (self.limits.clone(), self.engine.clone(), spec.model.clone());
+                let (limits, model) = (self.limits.clone(), spec.model.clone());
                 let prepared = self
                     .engine
                     .run_sim(move || -> Result<Prepared, ServiceError> {
                         let gnn = controller == ControllerKind::Gnn;
-                        let kernel = gnn.then(|| engine.models().0[index].kernel());
+                        let kernel = gnn.then(|| loaded.kernel());
                         let input = SnapshotInput::from(snapshot);
                         let mut p =
                             prepare(input, &limits, kind.task(), controller, kernel, model, Some(sim_steps))?;

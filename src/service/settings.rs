@@ -273,6 +273,9 @@ settings! {
     workers ("workers"): usize = "0";
     /// The model that answers when a request names none (empty: the coverage default).
     default_model ("default-model"): Option<String> = "";
+    /// A model repository served beside the shipped models: `DIR/NAME/` (a `covplan package` directory)
+    /// or `DIR/NAME/VERSION/`; read again on SIGHUP or a ReloadModels call.
+    model_dir ("model-dir"): Option<PathBuf> = "";
     /// A file holding the bearer token every request except health must send (`Authorization: Bearer`).
     auth_token_file ("auth-token-file"): Option<PathBuf> = "";
     /// Listen on a non-loopback address even though requests are not authenticated.

@@ -1,0 +1,161 @@
+//! `serve --model-dir`: packaged models served by name and version beside the shipped ones, read again on
+//! SIGHUP and on ReloadModels while clients keep calling, without a failed request; a model that does not
+//! load is reported and the others are served (one served before stays served).
+
+mod common;
+
+use std::path::Path;
+use std::process::{Child, Command};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use common::server::{json_snapshot, pb_snapshot, sub_map};
+use serde_json::{Value, json};
+
+struct Served {
+    child: Child,
+    base: String,
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A packaged model directory (as `covplan package` writes one) made from a shipped model's files.
+fn package(shipped: &str, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    let from = Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join(shipped);
+    for file in ["config.json", "model.safetensors", "manifest.json"] {
+        std::fs::copy(from.join(file), to.join(file)).unwrap();
+    }
+}
+
+async fn models(http: &reqwest::Client, base: &str) -> Value {
+    http.get(format!("{base}/v1/models")).send().await.unwrap().json().await.unwrap()
+}
+
+fn version_of(list: &Value, name: &str) -> Vec<String> {
+    list["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|m| m["name"] == name)
+        .map(|m| m["version"].as_str().unwrap().to_string())
+        .collect()
+}
+
+async fn next_actions(http: &reqwest::Client, base: &str, body: &Value) -> Value {
+    let r = http.post(format!("{base}/v1/next-actions")).json(body).send().await.unwrap();
+    let status = r.status();
+    let answer: Value = r.json().await.unwrap();
+    assert_eq!(status, 200, "{answer}");
+    answer
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn packaged_models_are_served_after_sighup_without_a_failed_request() {
+    let repo = tempfile::tempdir().unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let child = Command::new(env!("CARGO_BIN_EXE_covplan"))
+        .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--store", "memory"])
+        .args(["--model-dir", repo.path().to_str().unwrap()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let served = Served { child, base: format!("http://127.0.0.1:{port}") };
+    let base = served.base.clone();
+    let http = reqwest::Client::new();
+    let start = Instant::now();
+    while http.get(format!("{base}/readyz")).send().await.map(|r| r.status() != 200).unwrap_or(true) {
+        assert!(start.elapsed() < Duration::from_secs(60), "never ready");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let shipped = models(&http, &base).await;
+    assert!(version_of(&shipped, "fleet-a").is_empty());
+    let linear_version = version_of(&shipped, "coverage-linear19").remove(0);
+
+    // Clients calling all along: the default model, then the new ones once they are served.
+    let snapshot = json_snapshot(&pb_snapshot(&sub_map(0)));
+    let (stop, calls, failures) =
+        (Arc::new(AtomicBool::new(false)), Arc::new(AtomicU32::new(0)), Arc::new(AtomicU32::new(0)));
+    let mut load = Vec::new();
+    for _ in 0..3 {
+        let (http, base, snapshot) = (http.clone(), base.clone(), snapshot.clone());
+        let (stop, calls, failures) = (stop.clone(), calls.clone(), failures.clone());
+        load.push(tokio::spawn(async move {
+            while !stop.load(Ordering::SeqCst) {
+                let body = json!({ "snapshot": snapshot });
+                let r = http.post(format!("{base}/v1/next-actions")).json(&body).send().await;
+                calls.fetch_add(1, Ordering::SeqCst);
+                if !r.is_ok_and(|r| r.status() == 200) {
+                    failures.fetch_add(1, Ordering::SeqCst);
+                }
+            }
+        }));
+    }
+
+    // A flat package, two version directories and a broken one; then SIGHUP.
+    package("coverage-linear19", &repo.path().join("fleet-a"));
+    package("coverage-linear19", &repo.path().join("fleet-b").join("1"));
+    package("coverage-nl19", &repo.path().join("fleet-b").join("2"));
+    package("coverage-nl19", &repo.path().join("broken"));
+    std::fs::write(repo.path().join("broken").join("config.json"), "{").unwrap();
+    let hup = Command::new("kill").args(["-HUP", &served.child.id().to_string()]).status().unwrap();
+    assert!(hup.success());
+    let start = Instant::now();
+    let list = loop {
+        let list = models(&http, &base).await;
+        if !version_of(&list, "fleet-a").is_empty() {
+            break list;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "SIGHUP loaded nothing: {}", list["loadErrors"]);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    // The flat package's version is its weights' hash (the shipped model's, same weights); the version
+    // directories' are their names.
+    assert_eq!(version_of(&list, "fleet-a"), std::slice::from_ref(&linear_version));
+    assert_eq!(version_of(&list, "fleet-b"), ["1", "2"]);
+    let errors = list["loadErrors"].as_array().unwrap();
+    assert_eq!(errors.len(), 1, "{errors:?}");
+    assert_eq!(errors[0]["model"], "broken");
+    assert!(errors[0]["error"].as_str().unwrap().contains("broken/config.json"), "{errors:?}");
+
+    // Requests name a model, or a version of it; the latest by default. The package answers exactly as
+    // the shipped model with the same weights.
+    let ask = |model: &str| json!({ "snapshot": snapshot, "model": model });
+    let a = next_actions(&http, &base, &ask("fleet-a")).await;
+    assert_eq!(
+        (a["model"].as_str(), a["modelVersion"].as_str()),
+        (Some("fleet-a"), Some(linear_version.as_str()))
+    );
+    let reference = next_actions(&http, &base, &ask("coverage-linear19")).await;
+    assert_eq!(a["actions"], reference["actions"]);
+    assert_eq!(next_actions(&http, &base, &ask("fleet-b")).await["modelVersion"], "2");
+    let one = next_actions(&http, &base, &ask("fleet-b@1")).await;
+    assert_eq!(one["modelVersion"], "1");
+    assert_eq!(one["actions"], reference["actions"]);
+    let unknown = http.post(format!("{base}/v1/next-actions")).json(&ask("fleet-b@9")).send().await.unwrap();
+    assert_eq!(unknown.status(), 400);
+
+    // ReloadModels with fleet-a's weights gone: reported, and still served from before.
+    std::fs::remove_file(repo.path().join("fleet-a").join("model.safetensors")).unwrap();
+    let r = http.post(format!("{base}/v1/models/reload")).json(&json!({})).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let reloaded: Value = r.json().await.unwrap();
+    assert_eq!(version_of(&reloaded, "fleet-a"), [linear_version]);
+    let failed: Vec<&str> =
+        reloaded["loadErrors"].as_array().unwrap().iter().map(|e| e["model"].as_str().unwrap()).collect();
+    assert_eq!(failed, ["broken", "fleet-a"]);
+    assert_eq!(next_actions(&http, &base, &ask("fleet-a")).await["model"], "fleet-a");
+
+    stop.store(true, Ordering::SeqCst);
+    for task in load {
+        task.await.unwrap();
+    }
+    assert!(calls.load(Ordering::SeqCst) > 10, "the clients hardly ran");
+    assert_eq!(failures.load(Ordering::SeqCst), 0, "requests failed during the reloads");
+}
