@@ -157,6 +157,7 @@ async fn concurrent_solves_share_one_plan_memory_budget() {
                 time_limit_ms: Some(2000),
                 seed: 1,
                 max_iterations: None,
+                request_id: None,
             })
             .await
     });
@@ -182,6 +183,7 @@ async fn concurrent_solves_share_one_plan_memory_budget() {
             time_limit_ms: Some(100),
             seed: 2,
             max_iterations: None,
+            request_id: None,
         })
         .await;
     assert!(ok.is_ok(), "{ok:?}");
@@ -430,6 +432,7 @@ async fn finished_jobs_make_room_deleted_jobs_are_gone_and_429_says_when_to_retr
         time_limit_ms: Some(time_limit_ms),
         seed: 1,
         max_iterations: None,
+        request_id: None,
     };
     let mut ids = Vec::new();
     for _ in 0..3 {
@@ -535,6 +538,7 @@ async fn shutdown_answers_running_solves_fails_readiness_first_and_ends_streams_
                     time_limit_ms: Some(20_000),
                     seed,
                     max_iterations: None,
+                    request_id: None,
                 })
                 .await
         }));

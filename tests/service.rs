@@ -241,6 +241,7 @@ async fn plan_routes_and_the_in_flight_bound() {
             time_limit_ms: Some(300),
             seed: 1,
             max_iterations: None,
+            request_id: None,
         })
         .await
         .unwrap()
@@ -262,6 +263,7 @@ async fn plan_routes_and_the_in_flight_bound() {
             time_limit_ms: None,
             seed: 0,
             max_iterations: None,
+            request_id: None,
         })
         .await
         .unwrap_err();
@@ -280,6 +282,7 @@ async fn plan_routes_and_the_in_flight_bound() {
             time_limit_ms: Some(1500),
             seed: 2,
             max_iterations: None,
+            request_id: None,
         })
         .await
     });
@@ -324,6 +327,7 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
             time_limit_ms: Some(2000),
             seed: 4,
             max_iterations: None,
+            request_id: None,
         })
         .await
         .unwrap()
@@ -364,6 +368,7 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
                 time_limit_ms: Some(10_000),
                 seed: 4,
                 max_iterations: None,
+                request_id: None,
             })
             .await
             .unwrap()
@@ -382,6 +387,7 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
             time_limit_ms: Some(60_000),
             seed: 1,
             max_iterations: None,
+            request_id: None,
         })
         .await
         .unwrap()
@@ -432,6 +438,7 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
             time_limit_ms: None,
             seed: 0,
             max_iterations: None,
+            request_id: None,
         })
         .await
         .unwrap_err();
@@ -689,6 +696,7 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
         time_limit_ms: Some(20_000),
         seed: 0,
         max_iterations: None,
+        request_id: None,
     });
     req.set_timeout(Duration::from_secs(1));
     let started = Instant::now();
@@ -756,6 +764,7 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
             time_limit_ms: None,
             seed: 0,
             max_iterations: None,
+            request_id: None,
         })
         .await
         .unwrap_err();
@@ -774,6 +783,7 @@ async fn shutdown_cancels_jobs_with_a_final_event_and_returns_in_time() {
             time_limit_ms: Some(120_000),
             seed: 0,
             max_iterations: None,
+            request_id: None,
         })
         .await
         .unwrap()

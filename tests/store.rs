@@ -222,9 +222,18 @@ async fn outlive_a_kill(store: &str) {
         finished["result"].is_object()
     })
     .await;
-    let long = json!({ "snapshot": json_snapshot(&start), "horizon": 20, "timeLimitMs": 3000, "seed": 2 });
+    let long = json!({
+        "snapshot": json_snapshot(&start), "horizon": 20, "timeLimitMs": 3000, "seed": 2, "requestId": "long-1",
+    });
     let long_id =
         post(&http, format!("{base}/v1/plan-jobs"), &long).await["id"].as_str().unwrap().to_string();
+    // A retry with the same request id is the same job, not a second solve; a malformed id is refused.
+    assert_eq!(post(&http, format!("{base}/v1/plan-jobs"), &long).await["id"], long_id.as_str());
+    let mut bad = long.clone();
+    bad["requestId"] = json!("not a key!");
+    let refused = http.post(format!("{base}/v1/plan-jobs")).json(&bad).send().await.unwrap();
+    assert_eq!(refused.status(), 400);
+    assert_eq!(refused.json::<Value>().await.unwrap()["error"]["field"], "request_id");
     let mut sim_before = Value::Null;
     wait_for("the simulation to get going", async || {
         sim_before = get(&http, format!("{base}/v1/missions/sim")).await;
@@ -247,6 +256,8 @@ async fn outlive_a_kill(store: &str) {
     // The finished job keeps its result; the running one runs again and finishes.
     let kept = get(&http, format!("{base}/v1/plan-jobs/{short_id}")).await;
     assert_eq!((&kept["status"], &kept["result"]), (&finished["status"], &finished["result"]));
+    // The request id outlives the restart too.
+    assert_eq!(post(&http, format!("{base}/v1/plan-jobs"), &long).await["id"], long_id.as_str());
     wait_for("the interrupted job to run again", async || {
         get(&http, format!("{base}/v1/plan-jobs/{long_id}")).await["result"].is_object()
     })

@@ -293,6 +293,8 @@ pub struct PlanSpec {
     pub max_iterations: Option<u64>,
     /// Seed of the search.
     pub seed: u64,
+    /// A plan job's client key: a second job with it is the first (PlanRoutes ignores it).
+    pub request_id: Option<String>,
 }
 
 /// What an expert solve may spend: moves per robot, wall time and search iterations.

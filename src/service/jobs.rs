@@ -151,6 +151,18 @@ impl StoredState {
     }
 }
 
+/// A client key: 1 to 64 letters, digits, `-`, `_`, `.` or `:`.
+fn check_request_id(key: &str) -> Result<(), ServiceError> {
+    let ok = !key.is_empty()
+        && key.len() <= 64
+        && key.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | ':'));
+    if ok {
+        Ok(())
+    } else {
+        Err(ServiceError::invalid("request_id", "1 to 64 characters: letters, digits, '-', '_', '.' and ':'"))
+    }
+}
+
 /// Writes the job's state (a no-op without a durable store). The solve goes on if the write fails: the
 /// job then runs again after a restart.
 fn store_state(store: &dyn Store, s: &JobState) {
@@ -219,6 +231,8 @@ impl Job {
 pub struct JobRegistry {
     engine: Arc<Engine>,
     jobs: DashMap<String, Arc<Job>>,
+    /// Client keys (`request_id`) of the stored jobs, to the job each started.
+    request_ids: DashMap<String, String>,
     /// Jobs solving at once (`max_running_jobs`); the rest wait, queued.
     slots: Arc<Semaphore>,
     max_jobs: usize,
@@ -238,8 +252,15 @@ impl JobRegistry {
             max_time: limits.max_job_time,
             ttl: limits.job_ttl,
             jobs: DashMap::new(),
+            request_ids: DashMap::new(),
             engine,
         }
+    }
+
+    /// The stored job that the client key `key` started.
+    fn by_request_id(&self, key: &str) -> Option<Arc<Job>> {
+        let id = self.request_ids.get(key)?.clone();
+        self.jobs.get(&id).map(|j| j.clone())
     }
 
     fn job(&self, id: &str) -> Result<Arc<Job>, ServiceError> {
@@ -266,6 +287,12 @@ impl JobRegistry {
     pub async fn create(&self, spec: PlanSpec, deadline: Instant) -> Result<JobState, ServiceError> {
         let engine = &self.engine;
         engine.refuse_if_shutting_down()?;
+        if let Some(key) = &spec.request_id {
+            check_request_id(key)?;
+            if let Some(job) = self.by_request_id(key) {
+                return Ok(job.snapshot());
+            }
+        }
         let request = engine.plan_request(
             spec.horizon,
             spec.time_limit,
@@ -278,6 +305,24 @@ impl JobRegistry {
         let need = engine.check_plan_memory(&snapshot)?;
         let evicted = self.make_room()?;
         let id = engine.new_id("job");
+        if let Some(key) = &spec.request_id {
+            // Claimed before the job exists, so that two calls racing with one key start one job.
+            match self.request_ids.entry(key.clone()) {
+                dashmap::Entry::Occupied(e) => {
+                    let first = e.get().clone();
+                    drop(e);
+                    return match self.jobs.get(&first) {
+                        Some(job) => Ok(job.snapshot()),
+                        None => Err(ServiceError::Unavailable(format!(
+                            "a plan job with request_id `{key}` is being created; retry"
+                        ))),
+                    };
+                }
+                dashmap::Entry::Vacant(v) => {
+                    v.insert(id.clone());
+                }
+            }
+        }
         let initial = JobState {
             id: id.clone(),
             status: JobStatus::Queued,
@@ -296,20 +341,28 @@ impl JobRegistry {
                 seed: spec.seed,
             };
             let row = JobRow {
+                request_id: spec.request_id.clone(),
                 id: id.clone(),
                 spec: encode(&stored),
                 state: encode(&StoredState::of(&initial)),
                 finished: false,
             };
             let store = engine.store().clone();
-            engine
+            let stored = engine
                 .blocking(move || {
                     for id in evicted {
                         store.delete_job(&id)?;
                     }
                     store.insert_job(&row)
                 })
-                .await??;
+                .await
+                .and_then(|r| r.map_err(ServiceError::from));
+            if let Err(e) = stored {
+                if let Some(key) = &spec.request_id {
+                    self.request_ids.remove(key);
+                }
+                return Err(e);
+            }
         }
         self.enqueue(initial.clone(), Instant::now(), request, snapshot, need);
         Ok(initial)
@@ -421,6 +474,9 @@ impl JobRegistry {
     }
 
     async fn restore_one(&self, row: JobRow) -> Result<(), ServiceError> {
+        if let Some(key) = &row.request_id {
+            self.request_ids.insert(key.clone(), row.id.clone());
+        }
         let state: StoredState = decode("plan job state", &row.state)?;
         let mut state = state.into_state(row.id.clone());
         let created = Instant::now().checked_sub(state.elapsed).unwrap_or_else(Instant::now);
@@ -479,6 +535,8 @@ impl JobRegistry {
     /// Drops expired jobs, then, when the store is full, the finished job that ended first; refuses only
     /// when every stored job is queued or running. Returns the ids dropped (for the state store).
     fn make_room(&self) -> Result<Vec<String>, ServiceError> {
+        // Keys of jobs that are gone (cancelled, expired, evicted) start new jobs again.
+        self.request_ids.retain(|_, id| self.jobs.contains_key(id));
         let ttl = self.ttl;
         let mut dropped = Vec::new();
         self.jobs.retain(|id, j| {

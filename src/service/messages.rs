@@ -154,6 +154,7 @@ pub fn plan_spec(req: pb::PlanRoutesRequest) -> Result<PlanSpec, ServiceError> {
         time_limit: millis(req.time_limit_ms),
         max_iterations: req.max_iterations,
         seed: req.seed,
+        request_id: req.request_id,
     })
 }
 

@@ -11,8 +11,10 @@ use super::store::{EVENT_LOG_LEN, JobRow, MissionRow, Store, StoreError, now_ms}
 
 /// The schema, one migration a step, applied in order and recorded in `schema_migrations`. A released
 /// migration is never edited: a change is a new file.
-const MIGRATIONS: &[(i64, &str, &str)] =
-    &[(1, "missions_and_jobs", include_str!("migrations/postgres/0001_missions_and_jobs.sql"))];
+const MIGRATIONS: &[(i64, &str, &str)] = &[
+    (1, "missions_and_jobs", include_str!("migrations/postgres/0001_missions_and_jobs.sql")),
+    (2, "job_request_ids", include_str!("migrations/postgres/0002_job_request_ids.sql")),
+];
 
 /// Connections kept open between calls; calls beyond them open their own (and close them after).
 const POOL: usize = 8;
@@ -222,8 +224,9 @@ impl Store for PostgresStore {
     fn insert_job(&self, row: &JobRow) -> Result<(), StoreError> {
         self.with(|c| {
             c.execute(
-                "INSERT INTO plan_jobs (id, spec, state, finished, created_ms, updated_ms) VALUES ($1, $2, $3, $4, $5, $5)",
-                &[&row.id, &row.spec, &row.state, &row.finished, &now_ms()],
+                "INSERT INTO plan_jobs (id, spec, state, finished, request_id, created_ms, updated_ms)
+                 VALUES ($1, $2, $3, $4, $5, $6, $6)",
+                &[&row.id, &row.spec, &row.state, &row.finished, &row.request_id, &now_ms()],
             )
             .map(|_| ())
         })
@@ -249,10 +252,17 @@ impl Store for PostgresStore {
 
     fn jobs(&self) -> Result<Vec<JobRow>, StoreError> {
         self.with(|c| {
-            let rows = c.query("SELECT id, spec, state, finished FROM plan_jobs ORDER BY id", &[])?;
+            let rows =
+                c.query("SELECT id, spec, state, finished, request_id FROM plan_jobs ORDER BY id", &[])?;
             Ok(rows
                 .iter()
-                .map(|r| JobRow { id: r.get(0), spec: r.get(1), state: r.get(2), finished: r.get(3) })
+                .map(|r| JobRow {
+                    id: r.get(0),
+                    spec: r.get(1),
+                    state: r.get(2),
+                    finished: r.get(3),
+                    request_id: r.get(4),
+                })
                 .collect())
         })
     }

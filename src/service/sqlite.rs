@@ -10,8 +10,10 @@ use super::store::{EVENT_LOG_LEN, JobRow, MissionRow, Store, StoreError, now_ms}
 
 /// The schema, one migration a step, applied in order and recorded in `schema_migrations`. A released
 /// migration is never edited: a change is a new file.
-const MIGRATIONS: &[(i64, &str, &str)] =
-    &[(1, "missions_and_jobs", include_str!("migrations/sqlite/0001_missions_and_jobs.sql"))];
+const MIGRATIONS: &[(i64, &str, &str)] = &[
+    (1, "missions_and_jobs", include_str!("migrations/sqlite/0001_missions_and_jobs.sql")),
+    (2, "job_request_ids", include_str!("migrations/sqlite/0002_job_request_ids.sql")),
+];
 
 /// A SQLite file behind one connection. Writes are serialised by SQLite anyway; one connection behind a
 /// mutex keeps that explicit and each call a short critical section.
@@ -179,9 +181,9 @@ impl Store for SqliteStore {
     fn insert_job(&self, row: &JobRow) -> Result<(), StoreError> {
         self.conn()
             .execute(
-                "INSERT INTO plan_jobs (id, spec, state, finished, created_ms, updated_ms)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?5)",
-                params![row.id, row.spec, row.state, row.finished, now_ms()],
+                "INSERT INTO plan_jobs (id, spec, state, finished, request_id, created_ms, updated_ms)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?6)",
+                params![row.id, row.spec, row.state, row.finished, row.request_id, now_ms()],
             )
             .map(|_| ())
             .map_err(|e| {
@@ -210,11 +212,17 @@ impl Store for SqliteStore {
     fn jobs(&self) -> Result<Vec<JobRow>, StoreError> {
         let conn = self.conn();
         let mut stmt = conn
-            .prepare("SELECT id, spec, state, finished FROM plan_jobs ORDER BY id")
+            .prepare("SELECT id, spec, state, finished, request_id FROM plan_jobs ORDER BY id")
             .map_err(unavailable)?;
         let rows = stmt
             .query_map([], |r| {
-                Ok(JobRow { id: r.get(0)?, spec: r.get(1)?, state: r.get(2)?, finished: r.get(3)? })
+                Ok(JobRow {
+                    id: r.get(0)?,
+                    spec: r.get(1)?,
+                    state: r.get(2)?,
+                    finished: r.get(3)?,
+                    request_id: r.get(4)?,
+                })
             })
             .map_err(unavailable)?;
         rows.collect::<Result<_, _>>().map_err(unavailable)
@@ -240,9 +248,19 @@ mod tests {
             store.insert_mission(&row, "e1").unwrap();
             assert!(matches!(store.insert_mission(&row, "e1"), Err(StoreError::Conflict(_))));
             store.update_mission("m1", "{\"a\":2}", 2, "e2").unwrap();
-            let job = JobRow { id: "j1".into(), spec: "s".into(), state: "q".into(), finished: false };
+            let key = Some("retry-1".to_string());
+            let job = JobRow {
+                id: "j1".into(),
+                spec: "s".into(),
+                state: "q".into(),
+                finished: false,
+                request_id: key,
+            };
             store.insert_job(&job).unwrap();
             assert!(matches!(store.insert_job(&job), Err(StoreError::Conflict(_))));
+            // The request id is unique too: another job with it is refused.
+            let twin = JobRow { id: "j2".into(), ..job.clone() };
+            assert!(matches!(store.insert_job(&twin), Err(StoreError::Conflict(_))));
             store.update_job("j1", "done", true).unwrap();
         }
         let store = SqliteStore::open(&path).unwrap();
@@ -253,6 +271,7 @@ mod tests {
         assert_eq!(store.events_after("m1", 1, 10).unwrap(), vec![(2, "e2".into())]);
         let jobs = store.jobs().unwrap();
         assert_eq!((jobs[0].state.as_str(), jobs[0].finished), ("done", true));
+        assert_eq!(jobs[0].request_id.as_deref(), Some("retry-1"));
         store.delete_mission("m1").unwrap();
         assert!(store.missions().unwrap().is_empty());
         assert!(store.events_after("m1", 0, 10).unwrap().is_empty(), "events go with their mission");

@@ -62,6 +62,8 @@ pub struct JobRow {
     pub spec: String,
     pub state: String,
     pub finished: bool,
+    /// The client's key for the CreatePlanJob call, unique among stored jobs.
+    pub request_id: Option<String>,
 }
 
 /// Where the registries keep what must outlive the process. Calls block (a database round trip): make
