@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Builds the covplan image from docker/Dockerfile with podman, runs it with a bearer token, checks
 # readiness (the image's HEALTHCHECK and /readyz), one REST and one gRPC NextActions call on a snapshot
-# from ../shared/bench/scenarios/arl-sub-4r.jsonl, and a clean SIGTERM stop; then removes what it made.
+# from ../shared/bench/scenarios/arl-sub-4r.jsonl, the store in its data volume, and a clean SIGTERM
+# stop; then removes what it made.
 #
 # Made for machines without a registry or a Docker engine (../shared/docs/containers.md): base images are
 # made locally with debootstrap, the builder uses the host's Rust toolchain and crate cache (mounted), and
@@ -101,9 +102,15 @@ code=$(curl -s -o /dev/null -w '%{http_code}' "http://127.0.0.1:$port/v1/models"
 podman exec "$container" covplan request --scenarios /data/arl-sub-4r.jsonl > "$work/request.json"
 curl -fsS -H "Authorization: Bearer $(cat "$work/token")" -H 'content-type: application/json' \
     --data @"$work/request.json" "http://127.0.0.1:$port/v1/next-actions" > "$work/answer.json"
-robots=$(grep -o '"next_waypoint"' "$work/answer.json" | wc -l)
+# REST answers are the proto3 JSON mapping: lowerCamelCase names.
+robots=$(grep -o '"nextWaypoint"' "$work/answer.json" | wc -l || true)
 [ "$robots" = 4 ] || { cat "$work/answer.json"; echo "expected 4 actions" >&2; exit 1; }
 log "REST NextActions: 4 robots answered"
+
+# State goes to the image's data volume (the embedded SQLite store).
+podman exec "$container" test -s /var/lib/covplan/covplan.db \
+    || { echo "no store in /var/lib/covplan" >&2; exit 1; }
+log "the store is in the /var/lib/covplan volume"
 
 podman exec "$container" covplan loadgen --target http://127.0.0.1:8080 --scenarios /data/arl-sub-4r.jsonl \
     --concurrency 1 --seconds 1 --auth-token-file /run/secrets/covplan-token | tee "$work/grpc.txt"
