@@ -391,6 +391,15 @@ async fn losing_postgres_fails_calls_cleanly_and_the_service_recovers_without_a_
     tokio::time::sleep(Duration::from_millis(300)).await;
     proxy.cut();
     wait_for("readiness to drop", async || ready_status(&http, &base).await == 503).await;
+    // gRPC health follows the store too (balancers such as Envoy probe it, not /readyz).
+    let health = async |want: tonic_health::pb::health_check_response::ServingStatus| {
+        let channel = tonic::transport::Endpoint::from_shared(base.clone()).unwrap().connect().await.unwrap();
+        let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
+        let check = tonic_health::pb::HealthCheckRequest { service: String::new() };
+        client.check(check).await.unwrap().into_inner().status() == want
+    };
+    use tonic_health::pb::health_check_response::ServingStatus;
+    wait_for("gRPC health to say NOT_SERVING", async || health(ServingStatus::NotServing).await).await;
     let body: Value = http.get(format!("{base}/readyz")).send().await.unwrap().json().await.unwrap();
     assert_eq!(body["status"], "store_unavailable", "{body}");
     // A call that must write fails with UNAVAILABLE and changes nothing.
@@ -416,6 +425,7 @@ async fn losing_postgres_fails_calls_cleanly_and_the_service_recovers_without_a_
 
     proxy.restore();
     wait_for("readiness to come back", async || ready_status(&http, &base).await == 200).await;
+    wait_for("gRPC health to say SERVING", async || health(ServingStatus::Serving).await).await;
     post(&http, format!("{base}/v1/missions"), &json!({ "id": "n", "snapshot": json_snapshot(&start) }))
         .await;
     drive(&http, &base, "m", &mut fleet).await;

@@ -170,7 +170,7 @@ async fn not_found(request: Request) -> Response {
 /// The whole router: the gRPC services (routed by their `/package.Service/` paths) and the REST routes,
 /// behind authentication (when `auth_token` is set) and metrics. Health reports `covplan.v1.Planner`
 /// (and the server as a whole) SERVING while the planner runs (it exists only once its models are
-/// loaded) and NOT_SERVING once it shuts down.
+/// loaded) and its state store answers, NOT_SERVING while the store does not and once it shuts down.
 pub async fn router(planner: Arc<Planner>, auth_token: Option<String>) -> Result<axum::Router, ServiceError> {
     let max = wire::max_message_bytes(planner.limits());
     let grpc = PlannerServer::new(GrpcPlanner::new(planner.clone()))
@@ -179,8 +179,30 @@ pub async fn router(planner: Arc<Planner>, auth_token: Option<String>) -> Result
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<PlannerServer<GrpcPlanner>>().await;
     let stopping = planner.shutdown_token();
+    let watched = planner.clone();
     tokio::spawn(async move {
-        stopping.cancelled().await;
+        // gRPC-aware balancers probe health, not /readyz: it follows the state store too, checked
+        // every 2 s (NOT_SERVING while the store does not answer, SERVING again once it does).
+        let mut serving = true;
+        let mut every = tokio::time::interval(std::time::Duration::from_secs(2));
+        loop {
+            tokio::select! {
+                () = stopping.cancelled() => break,
+                _ = every.tick() => {}
+            }
+            let ready = watched.store_ready().await;
+            if ready != serving {
+                serving = ready;
+                let status = if ready {
+                    tonic_health::ServingStatus::Serving
+                } else {
+                    tonic_health::ServingStatus::NotServing
+                };
+                reporter.set_service_status("", status).await;
+                let planner = <PlannerServer<GrpcPlanner> as tonic::server::NamedService>::NAME;
+                reporter.set_service_status(planner, status).await;
+            }
+        }
         reporter.set_not_serving::<PlannerServer<GrpcPlanner>>().await;
         reporter.set_service_status("", tonic_health::ServingStatus::NotServing).await;
     });
