@@ -284,6 +284,14 @@ async fn outlive_a_kill(store: &str) {
     let end = get(&http, format!("{base}/v1/missions/sim")).await;
     assert_eq!(end["state"]["status"], "MISSION_STATUS_COMPLETED");
     assert_eq!(end["state"], all.last().unwrap().1);
+    // The whole log replays, a page at a time (more than one page here), in order and complete.
+    let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let watch = http.get(format!("{base}/v1/missions/sim/events?afterEventId=0")).send().await.unwrap();
+    read_events(watch, log.clone()).await;
+    let ids: Vec<u64> = log.lock().unwrap().iter().map(|(id, _)| *id).collect();
+    let last = int(&end["state"]["eventId"]);
+    assert!(last > 40, "{last} events");
+    assert_eq!(ids, (1..=last).collect::<Vec<_>>());
     assert_eq!(int(&end["state"]["step"]), u64::from(horizon));
     let mut own = Simulator::new(&scenario, Task::Coverage).unwrap();
     let mut greedy = covplan::control::Greedy::new(None);

@@ -26,7 +26,7 @@ use super::budget::{MemoryBudget, Reservation, mib};
 use super::engine::{Engine, LoadedModel, SnapshotInput};
 use super::error::{ServiceError, quoted};
 use super::limits::Limits;
-use super::store::{EVENT_LOG_LEN, MissionRow, Store, StoredSnapshot, decode, encode};
+use super::store::{MissionRow, Store, StoredSnapshot, decode, encode};
 use crate::control::{Controller, ControllerKind};
 use crate::core::{Scenario, Simulator, Snapshot, Task, TaskKind};
 use crate::registry::{ControllerSpec, build_controller};
@@ -715,7 +715,7 @@ impl MissionRegistry {
         if self.missions.contains_key(&id) {
             return Err(ServiceError::AlreadyExists(format!("a mission `{id}` already exists")));
         }
-        let tracker = Tracker::new(&id, &prepared.snapshot, memory);
+        let mut tracker = Tracker::new(&id, &prepared.snapshot, memory);
         let store = self.engine.store().clone();
         if store.is_durable() {
             let stored = StoredSpec {
@@ -724,16 +724,31 @@ impl MissionRegistry {
                 model: prepared.model.clone(),
                 simulate: sim_steps,
                 repeat: spec.repeat,
-                snapshot: simulated.then(|| StoredSnapshot::from(&SnapshotInput::from(&*prepared.snapshot))),
+                snapshot: None,
             };
-            let row = MissionRow {
-                id: id.clone(),
-                spec: encode(&stored),
-                progress: tracker.progress_json(),
-                seq: tracker.last.event_id,
-            };
-            let (event, store) = (encode(&tracker.last), store.clone());
-            self.engine.blocking(move || store.insert_mission(&row, &event)).await??;
+            let (snapshot, store, id) =
+                (simulated.then(|| prepared.snapshot.clone()), store.clone(), id.clone());
+            // The row grows with the snapshot: encoded on the blocking thread that writes it, and the
+            // tracker handed back.
+            let (back, inserted) = self
+                .engine
+                .blocking(move || {
+                    let stored = StoredSpec {
+                        snapshot: snapshot.map(|s| StoredSnapshot::from(&SnapshotInput::from(&*s))),
+                        ..stored
+                    };
+                    let row = MissionRow {
+                        id,
+                        spec: encode(&stored),
+                        progress: tracker.progress_json(),
+                        seq: tracker.last.event_id,
+                    };
+                    let inserted = store.insert_mission(&row, &encode(&tracker.last));
+                    (tracker, inserted)
+                })
+                .await?;
+            tracker = back;
+            inserted?;
         }
         let mission = Arc::new(Mission {
             id: id.clone(),
@@ -938,7 +953,8 @@ impl MissionRegistry {
 
     /// The mission's state now, then one event per step, until it completes, fails or is deleted, or
     /// the server shuts down. With `after` (an `event_id` a watcher saw last), the stored events after it
-    /// come first instead of the state now (a durable store keeps the last [`EVENT_LOG_LEN`]; without
+    /// come first instead of the state now (a durable store keeps the last
+    /// [`super::store::EVENT_LOG_LEN`], replayed [`REPLAY_PAGE`] at a time; without
     /// one, or when `after` is older than the log, the stream starts from the oldest event there is,
     /// which is the state now without a store): a reconnecting watcher misses nothing the store kept and
     /// sees nothing twice.
@@ -954,20 +970,16 @@ impl MissionRegistry {
         let mut events = mission.events.subscribe();
         let now = mission.lock().last.clone();
         let mut first = vec![now.clone()];
+        // The log is read a page at a time (events carry every robot's position), the first page before
+        // answering, so that a store that does not answer fails the call.
+        let mut replay = None;
         if let Some(after) = after.filter(|&a| a < now.event_id) {
             let store = self.engine.store().clone();
             if store.is_durable() {
-                let id = id.to_string();
-                let rows = self
-                    .engine
-                    .blocking(move || store.events_after(&id, after, EVENT_LOG_LEN as usize))
-                    .await??;
-                let logged = rows
-                    .iter()
-                    .map(|(_, json)| decode::<MissionEvent>("mission event", json))
-                    .collect::<Result<Vec<_>, _>>()?;
-                if !logged.is_empty() {
-                    first = logged;
+                let page = read_events(store.clone(), id.to_string(), after).await?;
+                if !page.is_empty() {
+                    replay = (page.len() == REPLAY_PAGE).then_some(store);
+                    first = page;
                 }
             }
         } else if after.is_some() {
@@ -981,13 +993,29 @@ impl MissionRegistry {
                 || (e.status == MissionStatus::Completed && !repeat)
         };
         let (tx, rx) = mpsc::channel(16);
+        let id = id.to_string();
         tokio::spawn(async move {
             let mut last_id = after.unwrap_or(0);
-            for e in first {
-                last_id = e.event_id;
-                let end = ends(&e);
-                if tx.send(Ok(e)).await.is_err() || end {
-                    return;
+            let mut page = first;
+            loop {
+                for e in std::mem::take(&mut page) {
+                    last_id = e.event_id;
+                    let end = ends(&e);
+                    if tx.send(Ok(e)).await.is_err() || end {
+                        return;
+                    }
+                }
+                // A full page: the log may hold more.
+                let Some(store) = replay.take() else { break };
+                match read_events(store.clone(), id.clone(), last_id).await {
+                    Ok(next) => {
+                        replay = (next.len() == REPLAY_PAGE).then_some(store);
+                        page = next;
+                    }
+                    Err(e) => {
+                        let _ = tx.send(Err(e)).await;
+                        return;
+                    }
                 }
             }
             loop {
@@ -1018,6 +1046,21 @@ impl MissionRegistry {
         });
         Ok(rx)
     }
+}
+
+/// Stored events replayed to a watcher at a time.
+const REPLAY_PAGE: usize = 32;
+
+/// Up to [`REPLAY_PAGE`] of mission `id`'s stored events after event `after`, oldest first.
+async fn read_events(
+    store: Arc<dyn Store>,
+    id: String,
+    after: u64,
+) -> Result<Vec<MissionEvent>, ServiceError> {
+    let rows = tokio::task::spawn_blocking(move || store.events_after(&id, after, REPLAY_PAGE))
+        .await
+        .map_err(|e| ServiceError::Internal(format!("store call: {e}")))??;
+    rows.iter().map(|(_, json)| decode::<MissionEvent>("mission event", json).map_err(Into::into)).collect()
 }
 
 /// Checks and builds a mission's snapshot and, for a simulated one, its episode: on a pool thread.
