@@ -185,6 +185,15 @@ struct Job {
 }
 
 impl Job {
+    fn new(created: Instant, state: JobState) -> Arc<Self> {
+        Arc::new(Self {
+            created,
+            cancel: CancelToken::new(),
+            state: watch::Sender::new(state),
+            finished: std::sync::Mutex::new(None),
+        })
+    }
+
     /// Asks the job to stop: a queued job is cancelled at once, a running one at the solver's next check.
     fn cancel(&self) {
         self.cancel.cancel();
@@ -300,8 +309,21 @@ impl JobRegistry {
             spec.seed,
             (self.default_time, self.max_time, DefaultBudget::UntilTimeLimit),
         )?;
-        let stored = engine.store().is_durable().then(|| StoredSnapshot::from(&spec.snapshot));
-        let snapshot = engine.validate(spec.snapshot, deadline).await?;
+        let (durable, limits, input) = (engine.store().is_durable(), engine.limits().clone(), spec.snapshot);
+        let (horizon, time_limit_ms, max_iterations, seed) =
+            (spec.horizon, spec.time_limit.map(millis), spec.max_iterations, spec.seed);
+        // The stored request is encoded beside the validation, on the worker pool: both grow with the
+        // snapshot.
+        let (snapshot, stored_spec) = engine
+            .run(deadline, move || -> Result<_, ServiceError> {
+                let snapshot = input.validate(&limits)?;
+                let stored = durable.then(|| {
+                    let snapshot = StoredSnapshot::from(&input);
+                    encode(&StoredSpec { snapshot, horizon, time_limit_ms, max_iterations, seed })
+                });
+                Ok((snapshot, stored))
+            })
+            .await??;
         let need = engine.check_plan_memory(&snapshot)?;
         let evicted = self.make_room()?;
         let id = engine.new_id("job");
@@ -332,18 +354,11 @@ impl JobRegistry {
             result: None,
             error: None,
         };
-        if let Some(snapshot) = stored {
-            let stored = StoredSpec {
-                snapshot,
-                horizon: spec.horizon,
-                time_limit_ms: spec.time_limit.map(millis),
-                max_iterations: spec.max_iterations,
-                seed: spec.seed,
-            };
+        if let Some(stored_spec) = stored_spec {
             let row = JobRow {
                 request_id: spec.request_id.clone(),
                 id: id.clone(),
-                spec: encode(&stored),
+                spec: stored_spec,
                 state: encode(&StoredState::of(&initial)),
                 finished: false,
             };
@@ -378,12 +393,7 @@ impl JobRegistry {
         snapshot: Snapshot,
         need: usize,
     ) {
-        let job = Arc::new(Job {
-            created,
-            cancel: CancelToken::new(),
-            state: watch::Sender::new(initial.clone()),
-            finished: std::sync::Mutex::new(None),
-        });
+        let job = Job::new(created, initial.clone());
         self.jobs.insert(initial.id, job.clone());
         let (engine, slots) = (self.engine.clone(), self.slots.clone());
         tokio::spawn(async move {
@@ -473,6 +483,14 @@ impl JobRegistry {
         Ok(restored)
     }
 
+    /// Stores a job that has ended (brought back from the store).
+    fn insert_finished(&self, created: Instant, state: JobState) {
+        let id = state.id.clone();
+        let job = Job::new(created, state);
+        job.mark_finished();
+        self.jobs.insert(id, job);
+    }
+
     async fn restore_one(&self, row: JobRow) -> Result<(), ServiceError> {
         if let Some(key) = &row.request_id {
             self.request_ids.insert(key.clone(), row.id.clone());
@@ -481,14 +499,7 @@ impl JobRegistry {
         let mut state = state.into_state(row.id.clone());
         let created = Instant::now().checked_sub(state.elapsed).unwrap_or_else(Instant::now);
         if row.finished {
-            let job = Arc::new(Job {
-                created,
-                cancel: CancelToken::new(),
-                state: watch::Sender::new(state),
-                finished: std::sync::Mutex::new(None),
-            });
-            job.mark_finished();
-            self.jobs.insert(row.id, job);
+            self.insert_finished(created, state);
             return Ok(());
         }
         let spec: StoredSpec = decode("plan job request", &row.spec)?;
@@ -519,14 +530,7 @@ impl JobRegistry {
                 state.error = Some(format!("not restarted after a restart of the server: {e}"));
                 let (store, stored) = (engine.store().clone(), state.clone());
                 engine.blocking(move || store_state(&*store, &stored)).await?;
-                let job = Arc::new(Job {
-                    created,
-                    cancel: CancelToken::new(),
-                    state: watch::Sender::new(state),
-                    finished: std::sync::Mutex::new(None),
-                });
-                job.mark_finished();
-                self.jobs.insert(row.id, job);
+                self.insert_finished(created, state);
             }
         }
         Ok(())
