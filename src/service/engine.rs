@@ -206,8 +206,14 @@ impl ModelSet {
         dir: Option<&std::path::Path>,
         previous: Option<&ModelSet>,
     ) -> Result<Self, ServiceError> {
-        let mut models: Vec<Arc<LoadedModel>> =
-            SHIPPED_MODELS.iter().map(|m| LoadedModel::load(m).map(Arc::new)).collect::<Result<_, _>>()?;
+        // The shipped models are embedded and never change: a reload keeps the ones it has (they come
+        // first in every set) rather than parsing and hashing their weights again.
+        let mut models: Vec<Arc<LoadedModel>> = match previous {
+            Some(p) => p.models[..SHIPPED_MODELS.len()].to_vec(),
+            None => {
+                SHIPPED_MODELS.iter().map(|m| LoadedModel::load(m).map(Arc::new)).collect::<Result<_, _>>()?
+            }
+        };
         let mut errors = Vec::new();
         if let Some(dir) = dir {
             let (entries, bad) = crate::gnn::scan_repository(dir)
