@@ -5,25 +5,14 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Child, Command};
+use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
+use common::process::serve;
 use common::server::{json_snapshot, pb_snapshot, sub_map};
 use serde_json::{Value, json};
-
-struct Served {
-    child: Child,
-    base: String,
-}
-
-impl Drop for Served {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 /// A packaged model directory (as `covplan package` writes one) made from a shipped model's files.
 fn package(shipped: &str, to: &Path) {
@@ -59,21 +48,10 @@ async fn next_actions(http: &reqwest::Client, base: &str, body: &Value) -> Value
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn packaged_models_are_served_after_sighup_without_a_failed_request() {
     let repo = tempfile::tempdir().unwrap();
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let child = Command::new(env!("CARGO_BIN_EXE_covplan"))
-        .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--store", "memory"])
-        .args(["--model-dir", repo.path().to_str().unwrap()])
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let served = Served { child, base: format!("http://127.0.0.1:{port}") };
-    let base = served.base.clone();
     let http = reqwest::Client::new();
-    let start = Instant::now();
-    while http.get(format!("{base}/readyz")).send().await.map(|r| r.status() != 200).unwrap_or(true) {
-        assert!(start.elapsed() < Duration::from_secs(60), "never ready");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let (served, _) =
+        serve(&["--store", "memory", "--model-dir", repo.path().to_str().unwrap()], &http).await;
+    let base = served.base.clone();
     let shipped = models(&http, &base).await;
     assert!(version_of(&shipped, "fleet-a").is_empty());
     let linear_version = version_of(&shipped, "coverage-linear19").remove(0);

@@ -5,53 +5,20 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
+use common::process::{self, Served};
 use common::server::{json_snapshot, pb_snapshot, sub_map};
 use covplan::control::Controller;
 use covplan::core::{Simulator, Task};
 use covplan::service::grpc::pb;
 use serde_json::{Value, json};
 
-/// A `covplan serve` process on a free port of 127.0.0.1.
-struct Served {
-    child: Child,
-    base: String,
-}
-
-impl Drop for Served {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 async fn serve(store: &str, http: &reqwest::Client) -> Served {
-    let port = free_port();
-    let child = Command::new(env!("CARGO_BIN_EXE_covplan"))
-        .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--store", store, "--log-format", "json"])
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let served = Served { child, base: format!("http://127.0.0.1:{port}") };
-    let start = Instant::now();
-    loop {
-        if let Ok(r) = http.get(format!("{}/readyz", served.base)).send().await
-            && r.status() == 200
-        {
-            let body: Value = r.json().await.unwrap();
-            let kind = store.split(':').next().unwrap();
-            assert!(body["store"].as_str().unwrap().starts_with(kind), "{body}");
-            return served;
-        }
-        assert!(start.elapsed() < Duration::from_secs(60), "the server never became ready");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let (served, ready) = process::serve(&["--store", store, "--log-format", "json"], http).await;
+    let kind = store.split(':').next().unwrap();
+    assert!(ready["store"].as_str().unwrap().starts_with(kind), "{ready}");
+    served
 }
 
 /// A proto3 JSON integer (64-bit ones are strings).

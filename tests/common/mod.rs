@@ -4,6 +4,7 @@
 // Each test crate uses a subset of these helpers.
 #![allow(dead_code)]
 
+pub(crate) mod process;
 pub(crate) mod server;
 
 use std::path::PathBuf;
