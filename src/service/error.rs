@@ -66,3 +66,48 @@ pub fn bounded(text: &str, max: usize) -> String {
 pub fn quoted(name: &str) -> String {
     bounded(name, 64)
 }
+
+/// Checks a client-chosen name (a mission id, a job's request id): 1 to 64 ASCII letters, digits and
+/// `punctuation` (not empty); the error names `field` and what is allowed.
+pub fn check_name(field: &str, text: &str, punctuation: &[char]) -> Result<(), ServiceError> {
+    let ok = !text.is_empty()
+        && text.len() <= 64
+        && text.chars().all(|c| c.is_ascii_alphanumeric() || punctuation.contains(&c));
+    if ok {
+        return Ok(());
+    }
+    let marks: Vec<String> = punctuation.iter().map(|c| format!("'{c}'")).collect();
+    let allowed = match marks.split_last() {
+        Some((last, [])) => last.clone(),
+        Some((last, rest)) => format!("{} and {last}", rest.join(", ")),
+        None => String::new(),
+    };
+    Err(ServiceError::invalid(field, format!("1 to 64 characters: letters, digits, {allowed}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_checked_and_the_error_says_what_is_allowed() {
+        assert!(check_name("id", "site-a_1", &['-', '_']).is_ok());
+        for bad in ["", "a b", "é", &"x".repeat(65)] {
+            assert!(check_name("id", bad, &['-', '_']).is_err(), "{bad:?}");
+        }
+        assert!(check_name("id", "a.b", &['-', '_']).is_err());
+        assert!(check_name("request_id", "a.b:c", &['-', '_', '.', ':']).is_ok());
+        let message = |p: &[char]| match check_name("f", "?", p) {
+            Err(ServiceError::InvalidArgument { field, reason }) => (field, reason),
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(
+            message(&['-', '_']),
+            ("f".into(), "1 to 64 characters: letters, digits, '-' and '_'".into())
+        );
+        assert_eq!(
+            message(&['-', '_', '.', ':']).1,
+            "1 to 64 characters: letters, digits, '-', '_', '.' and ':'"
+        );
+    }
+}

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::Semaphore;
 
 use super::engine::{DefaultBudget, Engine, PlanRequest, PlanSpec, RoutePlan};
-use super::error::{ServiceError, quoted};
+use super::error::{ServiceError, check_name, quoted};
 use super::store::{JobRow, Store, StoredSnapshot, decode, encode};
 use crate::core::Snapshot;
 use crate::routing::{self, CancelToken, SolveStatus};
@@ -148,18 +148,6 @@ impl StoredState {
             }),
             error: self.error,
         }
-    }
-}
-
-/// A client key: 1 to 64 letters, digits, `-`, `_`, `.` or `:`.
-fn check_request_id(key: &str) -> Result<(), ServiceError> {
-    let ok = !key.is_empty()
-        && key.len() <= 64
-        && key.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | ':'));
-    if ok {
-        Ok(())
-    } else {
-        Err(ServiceError::invalid("request_id", "1 to 64 characters: letters, digits, '-', '_', '.' and ':'"))
     }
 }
 
@@ -297,7 +285,7 @@ impl JobRegistry {
         let engine = &self.engine;
         engine.refuse_if_shutting_down()?;
         if let Some(key) = &spec.request_id {
-            check_request_id(key)?;
+            check_name("request_id", key, &['-', '_', '.', ':'])?;
             if let Some(job) = self.by_request_id(key) {
                 return Ok(job.snapshot());
             }

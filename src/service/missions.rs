@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use super::budget::{MemoryBudget, Reservation, mib};
 use super::engine::{Engine, LoadedModel, SnapshotInput};
-use super::error::{ServiceError, quoted};
+use super::error::{ServiceError, check_name, quoted};
 use super::limits::Limits;
 use super::store::{MissionRow, Store, StoredSnapshot, decode, encode};
 use crate::control::{Controller, ControllerKind};
@@ -520,14 +520,7 @@ impl SimState {
 }
 
 fn check_id(id: &str) -> Result<(), ServiceError> {
-    let ok = !id.is_empty()
-        && id.len() <= 64
-        && id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-    if ok {
-        Ok(())
-    } else {
-        Err(ServiceError::invalid("id", "1 to 64 characters: letters, digits, '-' and '_'"))
-    }
+    check_name("id", id, &['-', '_'])
 }
 
 /// A mission spec's model name and model, and its simulated steps and tick rate.
