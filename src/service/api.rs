@@ -61,6 +61,8 @@ pub struct Planner {
     engine: Arc<Engine>,
     jobs: JobRegistry,
     missions: MissionRegistry,
+    /// Whether the store answered the last check ([`Planner::check_store`]); it had at start.
+    store_ok: std::sync::atomic::AtomicBool,
 }
 
 impl Planner {
@@ -85,6 +87,7 @@ impl Planner {
             jobs: JobRegistry::new(engine.clone()),
             missions: MissionRegistry::new(engine.clone()),
             engine,
+            store_ok: std::sync::atomic::AtomicBool::new(true),
         })
     }
 
@@ -101,11 +104,20 @@ impl Planner {
         self.engine.store().describe()
     }
 
-    /// Whether the state store answers (within a second): readiness.
-    pub async fn store_ready(&self) -> bool {
+    /// Pings the state store (an answer within a second counts) and records the outcome for
+    /// [`Planner::store_ready`]. The server's health loop calls it every 2 s, so that readiness probes,
+    /// which anyone may send, never wait on the store.
+    pub async fn check_store(&self) -> bool {
         let store = self.engine.store().clone();
         let ping = self.engine.blocking(move || store.ping());
-        matches!(tokio::time::timeout(Duration::from_secs(1), ping).await, Ok(Ok(Ok(()))))
+        let ok = matches!(tokio::time::timeout(Duration::from_secs(1), ping).await, Ok(Ok(Ok(()))));
+        self.store_ok.store(ok, std::sync::atomic::Ordering::Relaxed);
+        ok
+    }
+
+    /// Whether the state store answered its last check: readiness.
+    pub fn store_ready(&self) -> bool {
+        self.store_ok.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The limits in force.

@@ -286,7 +286,7 @@ async fn readyz(State(planner): State<Arc<Planner>>) -> Response {
     if planner.is_shutting_down() {
         return (StatusCode::SERVICE_UNAVAILABLE, Json(json!({ "status": "shutting_down" }))).into_response();
     }
-    if !planner.store_ready().await {
+    if !planner.store_ready() {
         let body = json!({ "status": "store_unavailable", "store": planner.store_description() });
         return (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response();
     }

@@ -181,8 +181,8 @@ pub async fn router(planner: Arc<Planner>, auth_token: Option<String>) -> Result
     let stopping = planner.shutdown_token();
     let watched = planner.clone();
     tokio::spawn(async move {
-        // gRPC-aware balancers probe health, not /readyz: it follows the state store too, checked
-        // every 2 s (NOT_SERVING while the store does not answer, SERVING again once it does).
+        // The one store check, every 2 s: gRPC health (what gRPC-aware balancers probe) and /readyz
+        // follow it (NOT_SERVING / 503 while the store does not answer, ready again once it does).
         let mut serving = true;
         let mut every = tokio::time::interval(std::time::Duration::from_secs(2));
         loop {
@@ -190,7 +190,7 @@ pub async fn router(planner: Arc<Planner>, auth_token: Option<String>) -> Result
                 () = stopping.cancelled() => break,
                 _ = every.tick() => {}
             }
-            let ready = watched.store_ready().await;
+            let ready = watched.check_store().await;
             if ready != serving {
                 serving = ready;
                 let status = if ready {
