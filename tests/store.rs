@@ -5,13 +5,14 @@
 mod common;
 
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
+use common::pg::PgSchema;
 use common::process::{self, Served};
+use common::rest::{drive, get, int, post, read_events, wait_for};
 use common::server::{json_snapshot, pb_snapshot, sub_map};
 use covplan::control::Controller;
 use covplan::core::{Simulator, Task};
-use covplan::service::grpc::pb;
 use serde_json::{Value, json};
 
 async fn serve(store: &str, http: &reqwest::Client) -> Served {
@@ -21,120 +22,8 @@ async fn serve(store: &str, http: &reqwest::Client) -> Served {
     served
 }
 
-/// A proto3 JSON integer (64-bit ones are strings).
-fn int(v: &Value) -> u64 {
-    v.as_u64()
-        .or_else(|| v.as_str().and_then(|s| s.parse().ok()))
-        .unwrap_or_else(|| panic!("not an integer: {v}"))
-}
-
-async fn get(http: &reqwest::Client, url: String) -> Value {
-    let r = http.get(&url).send().await.unwrap();
-    assert_eq!(r.status(), 200, "GET {url}");
-    r.json().await.unwrap()
-}
-
-async fn post(http: &reqwest::Client, url: String, body: &Value) -> Value {
-    let r = http.post(&url).json(body).send().await.unwrap();
-    let status = r.status();
-    let body: Value = r.json().await.unwrap();
-    assert_eq!(status, 200, "POST {url}: {body}");
-    body
-}
-
-/// One NextActions call for the mission; then moves the robots of `snapshot` where it said.
-async fn drive(http: &reqwest::Client, base: &str, mission: &str, snapshot: &mut pb::Snapshot) {
-    let body = json!({ "snapshot": json_snapshot(snapshot), "missionId": mission });
-    let answer = post(http, format!("{base}/v1/next-actions"), &body).await;
-    for action in answer["actions"].as_array().unwrap() {
-        let robot = int(&action["robot"]);
-        let next = int(&action["nextWaypoint"]);
-        snapshot.robots.iter_mut().find(|r| r.id == robot).unwrap().waypoint = next;
-    }
-}
-
-async fn wait_for(what: &str, mut done: impl AsyncFnMut() -> bool) {
-    let start = Instant::now();
-    while !done().await {
-        assert!(start.elapsed() < Duration::from_secs(90), "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
-
-/// Reads the Server-Sent Events of `response` as `(id, data)` into `into` until the stream ends (the
-/// server went away) or an event says the mission is no longer active.
-async fn read_events(
-    mut response: reqwest::Response,
-    into: std::sync::Arc<std::sync::Mutex<Vec<(u64, Value)>>>,
-) {
-    let mut buffer = String::new();
-    while let Ok(Some(chunk)) = response.chunk().await {
-        buffer.push_str(std::str::from_utf8(&chunk).unwrap());
-        while let Some(end) = buffer.find("\n\n") {
-            let block: String = buffer.drain(..end + 2).collect();
-            let (mut id, mut data) = (None, String::new());
-            for line in block.lines() {
-                if let Some(v) = line.strip_prefix("id:") {
-                    id = v.trim().parse::<u64>().ok();
-                } else if let Some(v) = line.strip_prefix("data:") {
-                    data.push_str(v.trim());
-                }
-            }
-            let Some(id) = id else { continue }; // a keep-alive comment
-            let value: Value = serde_json::from_str(&data).unwrap();
-            assert_eq!(int(&value["eventId"]), id, "the SSE id is the event id");
-            let done = value["status"] != "MISSION_STATUS_ACTIVE";
-            into.lock().unwrap().push((id, value));
-            if done {
-                return;
-            }
-        }
-    }
-}
-
 fn sqlite_url(dir: &Path) -> String {
     format!("sqlite:{}", dir.join("covplan.db").display())
-}
-
-/// A schema of its own on this machine's PostgreSQL (`COVPLAN_TEST_POSTGRES` overrides the server),
-/// dropped when the guard goes.
-struct PgSchema {
-    admin: String,
-    name: String,
-}
-
-impl PgSchema {
-    fn new(tag: &str) -> Self {
-        let admin = std::env::var("COVPLAN_TEST_POSTGRES")
-            .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
-        let name = format!("covplan_{tag}_{}", std::process::id());
-        let schema = Self { admin, name };
-        schema.run(&format!("DROP SCHEMA IF EXISTS {0} CASCADE; CREATE SCHEMA {0}", schema.name));
-        schema
-    }
-
-    /// The store URL for the service: the schema as the connection's search path.
-    fn url(&self) -> String {
-        format!("{}?options=-csearch_path%3D{}", self.admin, self.name)
-    }
-
-    /// Runs `sql` on a thread of its own (the sync client must not run on the test's runtime).
-    fn run(&self, sql: &str) {
-        let (admin, sql) = (self.admin.clone(), sql.to_string());
-        std::thread::spawn(move || {
-            let mut client = postgres::Client::connect(&admin, postgres::NoTls)
-                .unwrap_or_else(|e| panic!("PostgreSQL at {admin} (.ci/run starts it): {e}"));
-            client.batch_execute(&sql).unwrap();
-        })
-        .join()
-        .unwrap();
-    }
-}
-
-impl Drop for PgSchema {
-    fn drop(&mut self) {
-        self.run(&format!("DROP SCHEMA IF EXISTS {} CASCADE", self.name));
-    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -338,6 +227,11 @@ async fn losing_postgres_fails_calls_cleanly_and_the_service_recovers_without_a_
         .await;
     let mut fleet = start.clone();
     drive(&http, &base, "m", &mut fleet).await;
+    // A mission only this test drives, to see that a refused step changes nothing.
+    post(&http, format!("{base}/v1/missions"), &json!({ "id": "q", "snapshot": json_snapshot(&start) }))
+        .await;
+    let mut quiet = start.clone();
+    drive(&http, &base, "q", &mut quiet).await;
 
     // Load through the outage: clients driving the mission and asking without one.
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -377,8 +271,8 @@ async fn losing_postgres_fails_calls_cleanly_and_the_service_recovers_without_a_
     wait_for("gRPC health to say NOT_SERVING", async || health(ServingStatus::NotServing).await).await;
     let body: Value = http.get(format!("{base}/readyz")).send().await.unwrap().json().await.unwrap();
     assert_eq!(body["status"], "store_unavailable", "{body}");
-    // A call that must write fails with UNAVAILABLE and changes nothing.
-    let before = get(&http, format!("{base}/v1/missions/m")).await;
+    // Calls that need the store fail with UNAVAILABLE (a shared store holds every read too) and change
+    // nothing.
     let refused = http
         .post(format!("{base}/v1/missions"))
         .json(&json!({ "id": "n", "snapshot": json_snapshot(&start) }))
@@ -386,11 +280,12 @@ async fn losing_postgres_fails_calls_cleanly_and_the_service_recovers_without_a_
         .await
         .unwrap();
     assert_eq!(refused.status(), 503);
-    let body = json!({ "snapshot": json_snapshot(&fleet), "missionId": "m" });
+    let body = json!({ "snapshot": json_snapshot(&quiet), "missionId": "q" });
     let refused = http.post(format!("{base}/v1/next-actions")).json(&body).send().await.unwrap();
     assert_eq!(refused.status(), 503);
-    assert_eq!(get(&http, format!("{base}/v1/missions/m")).await["state"]["step"], before["state"]["step"]);
-    assert_eq!(http.get(format!("{base}/v1/missions/n")).send().await.unwrap().status(), 404);
+    let read = http.get(format!("{base}/v1/missions/q")).send().await.unwrap();
+    assert_eq!(read.status(), 503);
+    assert_eq!(read.json::<Value>().await.unwrap()["error"]["code"], "UNAVAILABLE");
     // Stateless NextActions keeps working.
     let stateless = json!({ "snapshot": json_snapshot(&start) });
     assert_eq!(
@@ -401,6 +296,8 @@ async fn losing_postgres_fails_calls_cleanly_and_the_service_recovers_without_a_
     proxy.restore();
     wait_for("readiness to come back", async || ready_status(&http, &base).await == 200).await;
     wait_for("gRPC health to say SERVING", async || health(ServingStatus::Serving).await).await;
+    assert_eq!(get(&http, format!("{base}/v1/missions/q")).await["state"]["step"], 1);
+    assert_eq!(http.get(format!("{base}/v1/missions/n")).send().await.unwrap().status(), 404);
     post(&http, format!("{base}/v1/missions"), &json!({ "id": "n", "snapshot": json_snapshot(&start) }))
         .await;
     drive(&http, &base, "m", &mut fleet).await;

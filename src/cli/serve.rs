@@ -127,7 +127,19 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
     };
     let connections = settings.connection_limits();
     let data_dir = settings.data_dir.clone().unwrap_or_else(store::default_data_dir);
-    let store = service::open_store(&settings.store, &data_dir).context("invalid setting store")?;
+    let password = match &settings.store_password_file {
+        None => None,
+        Some(path) => Some(
+            std::fs::read_to_string(path)
+                .with_context(|| {
+                    format!("invalid setting store_password_file: cannot read {}", path.display())
+                })?
+                .trim_end()
+                .to_string(),
+        ),
+    };
+    let store = service::open_store(&settings.store, &data_dir, settings.store_lease, password.as_deref())
+        .context("invalid setting store")?;
     let store_name = store.describe();
     let planner = Arc::new(Planner::with_store(
         settings.default_model.as_deref(),
@@ -148,9 +160,14 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
             tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot listen on {addr}"))?;
         let (missions_back, jobs_back) = planner.restore().await?;
         // The demo mission comes back from a durable store like any other.
-        if demo && planner.get_mission("demo").is_err() {
-            planner.create_mission(missions::demo_spec(2.0)?, planner.deadline(None)).await?;
+        if demo && planner.get_mission("demo").await.is_err() {
+            // Replicas sharing a store start together: the first one's demo is everyone's.
+            match planner.create_mission(missions::demo_spec(2.0)?, planner.deadline(None)).await {
+                Ok(_) | Err(service::ServiceError::AlreadyExists(_)) => {}
+                Err(e) => return Err(e.into()),
+            }
         }
+        tokio::spawn(planner.clone().run_shared());
         let models = planner.models();
         #[cfg(unix)]
         tokio::spawn(reload_on_hangup(planner.clone()));

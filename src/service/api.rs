@@ -21,10 +21,17 @@ use super::sqlite::SqliteStore;
 use super::store::{MemoryStore, Store, StoreError};
 
 /// The store `--store` names: `memory`, `sqlite` (the file `covplan.db` in `data_dir`), `sqlite:PATH`
-/// (that file) or a `postgres://` URL; opening one migrates its schema.
-pub fn open_store(url: &str, data_dir: &Path) -> Result<Arc<dyn Store>, StoreError> {
+/// (that file) or a `postgres://` URL, which replicas share, each holding the plan jobs and simulations
+/// it runs by a `lease` it renews (`password`, when given, is its password); opening one migrates its
+/// schema.
+pub fn open_store(
+    url: &str,
+    data_dir: &Path,
+    lease: Duration,
+    password: Option<&str>,
+) -> Result<Arc<dyn Store>, StoreError> {
     if url.starts_with("postgres://") || url.starts_with("postgresql://") {
-        return Ok(Arc::new(PostgresStore::open(url)?));
+        return Ok(Arc::new(PostgresStore::open(url, lease, password)?));
     }
     let path: PathBuf = match url {
         "memory" => return Ok(Arc::new(MemoryStore)),
@@ -97,6 +104,51 @@ impl Planner {
         let missions = self.missions.restore().await?;
         let jobs = self.jobs.restore().await?;
         Ok((missions, jobs))
+    }
+
+    /// With a shared store, what makes this replica one of several, until shutdown: it takes plan jobs
+    /// from the stored queue when it has a free slot, and every third of a lease it renews the leases it
+    /// holds (storing its jobs' progress), stops what it lost, takes over simulations whose leases ran
+    /// out, and every minute removes expired rows. Without one it returns at once.
+    pub async fn run_shared(self: Arc<Self>) {
+        let Some(lease) = self.engine.store().shared().map(|s| s.lease()) else { return };
+        let claims = self.clone();
+        let claiming = tokio::spawn(async move { claims.jobs.claim_loop().await });
+        let shutdown = self.shutdown_token();
+        let mut ticks = tokio::time::interval(lease / 3);
+        ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut last_sweep = Instant::now();
+        loop {
+            tokio::select! {
+                _ = ticks.tick() => {}
+                () = shutdown.cancelled() => break,
+            }
+            let (missions, jobs) = (self.missions.leased(), self.jobs.held());
+            if !missions.is_empty() || !jobs.is_empty() {
+                let (m, j) = (missions.clone(), jobs.clone());
+                match self.engine.shared(move |s| s.renew(&m, &j)).await {
+                    Ok((kept_missions, kept_jobs)) => {
+                        self.missions.drop_lost(&missions, &kept_missions);
+                        self.jobs.drop_lost(&jobs, &kept_jobs);
+                    }
+                    // Not renewed: they run on, and are stopped at the first renewal that finds them
+                    // taken over.
+                    Err(e) => tracing::warn!(error = %e, "leases not renewed"),
+                }
+            }
+            if let Err(e) = self.missions.claim().await {
+                tracing::debug!(error = %e, "cannot look for simulations to take over");
+            }
+            if last_sweep.elapsed() >= Duration::from_secs(60) {
+                last_sweep = Instant::now();
+                let limits = self.engine.limits();
+                let (mission_ttl, job_ttl) = (limits.mission_ttl, limits.job_ttl);
+                if let Err(e) = self.engine.shared(move |s| s.sweep(mission_ttl, job_ttl)).await {
+                    tracing::warn!(error = %e, "expired missions and jobs not removed");
+                }
+            }
+        }
+        let _ = claiming.await;
     }
 
     /// What the state store is (`memory`, `sqlite:PATH`).
@@ -207,7 +259,10 @@ impl Planner {
         spec: NextActionsSpec,
         deadline: Instant,
     ) -> Result<NextActions, ServiceError> {
-        let mission = spec.mission_id.as_deref().map(|id| self.missions.driven(id)).transpose()?;
+        let mission = match spec.mission_id.as_deref() {
+            Some(id) => Some(self.missions.driven(id).await?),
+            None => None,
+        };
         let model = self.engine.model(spec.model.as_deref(), mission.as_ref().map(|m| m.model()))?;
         let max_interest = self.missions.max_interest();
         let (admitting, committing) = (mission.clone(), mission);
@@ -242,8 +297,8 @@ impl Planner {
     }
 
     /// The job's state now.
-    pub fn get_plan_job(&self, id: &str) -> Result<JobState, ServiceError> {
-        self.jobs.get(id)
+    pub async fn get_plan_job(&self, id: &str) -> Result<JobState, ServiceError> {
+        self.jobs.get(id).await
     }
 
     /// Cancels and removes the job, answering with its final state.
@@ -252,8 +307,8 @@ impl Planner {
     }
 
     /// The job's state now, then every change until it ends.
-    pub fn watch_plan_job(&self, id: &str) -> Result<mpsc::Receiver<JobState>, ServiceError> {
-        self.jobs.watch(id)
+    pub async fn watch_plan_job(&self, id: &str) -> Result<mpsc::Receiver<JobState>, ServiceError> {
+        self.jobs.watch(id).await
     }
 
     /// Creates a mission (and starts its simulation when asked).
@@ -266,17 +321,17 @@ impl Planner {
     }
 
     /// The mission's state now.
-    pub fn get_mission(&self, id: &str) -> Result<MissionInfo, ServiceError> {
-        self.missions.get(id)
+    pub async fn get_mission(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+        self.missions.get(id).await
     }
 
     /// One page of missions by id, and the next page's token (empty after the last page).
-    pub fn list_missions(
+    pub async fn list_missions(
         &self,
         page_size: usize,
         page_token: &str,
     ) -> Result<(Vec<MissionInfo>, String), ServiceError> {
-        self.missions.list(page_size, page_token)
+        self.missions.list(page_size, page_token).await
     }
 
     /// Removes the mission, answering with its last state.

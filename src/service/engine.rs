@@ -14,7 +14,7 @@ use super::budget::{MemoryBudget, Reservation, mib};
 use super::error::{ServiceError, quoted};
 use super::limits::Limits;
 use super::metrics::Metrics;
-use super::store::{Store, StoredSnapshot};
+use super::store::{SharedStore, Store, StoreError, StoredSnapshot};
 use crate::clock::Deadline;
 use crate::core::snapshot::{RobotState, Snapshot, WaypointId, WaypointState};
 use crate::core::{CoreError, TaskKind};
@@ -459,6 +459,25 @@ impl Engine {
     /// The state store.
     pub fn store(&self) -> &Arc<dyn Store> {
         &self.store
+    }
+
+    /// Whether the store is shared with other replicas (PostgreSQL).
+    pub fn is_shared(&self) -> bool {
+        self.store.shared().is_some()
+    }
+
+    /// Runs `work` on the shared store, on tokio's blocking threads.
+    pub async fn shared<T: Send + 'static>(
+        &self,
+        work: impl FnOnce(&dyn SharedStore) -> Result<T, StoreError> + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        let store = self.store.clone();
+        self.blocking(move || match store.shared() {
+            Some(shared) => work(shared),
+            None => Err(StoreError::Unavailable("the state store is not shared".into())),
+        })
+        .await?
+        .map_err(Into::into)
     }
 
     /// Runs `work` (a store call: it blocks on the database) on tokio's blocking threads.

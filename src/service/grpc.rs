@@ -138,14 +138,14 @@ impl pb::planner_server::Planner for GrpcPlanner {
         &self,
         request: Request<pb::GetPlanJobRequest>,
     ) -> Result<Response<pb::PlanJob>, Status> {
-        Ok(Response::new(m::job_pb(self.planner.get_plan_job(&request.into_inner().id)?)))
+        Ok(Response::new(m::job_pb(self.planner.get_plan_job(&request.into_inner().id).await?)))
     }
 
     async fn watch_plan_job(
         &self,
         request: Request<pb::GetPlanJobRequest>,
     ) -> Result<Response<Self::WatchPlanJobStream>, Status> {
-        let rx = self.planner.watch_plan_job(&request.into_inner().id)?;
+        let rx = self.planner.watch_plan_job(&request.into_inner().id).await?;
         Ok(Response::new(Box::pin(ReceiverStream::new(rx).map(|job| Ok(m::job_pb(job))))))
     }
 
@@ -169,7 +169,7 @@ impl pb::planner_server::Planner for GrpcPlanner {
         &self,
         request: Request<pb::GetMissionRequest>,
     ) -> Result<Response<pb::Mission>, Status> {
-        Ok(Response::new(m::mission_pb(self.planner.get_mission(&request.into_inner().id)?)))
+        Ok(Response::new(m::mission_pb(self.planner.get_mission(&request.into_inner().id).await?)))
     }
 
     async fn list_missions(
@@ -178,7 +178,7 @@ impl pb::planner_server::Planner for GrpcPlanner {
     ) -> Result<Response<pb::ListMissionsResponse>, Status> {
         let req = request.into_inner();
         Ok(Response::new(m::missions_pb(
-            self.planner.list_missions(req.page_size as usize, &req.page_token)?,
+            self.planner.list_missions(req.page_size as usize, &req.page_token).await?,
         )))
     }
 

@@ -131,7 +131,7 @@ async fn get_plan_job(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(Json(m::job_pb(planner.get_plan_job(&id)?)).into_response())
+    Ok(Json(m::job_pb(planner.get_plan_job(&id).await?)).into_response())
 }
 
 async fn cancel_plan_job(
@@ -150,7 +150,7 @@ async fn plan_job_events(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    let rx = planner.watch_plan_job(&id)?;
+    let rx = planner.watch_plan_job(&id).await?;
     let stream = ReceiverStream::new(rx).map(|job| event_of("job", &m::job_pb(job)));
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
 }
@@ -189,14 +189,14 @@ async fn list_missions(
         })?,
     };
     let token = query.page_token.unwrap_or_default();
-    Ok(Json(m::missions_pb(planner.list_missions(page_size as usize, &token)?)).into_response())
+    Ok(Json(m::missions_pb(planner.list_missions(page_size as usize, &token).await?)).into_response())
 }
 
 async fn get_mission(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
 ) -> Result<Response, ServiceError> {
-    Ok(Json(m::mission_pb(planner.get_mission(&id)?)).into_response())
+    Ok(Json(m::mission_pb(planner.get_mission(&id).await?)).into_response())
 }
 
 async fn delete_mission(

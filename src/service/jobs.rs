@@ -5,6 +5,13 @@
 //! as they happen. On start, [`JobRegistry::restore`] brings finished jobs back with their results and
 //! queues unfinished ones again from the start (a solve is seeded, so the rerun finds what the lost one
 //! would have, given the same time). Shutdown's cancellation is not stored: those jobs run again too.
+//!
+//! With a shared store (PostgreSQL) the jobs table is the queue: any replica stores a job, and each
+//! replica takes the oldest unheld one when it has a free job slot (`FOR UPDATE SKIP LOCKED`), holding it
+//! by a lease that the lease loop renews along with the job's progress. A replica that dies loses its
+//! leases and another runs its jobs from the start. Reads come from the rows, except for a job running
+//! here, whose progress is fresher in memory; cancelling removes the row, and the replica running it
+//! stops it at its next renewal.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -233,6 +240,8 @@ pub struct JobRegistry {
     /// Jobs solving at once (`max_running_jobs`); the rest wait, queued.
     slots: Arc<Semaphore>,
     max_jobs: usize,
+    /// Wakes the claim loop (a shared store) when a job is stored here.
+    stored: tokio::sync::Notify,
     default_time: Duration,
     max_time: Duration,
     ttl: Duration,
@@ -245,6 +254,7 @@ impl JobRegistry {
         Self {
             slots: Arc::new(Semaphore::new(limits.max_running_jobs.max(1))),
             max_jobs: limits.max_jobs,
+            stored: tokio::sync::Notify::new(),
             default_time: limits.default_job_time,
             max_time: limits.max_job_time,
             ttl: limits.job_ttl,
@@ -284,10 +294,17 @@ impl JobRegistry {
     pub async fn create(&self, spec: PlanSpec, deadline: Instant) -> Result<JobState, ServiceError> {
         let engine = &self.engine;
         engine.refuse_if_shutting_down()?;
+        let shared = engine.is_shared();
         if let Some(key) = &spec.request_id {
             check_name("request_id", key, &['-', '_', '.', ':'])?;
             if let Some(job) = self.by_request_id(key) {
                 return Ok(job.snapshot());
+            }
+            if shared {
+                let key = key.clone();
+                if let Some(row) = engine.shared(move |s| s.job_by_request_id(&key)).await? {
+                    return self.state_of_row(&row);
+                }
             }
         }
         let request = engine.plan_request(
@@ -313,6 +330,10 @@ impl JobRegistry {
             })
             .await??;
         let need = engine.check_plan_memory(&snapshot)?;
+        let stored_spec = match (shared, stored_spec) {
+            (true, Some(json)) => return self.create_shared(spec.request_id, json).await,
+            (_, other) => other,
+        };
         let evicted = self.make_room()?;
         let id = engine.new_id("job");
         if let Some(key) = &spec.request_id {
@@ -369,6 +390,120 @@ impl JobRegistry {
         }
         self.enqueue(initial.clone(), Instant::now(), request, snapshot, need);
         Ok(initial)
+    }
+
+    /// [`Self::create`] on a shared store: the job is stored, unheld, for the first replica with a free
+    /// slot to take (this one is woken to try at once).
+    async fn create_shared(
+        &self,
+        request_id: Option<String>,
+        spec: String,
+    ) -> Result<JobState, ServiceError> {
+        let engine = &self.engine;
+        let unfinished = engine.shared(|s| s.unfinished_jobs()).await?;
+        if unfinished >= self.max_jobs {
+            return Err(ServiceError::ResourceExhausted(format!(
+                "{} plan jobs queued or running over all replicas, the limit; retry when one finishes",
+                self.max_jobs
+            )));
+        }
+        let initial = JobState {
+            id: engine.new_id("job"),
+            status: JobStatus::Queued,
+            best_stops: 0,
+            iterations: 0,
+            elapsed: Duration::ZERO,
+            result: None,
+            error: None,
+        };
+        let row = JobRow {
+            request_id: request_id.clone(),
+            id: initial.id.clone(),
+            spec,
+            state: encode(&StoredState::of(&initial)),
+            finished: false,
+        };
+        let store = engine.store().clone();
+        match engine.blocking(move || store.insert_job(&row)).await? {
+            Ok(()) => {}
+            // Another replica stored a job with this key meanwhile: that one is the answer.
+            Err(super::store::StoreError::Conflict(_)) if request_id.is_some() => {
+                let key = request_id.unwrap_or_default();
+                let row = engine.shared(move |s| s.job_by_request_id(&key)).await?;
+                return match row {
+                    Some(row) => self.state_of_row(&row),
+                    None => Err(ServiceError::Unavailable(
+                        "a plan job with this request_id is being created; retry".into(),
+                    )),
+                };
+            }
+            Err(e) => return Err(e.into()),
+        }
+        self.stored.notify_one();
+        Ok(initial)
+    }
+
+    /// A stored job's state as clients see it.
+    fn state_of_row(&self, row: &JobRow) -> Result<JobState, ServiceError> {
+        let state: StoredState = decode("plan job state", &row.state)?;
+        Ok(state.into_state(row.id.clone()))
+    }
+
+    /// Takes stored jobs nobody holds whenever a job slot is free, and runs them here (a shared store;
+    /// runs until shutdown).
+    pub async fn claim_loop(&self) {
+        let shutdown = self.engine.shutdown_token();
+        while !shutdown.is_cancelled() {
+            if self.slots.available_permits() == 0 {
+                tokio::select! {
+                    () = tokio::time::sleep(Duration::from_millis(200)) => {}
+                    () = shutdown.cancelled() => return,
+                }
+                continue;
+            }
+            match self.engine.shared(|s| s.claim_job()).await {
+                Ok(Some(row)) => {
+                    let id = row.id.clone();
+                    if let Err(e) = self.restore_one(row).await {
+                        tracing::error!(job = %id, error = %e, "claimed plan job not started");
+                    }
+                    continue;
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!(error = %e, "cannot look for plan jobs to run"),
+            }
+            tokio::select! {
+                () = self.stored.notified() => {}
+                () = tokio::time::sleep(Duration::from_secs(1)) => {}
+                () = shutdown.cancelled() => return,
+            }
+        }
+    }
+
+    /// The jobs this replica runs, each with its state now as stored: for the lease loop to renew. Jobs
+    /// that ended here a while ago are dropped from the map first: their rows answer for them.
+    pub fn held(&self) -> Vec<(String, String)> {
+        let settled = Duration::from_secs(5);
+        self.jobs.retain(|_, j| j.finished_at().is_none_or(|t| t.elapsed() < settled));
+        self.request_ids.retain(|_, id| self.jobs.contains_key(id));
+        self.jobs
+            .iter()
+            .filter(|j| !j.state.borrow().status.is_final())
+            .map(|j| (j.key().clone(), encode(&StoredState::of(&j.snapshot()))))
+            .collect()
+    }
+
+    /// Stops the jobs among `held` whose leases did not hold (`kept` are those that did): cancelled
+    /// (their rows removed) or taken over by another replica.
+    pub fn drop_lost(&self, held: &[(String, String)], kept: &[String]) {
+        for (id, _) in held.iter().filter(|(id, _)| !kept.contains(id)) {
+            if let Some((_, job)) = self.jobs.remove(id) {
+                if !job.state.borrow().status.is_final() {
+                    tracing::info!(job = %id, "plan job cancelled or taken over elsewhere; stopping it here");
+                }
+                job.cancel();
+            }
+        }
     }
 
     /// Stores the job in the registry and starts its life: waiting for a slot and for plan memory, then
@@ -456,7 +591,8 @@ impl JobRegistry {
     /// limits is stored as failed, saying why. Returns how many came back.
     pub async fn restore(&self) -> Result<usize, ServiceError> {
         let store = self.engine.store().clone();
-        if !store.is_durable() {
+        // Shared: the claim loop takes unfinished jobs as their leases run out.
+        if !store.is_durable() || store.shared().is_some() {
             return Ok(0);
         }
         let rows = self.engine.blocking(move || store.jobs()).await??;
@@ -562,19 +698,53 @@ impl JobRegistry {
     }
 
     /// The job's state now.
-    pub fn get(&self, id: &str) -> Result<JobState, ServiceError> {
+    pub async fn get(&self, id: &str) -> Result<JobState, ServiceError> {
+        if self.engine.is_shared() {
+            if let Some(job) = self.jobs.get(id).filter(|j| !j.state.borrow().status.is_final()) {
+                return Ok(job.snapshot());
+            }
+            return self.state_of_row(&self.read_row(id).await?);
+        }
         Ok(self.job(id)?.snapshot())
+    }
+
+    /// The stored row of job `id` (a shared store).
+    async fn read_row(&self, id: &str) -> Result<JobRow, ServiceError> {
+        let key = id.to_string();
+        self.engine
+            .shared(move |s| s.job(&key))
+            .await?
+            .ok_or_else(|| ServiceError::NotFound(format!("no plan job `{}`", quoted(id))))
     }
 
     /// Cancels the job, waits up to a second for it to stop and removes it (its storage is free at once;
     /// watchers still get its final state); returns its state then. Afterwards the job is not found.
     pub async fn cancel(&self, id: &str) -> Result<JobState, ServiceError> {
-        self.job(id)?;
         let store = self.engine.store().clone();
+        if self.engine.is_shared() {
+            let key = id.to_string();
+            let row = self.engine.shared(move |s| s.take_job(&key)).await?;
+            let row = row.ok_or_else(|| ServiceError::NotFound(format!("no plan job `{}`", quoted(id))))?;
+            if self.jobs.contains_key(id) {
+                return self.stop_here(id).await;
+            }
+            // Running elsewhere: that replica stops it at its next renewal.
+            let mut state = self.state_of_row(&row)?;
+            if !state.status.is_final() {
+                state.status = JobStatus::Cancelled;
+            }
+            return Ok(state);
+        }
+        self.job(id)?;
         if store.is_durable() {
             let id = id.to_string();
             self.engine.blocking(move || store.delete_job(&id)).await??;
         }
+        self.stop_here(id).await
+    }
+
+    /// Removes job `id` from this replica, stopping it, and answers with its final state.
+    async fn stop_here(&self, id: &str) -> Result<JobState, ServiceError> {
         let (_, job) = self
             .jobs
             .remove(id)
@@ -588,7 +758,10 @@ impl JobRegistry {
     }
 
     /// The job's state now, then every change until it ends (the last item is final).
-    pub fn watch(&self, id: &str) -> Result<mpsc::Receiver<JobState>, ServiceError> {
+    pub async fn watch(&self, id: &str) -> Result<mpsc::Receiver<JobState>, ServiceError> {
+        if self.engine.is_shared() && self.jobs.get(id).is_none_or(|j| j.state.borrow().status.is_final()) {
+            return self.watch_row(id).await;
+        }
         let job = self.job(id)?;
         let (tx, rx) = mpsc::channel(16);
         let mut changes = job.state.subscribe();
@@ -608,6 +781,50 @@ impl JobRegistry {
                         }
                     }
                     () = tx.closed() => break,
+                }
+            }
+        });
+        Ok(rx)
+    }
+
+    /// [`Self::watch`] of a job another replica runs (a shared store): its row, read every 300 ms (the
+    /// runner stores its progress at each lease renewal), until it ends or is removed.
+    async fn watch_row(&self, id: &str) -> Result<mpsc::Receiver<JobState>, ServiceError> {
+        let row = self.read_row(id).await?;
+        let mut state = self.state_of_row(&row)?;
+        let (tx, rx) = mpsc::channel(16);
+        let (engine, key, mut seen) = (self.engine.clone(), id.to_string(), row.state);
+        tokio::spawn(async move {
+            loop {
+                let done = state.status.is_final();
+                if tx.send(state.clone()).await.is_err() || done {
+                    return;
+                }
+                loop {
+                    tokio::select! {
+                        () = tokio::time::sleep(Duration::from_millis(300)) => {}
+                        () = tx.closed() => return,
+                    }
+                    let k = key.clone();
+                    match engine.shared(move |s| s.job(&k)).await {
+                        Ok(Some(row)) if row.state != seen => {
+                            let Ok(stored) = decode::<StoredState>("plan job state", &row.state) else {
+                                return;
+                            };
+                            state = stored.into_state(key.clone());
+                            seen = row.state;
+                            break;
+                        }
+                        Ok(Some(_)) | Err(_) => {}
+                        // Removed (cancelled): the stream ends as a cancelled job's does.
+                        Ok(None) => {
+                            if !state.status.is_final() {
+                                state.status = JobStatus::Cancelled;
+                                let _ = tx.send(state).await;
+                            }
+                            return;
+                        }
+                    }
                 }
             }
         });

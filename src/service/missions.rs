@@ -8,6 +8,13 @@
 //! driven one from its stored sets, a simulated one by replaying its deterministic episode to the stored
 //! step, then ticking on.
 //!
+//! Shared state: with a shared store (PostgreSQL, [`super::store::SharedStore`]) every replica serves
+//! every mission. Its map here is a cache: a mission it has not seen is read from its row, a driven step
+//! takes the row's lock and first catches up with what other replicas stored, reads (`get`, `list`) and
+//! watchers read the rows and the event log, woken by the store's change notifications. A simulated
+//! mission runs on the replica that holds its lease; when that replica dies, another takes the lease and
+//! replays the episode to the stored step.
+//!
 //! Visits: a waypoint counts as visited once a robot stands on it in a snapshot (or a simulated step),
 //! or once a snapshot reports a known interest waypoint as no longer of interest. Interest waypoints that
 //! first appear in later snapshots (exploration) join the mission's interest set.
@@ -16,7 +23,7 @@ use std::collections::HashSet;
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
-use tokio::sync::{broadcast, mpsc};
+use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 use dashmap::DashMap;
@@ -26,7 +33,7 @@ use super::budget::{MemoryBudget, Reservation, mib};
 use super::engine::{Engine, LoadedModel, SnapshotInput};
 use super::error::{ServiceError, check_name, quoted};
 use super::limits::Limits;
-use super::store::{MissionRow, Store, StoredSnapshot, decode, encode};
+use super::store::{Change, MissionRow, Store, StoredSnapshot, decode, encode};
 use crate::control::{Controller, ControllerKind};
 use crate::core::{Scenario, Simulator, Snapshot, Task, TaskKind};
 use crate::registry::{ControllerSpec, build_controller};
@@ -177,6 +184,16 @@ struct StoredProgress {
     last: MissionEvent,
 }
 
+/// What a mission was created with, without its snapshot: what reads need.
+#[derive(Deserialize)]
+struct SpecHead {
+    task: String,
+    controller: String,
+    model: String,
+    simulate: Option<(u32, f64)>,
+    repeat: bool,
+}
+
 /// What a mission was created with, as stored (the snapshot only for a simulated one, which replays
 /// from it).
 #[derive(Serialize, Deserialize)]
@@ -249,6 +266,19 @@ impl Tracker {
             memory,
             last: p.last,
             updated: Instant::now(),
+        }
+    }
+
+    /// Catches up with progress another replica stored, keeping this copy's reservation (grown, as far
+    /// as the budget allows, to the stored interest room).
+    fn reload(&mut self, p: StoredProgress) {
+        let empty = self.memory.empty();
+        let memory = std::mem::replace(&mut self.memory, empty);
+        let room = self.interest_room;
+        *self = Self::from_stored(p, memory);
+        if self.interest_room > room {
+            // Best effort: the replica that admitted the interest holds its share.
+            let _ = self.memory.grow((self.interest_room - room) * BYTES_PER_INTEREST);
         }
     }
 
@@ -362,6 +392,8 @@ pub struct Mission {
     events: broadcast::Sender<MissionEvent>,
     stop: CancellationToken,
     store: Arc<dyn Store>,
+    /// With a shared store: this replica runs its simulation, holding its lease.
+    leased: bool,
 }
 
 impl Mission {
@@ -447,6 +479,9 @@ impl Mission {
     /// A NextActions call for this mission succeeded on `snapshot`: the step is applied and, with a
     /// durable store, written; a failed write undoes the step and fails the call.
     pub fn observe_snapshot(&self, snapshot: &Snapshot) -> Result<(), ServiceError> {
+        if let Some(shared) = self.store.shared() {
+            return self.observe_shared(shared, snapshot);
+        }
         let event = {
             let mut t = self.lock();
             if t.last.status != MissionStatus::Active {
@@ -460,6 +495,56 @@ impl Mission {
             event
         };
         self.publish(event);
+        Ok(())
+    }
+
+    /// [`Self::observe_snapshot`] on a shared store: under the row's lock, after catching up with what
+    /// other replicas stored, so that steps through any replicas apply one at a time.
+    fn observe_shared(
+        &self,
+        shared: &dyn super::store::SharedStore,
+        snapshot: &Snapshot,
+    ) -> Result<(), ServiceError> {
+        let mut t = self.lock();
+        let (mut stepped, mut corrupt) = (None, None);
+        let seen = t.last.event_id;
+        let found = shared.step_mission(&self.id, seen, &mut |stored| {
+            if let Some(json) = stored {
+                match decode::<StoredProgress>("mission progress", json) {
+                    Ok(p) => t.reload(p),
+                    Err(e) => {
+                        corrupt = Some(e);
+                        return None;
+                    }
+                }
+            }
+            if t.last.status != MissionStatus::Active {
+                return None;
+            }
+            let (event, undo) = t.step(robot_positions(snapshot), Some(snapshot), false);
+            let row = (t.progress_json(), event.event_id, encode(&event));
+            stepped = Some((event, undo));
+            Some(row)
+        });
+        if let Some(e) = corrupt {
+            return Err(e.into());
+        }
+        match found {
+            Ok(true) => {}
+            Ok(false) => {
+                return Err(ServiceError::NotFound(format!("no mission `{}`", quoted(&self.id))));
+            }
+            Err(e) => {
+                if let Some((_, undo)) = stepped {
+                    t.undo(undo);
+                }
+                return Err(e.into());
+            }
+        }
+        drop(t);
+        if let Some((event, _)) = stepped {
+            self.publish(event);
+        }
         Ok(())
     }
 
@@ -539,7 +624,9 @@ struct Prepared {
 #[derive(Debug)]
 pub struct MissionRegistry {
     engine: Arc<Engine>,
-    missions: DashMap<String, Arc<Mission>>,
+    missions: Arc<DashMap<String, Arc<Mission>>>,
+    /// With a shared store: what wakes each mission's watchers here (the store's change notifications).
+    wakers: Arc<DashMap<String, watch::Sender<()>>>,
     /// Held by every stored mission.
     memory: Arc<MemoryBudget>,
     limits: Limits,
@@ -551,7 +638,8 @@ impl MissionRegistry {
         let limits = engine.limits().clone();
         Self {
             memory: MemoryBudget::new("max_mission_memory", limits.max_mission_memory),
-            missions: DashMap::new(),
+            missions: Arc::new(DashMap::new()),
+            wakers: Arc::new(DashMap::new()),
             engine,
             limits,
         }
@@ -574,9 +662,32 @@ impl MissionRegistry {
             .ok_or_else(|| ServiceError::NotFound(format!("no mission `{}`", quoted(id))))
     }
 
+    /// The mission here, or with a shared store read from its row (and kept here from then on).
+    async fn cached_or_load(&self, id: &str) -> Result<Arc<Mission>, ServiceError> {
+        if let Some(m) = self.missions.get(id) {
+            return Ok(m.clone());
+        }
+        if !self.engine.is_shared() {
+            return self.mission(id);
+        }
+        self.expire();
+        let row = self.read_row(id).await?;
+        let mission = self.restore_one(row, false).await?;
+        Ok(self.missions.entry(id.to_string()).or_insert(mission).clone())
+    }
+
+    /// The stored row of mission `id` (a shared store).
+    async fn read_row(&self, id: &str) -> Result<MissionRow, ServiceError> {
+        let key = id.to_string();
+        self.engine
+            .shared(move |s| s.mission(&key))
+            .await?
+            .ok_or_else(|| ServiceError::NotFound(format!("no mission `{}`", quoted(id))))
+    }
+
     /// The mission `id` as a NextActions call updates it: not a simulated one.
-    pub fn driven(&self, id: &str) -> Result<Arc<Mission>, ServiceError> {
-        let m = self.mission(id)?;
+    pub async fn driven(&self, id: &str) -> Result<Arc<Mission>, ServiceError> {
+        let m = self.cached_or_load(id).await?;
         if m.simulated {
             return Err(ServiceError::invalid(
                 "mission_id",
@@ -597,8 +708,12 @@ impl MissionRegistry {
     fn expire(&self) {
         let ttl = self.limits.mission_ttl;
         let mut expired = Vec::new();
+        // With a shared store this map is a cache: a copy idle here may be busy elsewhere, so only the
+        // copy goes (and the stored rows expire by their own update time, `SharedStore::sweep`).
+        let shared = self.engine.is_shared();
+        let ttl = if shared { ttl.min(Duration::from_secs(300)) } else { ttl };
         self.missions.retain(|id, m| {
-            let keep = m.idle_for() < ttl;
+            let keep = m.idle_for() < ttl || (m.leased && !m.stop.is_cancelled());
             if !keep {
                 m.stop.cancel();
                 let mut t = m.lock();
@@ -608,7 +723,7 @@ impl MissionRegistry {
             keep
         });
         let store = self.engine.store().clone();
-        if store.is_durable() && !expired.is_empty() {
+        if store.is_durable() && !shared && !expired.is_empty() {
             // Best effort: a mission that stays stored is expired again after the next restart.
             tokio::task::spawn_blocking(move || {
                 for id in expired {
@@ -705,7 +820,9 @@ impl MissionRegistry {
             Some(id) => id.clone(),
             None => self.engine.new_id("mission"),
         };
-        if self.missions.contains_key(&id) {
+        // Shared: the row decides (a copy here may be of a mission deleted elsewhere).
+        let shared = self.engine.is_shared();
+        if !shared && self.missions.contains_key(&id) {
             return Err(ServiceError::AlreadyExists(format!("a mission `{id}` already exists")));
         }
         let mut tracker = Tracker::new(&id, &prepared.snapshot, memory);
@@ -736,7 +853,10 @@ impl MissionRegistry {
                         progress: tracker.progress_json(),
                         seq: tracker.last.event_id,
                     };
-                    let inserted = store.insert_mission(&row, &encode(&tracker.last));
+                    let mut inserted = store.insert_mission(&row, &encode(&tracker.last));
+                    if let (Ok(()), Some(shared), true) = (&inserted, store.shared(), simulated) {
+                        inserted = shared.hold_mission(&row.id);
+                    }
                     (tracker, inserted)
                 })
                 .await?;
@@ -753,9 +873,14 @@ impl MissionRegistry {
             tracker: Mutex::new(tracker),
             events: broadcast::channel(64).0,
             stop: self.engine.shutdown_token().child_token(),
+            leased: simulated && store.shared().is_some(),
             store,
         });
         match self.missions.entry(id.clone()) {
+            dashmap::Entry::Occupied(mut stale) if shared => {
+                stale.get().stop.cancel();
+                stale.insert(mission.clone());
+            }
             dashmap::Entry::Occupied(_) => {
                 return Err(ServiceError::AlreadyExists(format!("a mission `{id}` already exists")));
             }
@@ -778,19 +903,39 @@ impl MissionRegistry {
         if !store.is_durable() {
             return Ok(0);
         }
+        if let Some(shared) = store.shared() {
+            // Shared: nothing to bring back at once. Missions are read when asked for, and simulations
+            // whose leases ran out are claimed by the lease loop (`claim`).
+            let wakers = self.wakers.clone();
+            shared.listen(Box::new(move |change| match change {
+                Change::Mission(id) => {
+                    if let Some(w) = wakers.get(&id) {
+                        w.send_replace(());
+                    }
+                }
+                Change::Reconnected => {
+                    for w in wakers.iter() {
+                        w.send_replace(());
+                    }
+                }
+            }));
+            return Ok(0);
+        }
         let rows = self.engine.blocking(move || store.missions()).await??;
         let mut restored = 0;
         for row in rows {
             let id = row.id.clone();
-            match self.restore_one(row).await {
-                Ok(()) => restored += 1,
+            match self.restore_one(row, true).await {
+                Ok(_) => restored += 1,
                 Err(e) => tracing::error!(mission = %id, error = %e, "stored mission not restored"),
             }
         }
         Ok(restored)
     }
 
-    async fn restore_one(&self, row: MissionRow) -> Result<(), ServiceError> {
+    /// Builds mission `row` here; `run`: also its simulation, replayed to the stored step (at start, or
+    /// when this replica took its lease), else only its tracker (a copy of a shared mission).
+    async fn restore_one(&self, row: MissionRow, run: bool) -> Result<Arc<Mission>, ServiceError> {
         let spec: StoredSpec = decode("mission spec", &row.spec)?;
         let progress: StoredProgress = decode("mission progress", &row.progress)?;
         let bad = |what: &str, name: &str| {
@@ -803,7 +948,8 @@ impl MissionRegistry {
         let status = progress.last.status;
         // A finished episode of a repeating mission starts over, as it would have a few seconds later.
         let restart = status == MissionStatus::Completed && spec.repeat;
-        let (prepared, need) = match (spec.simulate, spec.snapshot) {
+        let simulated_elsewhere = spec.simulate.is_some() && !run;
+        let (prepared, need) = match (spec.simulate.filter(|_| run), spec.snapshot) {
             (None, _) => (None, tracker_bytes(progress.last.robots.len(), progress.interest_room)),
             (Some(_), None) => {
                 return Err(ServiceError::Internal("stored simulated mission without its snapshot".into()));
@@ -852,7 +998,8 @@ impl MissionRegistry {
             }
             None => (kind.task(), spec.model, None),
         };
-        let simulated = sim.is_some();
+        let simulated = sim.is_some() || simulated_elsewhere;
+        let store = self.engine.store().clone();
         let mission = Arc::new(Mission {
             id: row.id.clone(),
             task,
@@ -863,18 +1010,76 @@ impl MissionRegistry {
             tracker: Mutex::new(tracker),
             events: broadcast::channel(64).0,
             stop: self.engine.shutdown_token().child_token(),
-            store: self.engine.store().clone(),
+            leased: run && sim.is_some() && store.shared().is_some(),
+            store,
         });
+        if !run {
+            return Ok(mission);
+        }
         self.missions.insert(row.id, mission.clone());
         let runs = status == MissionStatus::Active || restart;
-        if let (Some((state, tick_hz)), true) = (sim, runs) {
-            tokio::spawn(simulate(self.engine.clone(), mission, state, tick_hz, spec.repeat));
+        match sim {
+            Some((state, tick_hz)) if runs => {
+                tokio::spawn(simulate(self.engine.clone(), mission.clone(), state, tick_hz, spec.repeat));
+            }
+            _ if mission.leased => {
+                // Nothing left to run: nobody needs to hold it.
+                let id = mission.id.clone();
+                let _ = self.engine.shared(move |s| s.release_mission(&id)).await;
+            }
+            _ => {}
         }
-        Ok(())
+        Ok(mission)
+    }
+
+    /// The simulated missions this replica runs by lease (a shared store), for the lease loop to renew.
+    pub fn leased(&self) -> Vec<String> {
+        self.missions.iter().filter(|m| m.leased && !m.stop.is_cancelled()).map(|m| m.key().clone()).collect()
+    }
+
+    /// Stops the simulations among `held` whose leases did not hold (`kept` are those that did): another
+    /// replica took them over, or they were deleted.
+    pub fn drop_lost(&self, held: &[String], kept: &[String]) {
+        for id in held.iter().filter(|id| !kept.contains(id)) {
+            if let Some((_, m)) = self.missions.remove(id) {
+                tracing::warn!(mission = %id, "lease on a simulated mission lost; another replica runs it");
+                m.stop.cancel();
+                let mut t = m.lock();
+                t.memory = t.memory.empty();
+            }
+        }
+    }
+
+    /// Takes over simulated missions whose leases ran out (their replica died): each is replayed to its
+    /// stored step and ticks on here. Returns how many.
+    pub async fn claim(&self) -> Result<usize, ServiceError> {
+        let rows = self.engine.shared(|s| s.claim_missions(4)).await?;
+        let mut claimed = 0;
+        for row in rows {
+            let id = row.id.clone();
+            // A copy read earlier (a watcher here) gives way to the running one.
+            if let Some((_, old)) = self.missions.remove(&id) {
+                old.stop.cancel();
+                let mut t = old.lock();
+                t.memory = t.memory.empty();
+            }
+            match self.restore_one(row, true).await {
+                Ok(_) => {
+                    tracing::info!(mission = %id, "took over a simulated mission whose lease ran out");
+                    claimed += 1;
+                }
+                Err(e) => tracing::error!(mission = %id, error = %e, "simulated mission not taken over"),
+            }
+        }
+        Ok(claimed)
     }
 
     /// The mission's state now.
-    pub fn get(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+    pub async fn get(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+        if self.engine.is_shared() {
+            let row = self.read_row(id).await?;
+            return Ok(info_of_row(&row, false)?.0);
+        }
         Ok(self.mission(id)?.info())
     }
 
@@ -882,7 +1087,7 @@ impl MissionRegistry {
     /// at most `page_size` of them (0: [`DEFAULT_PAGE_SIZE`]; larger than `max_page_size`: that), after
     /// the mission `page_token` names (empty: from the first). Returns the page and the next page's
     /// token, empty after the last page.
-    pub fn list(
+    pub async fn list(
         &self,
         page_size: usize,
         page_token: &str,
@@ -898,6 +1103,21 @@ impl MissionRegistry {
         };
         let size =
             if page_size == 0 { DEFAULT_PAGE_SIZE } else { page_size }.min(self.limits.max_page_size).max(1);
+        if self.engine.is_shared() {
+            let from = after.unwrap_or("").to_string();
+            let mut rows = self.engine.shared(move |s| s.mission_page(&from, size + 1)).await?;
+            let more = rows.len() > size;
+            rows.truncate(size);
+            let page = rows
+                .iter()
+                .map(|r| info_of_row(r, true).map(|(info, _)| info))
+                .collect::<Result<Vec<_>, _>>()?;
+            let next = match (more, rows.last()) {
+                (true, Some(last)) => format!("after:{}", last.id),
+                _ => String::new(),
+            };
+            return Ok((page, next));
+        }
         self.expire();
         let mut ids: Vec<String> = self
             .missions
@@ -920,6 +1140,22 @@ impl MissionRegistry {
     /// Removes the mission (from the store first: a failed removal changes nothing), stops its
     /// simulation and ends its watchers' streams with a `deleted` event.
     pub async fn delete(&self, id: &str) -> Result<MissionInfo, ServiceError> {
+        if self.engine.is_shared() {
+            // The row is the mission: its last state answers, and every replica's watchers see it go.
+            let row = self.read_row(id).await?;
+            let (mut info, _) = info_of_row(&row, false)?;
+            let (key, store) = (id.to_string(), self.engine.store().clone());
+            self.engine.blocking(move || store.delete_mission(&key)).await??;
+            if let Some((_, m)) = self.missions.remove(id) {
+                m.stop.cancel();
+                let mut t = m.lock();
+                t.memory = t.memory.empty();
+            }
+            info.state.status = MissionStatus::Deleted;
+            info.state.newly_visited.clear();
+            info.state.event_id += 1;
+            return Ok(info);
+        }
         self.mission(id)?;
         let store = self.engine.store().clone();
         if store.is_durable() {
@@ -957,6 +1193,9 @@ impl MissionRegistry {
         id: &str,
         after: Option<u64>,
     ) -> Result<mpsc::Receiver<Result<MissionEvent, ServiceError>>, ServiceError> {
+        if self.engine.is_shared() {
+            return self.watch_shared(id, after).await;
+        }
         let mission = self.mission(id)?;
         // Subscribe before reading the state (and the log), so no step falls between them; the live
         // loop skips what was already sent by event id.
@@ -1039,6 +1278,119 @@ impl MissionRegistry {
         });
         Ok(rx)
     }
+}
+
+impl MissionRegistry {
+    /// [`Self::watch`] on a shared store: the events table is the stream, read again whenever the
+    /// store announces a change to the mission (whichever replica made it), and every 2 s in case an
+    /// announcement was lost; a mission whose row is gone ends the stream with a `deleted` event.
+    async fn watch_shared(
+        &self,
+        id: &str,
+        after: Option<u64>,
+    ) -> Result<mpsc::Receiver<Result<MissionEvent, ServiceError>>, ServiceError> {
+        // Woken from before the row is read, so no change falls between them.
+        let mut wake = self.wakers.entry(id.to_string()).or_insert_with(|| watch::channel(()).0).subscribe();
+        let row = self.read_row(id).await?;
+        let (info, repeat) = info_of_row(&row, false)?;
+        let now = info.state;
+        let store = self.engine.store().clone();
+        let mut first = vec![now.clone()];
+        if let Some(after) = after {
+            first = if after < now.event_id {
+                let page = read_events(store.clone(), id.to_string(), after).await?;
+                if page.is_empty() { first } else { page }
+            } else {
+                Vec::new()
+            };
+        }
+        let ends = move |e: &MissionEvent| {
+            matches!(e.status, MissionStatus::Deleted | MissionStatus::Failed)
+                || (e.status == MissionStatus::Completed && !repeat)
+        };
+        let (tx, rx) = mpsc::channel(16);
+        let (id, shutdown, wakers) = (id.to_string(), self.engine.shutdown_token(), self.wakers.clone());
+        tokio::spawn(async move {
+            // The last event sent (what a `deleted` event is made from) and its number.
+            let (mut last, mut last_id) = (now, after.unwrap_or(0));
+            let mut page = first;
+            let mut woken = true;
+            'stream: loop {
+                let full = page.len() == REPLAY_PAGE;
+                for e in std::mem::take(&mut page) {
+                    if e.event_id <= last_id {
+                        continue;
+                    }
+                    (last, last_id) = (e.clone(), e.event_id);
+                    let end = ends(&e);
+                    if tx.send(Ok(e)).await.is_err() || end {
+                        break 'stream;
+                    }
+                }
+                if !full {
+                    tokio::select! {
+                        changed = wake.changed(), if woken => woken = changed.is_ok(),
+                        () = tokio::time::sleep(Duration::from_secs(2)) => {}
+                        () = shutdown.cancelled() => {
+                            let why = "the server is shutting down; reconnect to another replica or retry later";
+                            let _ = tx.send(Err(ServiceError::Unavailable(why.into()))).await;
+                            break;
+                        }
+                        () = tx.closed() => break,
+                    }
+                }
+                match read_events(store.clone(), id.clone(), last_id).await {
+                    Ok(next) if !next.is_empty() => page = next,
+                    Ok(_) => {
+                        let (key, s) = (id.clone(), store.clone());
+                        let gone =
+                            tokio::task::spawn_blocking(move || s.shared().map(|s| s.mission_seq(&key)))
+                                .await;
+                        if let Ok(Some(Ok(None))) = gone {
+                            let mut deleted = last.clone();
+                            deleted.status = MissionStatus::Deleted;
+                            deleted.newly_visited.clear();
+                            deleted.event_id = last_id + 1;
+                            let _ = tx.send(Ok(deleted)).await;
+                            break;
+                        }
+                    }
+                    // The store is down: say so, and the client reconnects with the last event id.
+                    Err(e) => {
+                        let _ = tx.send(Err(e)).await;
+                        break;
+                    }
+                }
+            }
+            drop(wake);
+            wakers.remove_if(&id, |_, w| w.receiver_count() == 0);
+        });
+        Ok(rx)
+    }
+}
+
+/// A stored mission as clients see it (`summary`: the list view, without robot positions and the step's
+/// new visits), and whether it starts over after each episode.
+fn info_of_row(row: &MissionRow, summary: bool) -> Result<(MissionInfo, bool), ServiceError> {
+    #[derive(Deserialize)]
+    struct Last {
+        last: MissionEvent,
+    }
+    let head: SpecHead = decode("mission spec", &row.spec)?;
+    let Last { mut last } = decode("mission progress", &row.progress)?;
+    let bad =
+        |what: &str, name: &str| ServiceError::Internal(format!("stored mission: unknown {what} `{name}`"));
+    let task = TaskKind::parse(&head.task).ok_or_else(|| bad("task", &head.task))?;
+    let controller =
+        ControllerKind::parse(&head.controller).ok_or_else(|| bad("controller", &head.controller))?;
+    if summary {
+        last.robots = Vec::new();
+        last.newly_visited = Vec::new();
+    }
+    let simulated = head.simulate.is_some();
+    let info =
+        MissionInfo { id: row.id.clone(), task, controller, model: head.model, simulated, state: last };
+    Ok((info, head.repeat && simulated))
 }
 
 /// Stored events replayed to a watcher at a time.
@@ -1197,7 +1549,14 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
                 };
                 mission.publish(first);
             }
-            _ => return,
+            _ => {
+                // Ended: nobody needs to hold it (a failed release lets the lease run out instead).
+                if mission.leased {
+                    let id = mission.id.clone();
+                    let _ = engine.shared(move |s| s.release_mission(&id)).await;
+                }
+                return;
+            }
         }
     }
 }

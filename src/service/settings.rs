@@ -290,6 +290,12 @@ settings! {
     /// The data directory of the `sqlite` store (empty: $XDG_DATA_HOME/covplan, else
     /// ~/.local/share/covplan).
     data_dir ("data-dir"): Option<PathBuf> = "";
+    /// A file holding the PostgreSQL password, so that the `store` URL need not carry it (a Docker or
+    /// Kubernetes secret); trailing whitespace is ignored.
+    store_password_file ("store-password-file"): Option<PathBuf> = "";
+    /// With a shared (PostgreSQL) store: how long a replica's hold on a plan job or a simulated mission
+    /// lasts without renewal, in seconds; another replica takes over what a dead one held after this.
+    store_lease ("store-lease"): Duration = "10";
     /// Most waypoints in a snapshot.
     max_waypoints ("max-waypoints"): usize = "100000";
     /// Most robots in a snapshot.

@@ -5,8 +5,10 @@
 //! keeps rows: the registries own the (JSON) encoding of what is in them, so a second backend is a second
 //! set of SQL, not a second copy of the mission logic.
 //!
-//! Backends: `memory` (nothing outlives the process: tests, benchmarks, and today's behaviour) and
-//! `sqlite` (the embedded default, a file in the data directory).
+//! Backends: `memory` (nothing outlives the process: tests, benchmarks, and today's behaviour),
+//! `sqlite` (the embedded default, a file in the data directory) and PostgreSQL, which replicas share:
+//! it also has [`SharedStore`], and with it the registries read rows back on demand, serialise each
+//! mission's steps on its row, and hold plan jobs and simulations by lease.
 
 use std::path::PathBuf;
 
@@ -105,6 +107,91 @@ pub trait Store: Send + Sync + std::fmt::Debug {
 
     /// Every stored job, by id.
     fn jobs(&self) -> Result<Vec<JobRow>, StoreError>;
+
+    /// What replicas sharing this store need, when they can share it.
+    fn shared(&self) -> Option<&dyn SharedStore> {
+        None
+    }
+}
+
+/// A change another replica (or this one) made, as [`SharedStore::listen`] reports it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Change {
+    /// Mission `id` took a step or was deleted: its watchers read the events table again.
+    Mission(String),
+    /// The connection that listens was lost and is back: anything may have changed meanwhile.
+    Reconnected,
+}
+
+/// A step of one mission under its row lock, given the stored progress when another replica moved it
+/// since `seen`: returns the new progress, its event number and its event, or `None` to write nothing.
+pub type StepFn<'a> = dyn FnMut(Option<&str>) -> Option<(String, u64, String)> + 'a;
+
+/// What several replicas on one database need beyond [`Store`]. Every replica keeps only a cache: any of
+/// them reads a mission or job it has not seen from the rows, steps a mission under the row's lock, and
+/// runs plan jobs and simulations it holds by a lease that it renews and another replica takes when it
+/// runs out.
+pub trait SharedStore: Send + Sync {
+    /// This replica's name in the leases it holds (host, process and start time).
+    fn replica(&self) -> &str;
+
+    /// How long a lease lasts without renewal.
+    fn lease(&self) -> std::time::Duration;
+
+    /// The stored mission.
+    fn mission(&self, id: &str) -> Result<Option<MissionRow>, StoreError>;
+
+    /// Up to `limit` missions with ids after `after` (empty: from the first), by id.
+    fn mission_page(&self, after: &str, limit: usize) -> Result<Vec<MissionRow>, StoreError>;
+
+    /// The sequence number of the mission's last event; `None` when it is gone.
+    fn mission_seq(&self, id: &str) -> Result<Option<u64>, StoreError>;
+
+    /// Runs `step` on mission `id` under its row lock (so steps through different replicas are applied
+    /// one at a time, in the order they took the lock), writing what it returns with its event in the same
+    /// transaction. `step` gets the stored progress when the stored sequence number is not `seen`.
+    /// Returns false when the mission is gone.
+    fn step_mission(&self, id: &str, seen: u64, step: &mut StepFn<'_>) -> Result<bool, StoreError>;
+
+    /// Takes the lease of a simulated mission this replica just created and runs.
+    fn hold_mission(&self, id: &str) -> Result<(), StoreError>;
+
+    /// Gives up the lease of a simulated mission that has ended: nobody runs it again.
+    fn release_mission(&self, id: &str) -> Result<(), StoreError>;
+
+    /// Up to `limit` simulated missions whose lease ran out, now leased to this replica.
+    fn claim_missions(&self, limit: usize) -> Result<Vec<MissionRow>, StoreError>;
+
+    /// Renews the leases this replica holds: the missions it simulates and the jobs it runs, each job
+    /// with its state now (so other replicas see its progress). Returns the missions and jobs whose
+    /// leases held; the others were taken or deleted, and this replica stops them.
+    fn renew(
+        &self,
+        missions: &[String],
+        jobs: &[(String, String)],
+    ) -> Result<(Vec<String>, Vec<String>), StoreError>;
+
+    /// The stored job.
+    fn job(&self, id: &str) -> Result<Option<JobRow>, StoreError>;
+
+    /// The stored job that the client key `key` started.
+    fn job_by_request_id(&self, key: &str) -> Result<Option<JobRow>, StoreError>;
+
+    /// The oldest unfinished job nobody holds (or whose lease ran out), now leased to this replica.
+    fn claim_job(&self) -> Result<Option<JobRow>, StoreError>;
+
+    /// Removes the job and answers with it as it was (`None`: there was none).
+    fn take_job(&self, id: &str) -> Result<Option<JobRow>, StoreError>;
+
+    /// Jobs not finished, over all replicas.
+    fn unfinished_jobs(&self) -> Result<usize, StoreError>;
+
+    /// Removes missions with no update for `mission_ttl` and jobs finished for `job_ttl`.
+    fn sweep(&self, mission_ttl: std::time::Duration, job_ttl: std::time::Duration)
+    -> Result<(), StoreError>;
+
+    /// Calls `on_change` (on a thread of its own) for every change any replica makes to a mission.
+    fn listen(&self, on_change: Box<dyn Fn(Change) + Send + Sync>);
 }
 
 /// The store that keeps nothing: the registries' own maps are all the state (`--store memory`).

@@ -1,10 +1,13 @@
-//! Helpers shared by the integration tests: benchmark scenarios from `../shared`, lattice graphs, and an
-//! in-process server (`server`).
+//! Helpers shared by the integration tests: benchmark scenarios from `../shared`, lattice graphs, an
+//! in-process server (`server`), `covplan serve` processes (`process`), their REST calls (`rest`) and
+//! PostgreSQL schemas (`pg`).
 
 // Each test crate uses a subset of these helpers.
 #![allow(dead_code)]
 
+pub(crate) mod pg;
 pub(crate) mod process;
+pub(crate) mod rest;
 pub(crate) mod server;
 
 use std::path::PathBuf;
