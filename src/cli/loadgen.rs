@@ -14,9 +14,13 @@ use covplan::service::grpc::pb::planner_client::PlannerClient;
 /// Options of `covplan loadgen`.
 #[derive(Debug, Args)]
 pub(crate) struct LoadgenCmd {
-    /// The server.
-    #[arg(long, default_value = "http://127.0.0.1:8080")]
-    target: String,
+    /// The server; several, comma-separated (replicas sharing a store), take the requests in turn.
+    #[arg(long, default_value = "http://127.0.0.1:8080", value_delimiter = ',')]
+    target: Vec<String>,
+    /// Driven missions to create (on the first target) and update: every request then carries the id of
+    /// one of them (task `t` drives mission `t % N`), so each call also stores a mission step. 0: none.
+    #[arg(long, default_value_t = 0)]
+    drive: usize,
     /// Scenario file; the start of its first scenario is the snapshot sent.
     #[arg(long)]
     scenarios: PathBuf,
@@ -86,16 +90,34 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
     };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     runtime.block_on(async move {
-        let mut channels = Vec::new();
-        for _ in 0..cmd.concurrency.div_ceil(8).max(1) {
-            let channel = tonic::transport::Channel::from_shared(cmd.target.clone())?
-                .connect()
-                .await
-                .with_context(|| format!("cannot connect to {}", cmd.target))?;
-            channels.push(channel);
+        let mut targets = Vec::new();
+        for target in &cmd.target {
+            let mut channels = Vec::new();
+            for _ in 0..cmd.concurrency.div_ceil(8).max(1) {
+                let channel = tonic::transport::Channel::from_shared(target.clone())?
+                    .connect()
+                    .await
+                    .with_context(|| format!("cannot connect to {target}"))?;
+                channels.push(channel);
+            }
+            targets.push(channels);
+        }
+        let channels = targets[0].clone();
+        let mut missions = Vec::new();
+        let mut creator = PlannerClient::new(channels[0].clone()).max_encoding_message_size(64 << 20);
+        for m in 0..cmd.drive {
+            let mission = pb::CreateMissionRequest {
+                id: Some(format!("load-{m}-{}", std::process::id())),
+                snapshot: Some(snapshot.clone()),
+                ..Default::default()
+            };
+            let created = creator.create_mission(authed(&auth, mission)).await.context("creating a mission")?;
+            missions.push(created.into_inner().id);
         }
         let request = pb::NextActionsRequest { snapshot: Some(snapshot.clone()), ..Default::default() };
-        let load = |seconds: u64| measure(&channels, &request, auth.clone(), cmd.concurrency, cmd.rate, seconds);
+        let load = |seconds: u64| {
+            measure(&targets, &missions, &request, auth.clone(), cmd.concurrency, cmd.rate, seconds)
+        };
         if cmd.saturate {
             return saturated(&cmd, &channels, &snapshot, auth.clone(), load).await;
         }
@@ -116,10 +138,13 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
             })
         });
         let (all, errors) = tasks.await?;
+        for id in &missions {
+            let _ = creator.delete_mission(authed(&auth, pb::GetMissionRequest { id: id.clone() })).await;
+        }
         let elapsed = started.elapsed().as_secs_f64().max(cmd.seconds as f64);
         let pct = |p: f64| percentile(&all, p);
         println!(
-            "{} requests in {:.1} s: {:.0} requests/s, p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms, {} errors ({} robots, {} waypoints, concurrency {})",
+            "{} requests in {:.1} s: {:.0} requests/s, p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms, {} errors ({} robots, {} waypoints, concurrency {}, {} targets, {} driven missions)",
             all.len(),
             elapsed,
             all.len() as f64 / elapsed,
@@ -129,7 +154,9 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
             errors,
             snapshot.robots.len(),
             snapshot.waypoints.len(),
-            cmd.concurrency
+            cmd.concurrency,
+            cmd.target.len(),
+            missions.len()
         );
         if let Some(sampler) = sampler {
             let samples = sampler.await?;
@@ -152,9 +179,11 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
 }
 
 /// Starts `concurrency` tasks sending `request` for `seconds` (at `rate` per second over all, 0: as fast
-/// as answers come); resolves to the sorted latencies and the error count.
+/// as answers come), each task's calls going to the targets in turn and, with `missions`, updating
+/// mission `t % missions.len()`; resolves to the sorted latencies and the error count.
 fn measure(
-    channels: &[tonic::transport::Channel],
+    targets: &[Vec<tonic::transport::Channel>],
+    missions: &[String],
     request: &pb::NextActionsRequest,
     auth: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
     concurrency: usize,
@@ -165,15 +194,27 @@ fn measure(
     let per_task_gap = (rate > 0).then(|| Duration::from_secs_f64(concurrency as f64 / rate as f64));
     let mut tasks = Vec::new();
     for t in 0..concurrency.max(1) {
-        let mut client = PlannerClient::new(channels[t % channels.len()].clone())
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20);
-        let request = request.clone();
+        let mut clients: Vec<_> = targets
+            .iter()
+            .map(|channels| {
+                PlannerClient::new(channels[t % channels.len()].clone())
+                    .max_decoding_message_size(64 << 20)
+                    .max_encoding_message_size(64 << 20)
+            })
+            .collect();
+        let mut request = request.clone();
+        if !missions.is_empty() {
+            request.mission_id = Some(missions[t % missions.len()].clone());
+        }
         let auth = auth.clone();
         tasks.push(tokio::spawn(async move {
             let (mut latencies, mut errors) = (Vec::new(), 0u64);
             let mut next = Instant::now();
+            let mut turn = t;
             while Instant::now() < deadline {
+                turn += 1;
+                let n = clients.len();
+                let client = &mut clients[turn % n];
                 if let Some(gap) = per_task_gap {
                     tokio::time::sleep_until(next.into()).await;
                     next += gap;
@@ -289,12 +330,12 @@ async fn saturated(
                 .id,
         );
     }
-    let metrics_before = sim_steps(&cmd.target, &auth).await;
+    let metrics_before = sim_steps(&cmd.target[0], &auth).await;
     // Let the pools fill before measuring.
     tokio::time::sleep(Duration::from_secs(2)).await;
     let t0 = Instant::now();
     let busy = load(cmd.seconds).await?;
-    let steps = sim_steps(&cmd.target, &auth).await.zip(metrics_before).map(|(a, b)| a - b);
+    let steps = sim_steps(&cmd.target[0], &auth).await.zip(metrics_before).map(|(a, b)| a - b);
     report("plans, jobs and simulations saturating their pools", &busy);
     stop.cancel();
     for id in ids {
