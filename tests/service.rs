@@ -702,7 +702,17 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
     let started = Instant::now();
     let outcome = client.plan_routes(req).await;
     match outcome {
-        Ok(plan) => assert_eq!(plan.into_inner().status(), pb::PlanStatus::TimeLimit),
+        // Stopped by the deadline, or (an optimised build on a quiet machine) done with its default
+        // iteration budget before it.
+        Ok(plan) => {
+            let status = plan.into_inner().status();
+            assert!(
+                status == pb::PlanStatus::TimeLimit
+                    || (status == pb::PlanStatus::Completed && started.elapsed() < Duration::from_secs(1)),
+                "{status:?} after {:?}",
+                started.elapsed()
+            );
+        }
         // The server's answer, or, on a loaded machine where the low-priority solve answers a little
         // late, the client's own timer; either way the call ends at its deadline.
         Err(status) => assert!(
