@@ -325,6 +325,11 @@ impl Planner {
         self.missions.get(id).await
     }
 
+    /// The site the mission was created on.
+    pub async fn get_mission_site(&self, id: &str) -> Result<Arc<SnapshotInput>, ServiceError> {
+        self.missions.site(id).await
+    }
+
     /// One page of missions by id, and the next page's token (empty after the last page).
     pub async fn list_missions(
         &self,

@@ -172,6 +172,14 @@ impl pb::planner_server::Planner for GrpcPlanner {
         Ok(Response::new(m::mission_pb(self.planner.get_mission(&request.into_inner().id).await?)))
     }
 
+    async fn get_mission_site(
+        &self,
+        request: Request<pb::GetMissionRequest>,
+    ) -> Result<Response<pb::Snapshot>, Status> {
+        let site = self.planner.get_mission_site(&request.into_inner().id).await?;
+        Ok(Response::new(pb::Snapshot::from(&*site)))
+    }
+
     async fn list_missions(
         &self,
         request: Request<pb::ListMissionsRequest>,

@@ -199,6 +199,13 @@ async fn get_mission(
     Ok(Json(m::mission_pb(planner.get_mission(&id).await?)).into_response())
 }
 
+async fn get_mission_site(
+    State(planner): State<Arc<Planner>>,
+    Path(id): Path<String>,
+) -> Result<Response, ServiceError> {
+    Ok(Json(pb::Snapshot::from(&*planner.get_mission_site(&id).await?)).into_response())
+}
+
 async fn delete_mission(
     State(planner): State<Arc<Planner>>,
     Path(id): Path<String>,
@@ -359,6 +366,7 @@ pub fn routes() -> Vec<RestRoute> {
         rpc(Get, "/v1/missions/{id}", "GetMission", Message, false, get(get_mission)),
         rpc(Delete, "/v1/missions/{id}", "DeleteMission", Message, false, delete(delete_mission)),
         rpc(Get, "/v1/missions/{id}/events", "WatchMission", Events("step"), false, get(mission_events)),
+        rpc(Get, "/v1/missions/{id}/site", "GetMissionSite", Message, false, get(get_mission_site)),
         rpc(Get, "/v1/models", "ListModels", Message, false, get(list_models)),
         rpc(Post, "/v1/models/reload", "ReloadModels", Message, false, post(reload_models)),
         probe(
@@ -382,6 +390,9 @@ pub fn routes() -> Vec<RestRoute> {
             get(metrics),
         ),
         probe("/openapi.json", "This document.", Text("application/json"), get(openapi_json)),
+        probe("/ui/", "The dashboard, a page calling this API.", Text("text/html"), get(super::ui::index)),
+        probe("/ui/app.js", "The dashboard's script.", Text("text/javascript"), get(super::ui::script)),
+        probe("/ui/app.css", "The dashboard's style.", Text("text/css"), get(super::ui::style)),
     ]
 }
 

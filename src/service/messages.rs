@@ -28,7 +28,13 @@ pub mod pb {
 /// tests).
 impl From<&Snapshot> for pb::Snapshot {
     fn from(snap: &Snapshot) -> Self {
-        let input = SnapshotInput::from(snap);
+        pb::Snapshot::from(&SnapshotInput::from(snap))
+    }
+}
+
+/// A snapshot as it was sent (a mission's site).
+impl From<&SnapshotInput> for pb::Snapshot {
+    fn from(input: &SnapshotInput) -> Self {
         pb::Snapshot {
             waypoints: input
                 .waypoints

@@ -394,6 +394,8 @@ pub struct Mission {
     store: Arc<dyn Store>,
     /// With a shared store: this replica runs its simulation, holding its lease.
     leased: bool,
+    /// The snapshot it was created with (empty for a mission stored before sites were kept).
+    site: Arc<SnapshotInput>,
 }
 
 impl Mission {
@@ -616,6 +618,8 @@ struct Prepared {
     task: Task,
     model: String,
     snapshot: Arc<Snapshot>,
+    /// The snapshot as sent, kept as the mission's site.
+    site: Arc<SnapshotInput>,
     interest: usize,
     sim: Option<(SimState, f64)>,
 }
@@ -836,17 +840,15 @@ impl MissionRegistry {
                 repeat: spec.repeat,
                 snapshot: None,
             };
-            let (snapshot, store, id) =
-                (simulated.then(|| prepared.snapshot.clone()), store.clone(), id.clone());
+            let (site, store, id) = (prepared.site.clone(), store.clone(), id.clone());
             // The row grows with the snapshot: encoded on the blocking thread that writes it, and the
             // tracker handed back.
             let (back, inserted) = self
                 .engine
                 .blocking(move || {
-                    let stored = StoredSpec {
-                        snapshot: snapshot.map(|s| StoredSnapshot::from(&SnapshotInput::from(&*s))),
-                        ..stored
-                    };
+                    // The site is stored for every mission: a simulated one replays from it, and any
+                    // is drawn from it.
+                    let stored = StoredSpec { snapshot: Some(StoredSnapshot::from(&*site)), ..stored };
                     let row = MissionRow {
                         id,
                         spec: encode(&stored),
@@ -875,6 +877,7 @@ impl MissionRegistry {
             stop: self.engine.shutdown_token().child_token(),
             leased: simulated && store.shared().is_some(),
             store,
+            site: prepared.site,
         });
         match self.missions.entry(id.clone()) {
             dashmap::Entry::Occupied(mut stale) if shared => {
@@ -949,8 +952,12 @@ impl MissionRegistry {
         // A finished episode of a repeating mission starts over, as it would have a few seconds later.
         let restart = status == MissionStatus::Completed && spec.repeat;
         let simulated_elsewhere = spec.simulate.is_some() && !run;
+        let mut site = None;
         let (prepared, need) = match (spec.simulate.filter(|_| run), spec.snapshot) {
-            (None, _) => (None, tracker_bytes(progress.last.robots.len(), progress.interest_room)),
+            (None, snapshot) => {
+                site = snapshot.map(|s| Arc::new(SnapshotInput::from(s)));
+                (None, tracker_bytes(progress.last.robots.len(), progress.interest_room))
+            }
             (Some(_), None) => {
                 return Err(ServiceError::Internal("stored simulated mission without its snapshot".into()));
             }
@@ -994,6 +1001,7 @@ impl MissionRegistry {
                 if restart {
                     tracker.restart(&p.snapshot);
                 }
+                site = Some(p.site);
                 (p.task, p.model, p.sim)
             }
             None => (kind.task(), spec.model, None),
@@ -1012,6 +1020,7 @@ impl MissionRegistry {
             stop: self.engine.shutdown_token().child_token(),
             leased: run && sim.is_some() && store.shared().is_some(),
             store,
+            site: site.unwrap_or_default(),
         });
         if !run {
             return Ok(mission);
@@ -1072,6 +1081,24 @@ impl MissionRegistry {
             }
         }
         Ok(claimed)
+    }
+
+    /// The site mission `id` was created on.
+    pub async fn site(&self, id: &str) -> Result<Arc<SnapshotInput>, ServiceError> {
+        let site = if self.engine.is_shared() {
+            let row = self.read_row(id).await?;
+            let spec: StoredSpec = decode("mission spec", &row.spec)?;
+            Arc::new(spec.snapshot.map(SnapshotInput::from).unwrap_or_default())
+        } else {
+            self.mission(id)?.site.clone()
+        };
+        if site.waypoints.is_empty() {
+            return Err(ServiceError::NotFound(format!(
+                "mission `{}` was stored before its site was kept",
+                quoted(id)
+            )));
+        }
+        Ok(site)
     }
 
     /// The mission's state now.
@@ -1419,6 +1446,7 @@ fn prepare(
     sim_steps: Option<(u32, f64)>,
 ) -> Result<Prepared, ServiceError> {
     let snapshot = Arc::new(input.validate(limits)?);
+    let site = Arc::new(SnapshotInput::from(&*snapshot));
     let mut on_robot = vec![false; snapshot.len()];
     for &w in snapshot.robot_waypoints() {
         on_robot[w as usize] = true;
@@ -1463,7 +1491,7 @@ fn prepare(
             Some((SimState { scenario, task, sim, controller: ctrl, initial: snapshot.clone() }, tick_hz))
         }
     };
-    Ok(Prepared { task, model, snapshot, interest: count, sim })
+    Ok(Prepared { task, model, snapshot, site, interest: count, sim })
 }
 
 /// Steps a simulated mission at `tick_hz` on the simulation pool until it completes, is deleted or the

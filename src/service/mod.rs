@@ -19,6 +19,7 @@ mod postgres;
 pub mod settings;
 mod sqlite;
 pub mod store;
+mod ui;
 mod wire;
 
 use std::future::Future;
@@ -40,9 +41,13 @@ use messages::pb;
 use messages::pb::planner_server::PlannerServer;
 use wire::is_grpc;
 
-/// Paths that never need a token: liveness and readiness probes, and gRPC health.
-fn is_health(path: &str) -> bool {
-    path == "/healthz" || path == "/readyz" || path.starts_with("/grpc.health.v1.Health/")
+/// Paths that never need a token: liveness and readiness probes, gRPC health, and the dashboard's
+/// assets (the page asks for the token and sends it with its API calls).
+fn is_open(path: &str) -> bool {
+    path == "/healthz"
+        || path == "/readyz"
+        || path.starts_with("/grpc.health.v1.Health/")
+        || matches!(path, "/ui/" | "/ui/app.js" | "/ui/app.css")
 }
 
 /// Compares in time independent of where the first difference is, so the token cannot be guessed byte
@@ -66,7 +71,7 @@ struct Guard {
 
 async fn authenticate(State(guard): State<Guard>, request: Request, next: Next) -> Response {
     let Some(token) = guard.token.as_deref() else { return next.run(request).await };
-    if is_health(request.uri().path()) {
+    if is_open(request.uri().path()) {
         return next.run(request).await;
     }
     let presented = request
