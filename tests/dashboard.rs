@@ -58,6 +58,7 @@ impl Browser {
         ]);
         let mut caps = serde_json::Map::new();
         caps.insert("goog:chromeOptions".into(), json!({ "binary": "/usr/bin/chromium", "args": args }));
+        caps.insert("goog:loggingPrefs".into(), json!({ "browser": "ALL" }));
         let connector = hyper_util::client::legacy::connect::HttpConnector::new();
         let client = ClientBuilder::new(connector)
             .capabilities(caps)
@@ -106,10 +107,30 @@ impl Browser {
         .await;
     }
 
+    /// The browser console's errors so far (chromedriver's log of the page: script errors, failed loads).
+    async fn console_errors(&self) -> Vec<Value> {
+        let log = self.client().issue_cmd(BrowserLog).await.expect("the browser log");
+        log.as_array().cloned().unwrap_or_default().into_iter().filter(|e| e["level"] == "SEVERE").collect()
+    }
+
     async fn close(mut self) {
         if let Some(client) = self.client.take() {
             let _ = client.close().await;
         }
+    }
+}
+
+/// chromedriver's `POST /session/{id}/se/log` for the browser's console.
+#[derive(Debug)]
+struct BrowserLog;
+
+impl fantoccini::wd::WebDriverCompatibleCommand for BrowserLog {
+    fn endpoint(&self, base: &url::Url, session: Option<&str>) -> Result<url::Url, url::ParseError> {
+        base.join(&format!("session/{}/se/log", session.unwrap_or_default()))
+    }
+
+    fn method_and_body(&self, _: &url::Url) -> (http::Method, Option<String>) {
+        (http::Method::POST, Some(r#"{"type": "browser"}"#.into()))
     }
 }
 
@@ -161,6 +182,21 @@ async fn the_demo_moves_live_and_missions_and_plan_jobs_are_made_from_the_page()
         .await;
     assert!(painted.as_u64().unwrap() > 5000, "{painted} painted pixels");
     browser.until("frames to be drawn", "return window.covplanDashboard.fps > 0").await;
+    // Hovering a robot shows its candidates with the model's probabilities.
+    browser
+        .js("const c = document.getElementById('map'), r = c.getBoundingClientRect(); \
+             const p = window.covplanDashboard.robotPoints()[0]; \
+             c.dispatchEvent(new MouseEvent('mousemove', { clientX: r.left + p[0] * r.width / c.width, \
+               clientY: r.top + p[1] * r.height / c.height })); return true")
+        .await;
+    browser
+        .until(
+            "a robot's candidates",
+            "return document.getElementById('robot-tip').textContent.includes('candidates ')",
+        )
+        .await;
+    let tip = browser.text("robot-tip").await;
+    assert!(tip.contains('%') && tip.contains('→'), "{tip}");
     // Every colour has a legend entry, and the chart names its axes.
     let legend = browser.js("return document.querySelectorAll('#mission-view .legend li').length").await;
     assert_eq!(legend, 6);
@@ -245,6 +281,7 @@ async fn the_demo_moves_live_and_missions_and_plan_jobs_are_made_from_the_page()
     }
     let errors = browser.js("return window.covplanErrors").await;
     assert_eq!(errors, json!([]), "page errors");
+    assert_eq!(browser.console_errors().await, Vec::<Value>::new(), "console errors");
     browser.close().await;
 }
 
@@ -324,5 +361,6 @@ async fn a_hundred_robots_on_the_large_map_animate() {
     assert_eq!(robots, 100);
     assert!(fps.as_f64().unwrap() > 0.0);
     assert_eq!(browser.js("return window.covplanErrors").await, json!([]));
+    assert_eq!(browser.console_errors().await, Vec::<Value>::new(), "console errors");
     browser.close().await;
 }

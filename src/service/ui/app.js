@@ -293,6 +293,10 @@ async function openMission(id) {
   $("mission-view").hidden = false;
   $("mission-id").textContent = id;
   live.view = new SiteView($("map"), site);
+  live.site = site;
+  live.model = mission.model;
+  live.visited = new Set();
+  live.decisions = null;
   live.series = [];
   live.from = new Map(); live.to = new Map();
   $("interest").textContent = String((site.waypoints || []).filter((w) => w.interest).length);
@@ -312,6 +316,8 @@ function onStep(e) {
   if (live.from.size === 0) live.from = live.to;
   if (int(e.step) === 0) { live.series = []; live.view.drawBase(); }
   live.view.visit(e.newlyVisited || []);
+  for (const w of e.newlyVisited || []) live.visited.add(String(w));
+  live.decisions = null;
   live.series.push([int(e.step), (e.coverage || 0) * 100]);
   if (live.series.length > 5000) live.series.shift();
   $("step").textContent = String(int(e.step));
@@ -332,6 +338,8 @@ function robotPoints() {
   return out;
 }
 
+live.robotPoints = robotPoints;
+
 function tick(now) {
   if (live.view && !$("mission-view").hidden && state.view === "missions") {
     live.view.frame(robotPoints());
@@ -347,13 +355,44 @@ function tick(now) {
 }
 requestAnimationFrame(tick);
 
+// A robot's decision as the mission's model makes it on the state now: a stateless NextActions call on
+// the site with the robots where they stand and the visited waypoints no longer of interest. Made on
+// hover, at most once per step.
+async function decisions() {
+  if (live.decisions) return live.decisions;
+  const site = live.site;
+  const snapshot = {
+    waypoints: (site.waypoints || []).map((w) => Object.assign({}, w, { interest: w.interest && !live.visited.has(String(w.id)) })),
+    edges: site.edges || [],
+    robots: [...live.to].map(([robot, waypoint]) => ({ id: robot, waypoint })),
+  };
+  const answer = await api("POST", "/v1/next-actions", { snapshot, model: live.model });
+  live.decisions = new Map((answer.actions || []).map((a) => [String(a.robot), a]));
+  return live.decisions;
+}
+
+let hovering = null;
 $("map").addEventListener("mousemove", (e) => {
   if (!live.view) return;
   const rect = e.target.getBoundingClientRect();
   const x = ((e.clientX - rect.left) * e.target.width) / rect.width, y = ((e.clientY - rect.top) * e.target.height) / rect.height;
   const near = robotPoints().find((p) => Math.hypot(p[0] - x, p[1] - y) < 8);
-  $("robot-tip").textContent = near ? `robot ${near[2]}: heading for waypoint ${near[3]}` : "Hover a robot to see where it stands.";
+  if (!near) { hovering = null; $("robot-tip").textContent = "Hover a robot to see its candidates."; return; }
+  if (hovering === near[2]) return;
+  hovering = near[2];
+  showDecision(near[2]).catch(problem);
 });
+
+async function showDecision(robot) {
+  const at = live.to.get(robot);
+  $("robot-tip").textContent = `robot ${robot} at waypoint ${at}: asking ${live.model}…`;
+  const action = (await decisions()).get(robot);
+  if (!action || hovering !== robot) return;
+  const candidates = (action.candidates || [])
+    .map((c) => `${c.waypoint}: ${((c.probability || 0) * 100).toFixed(0)} %`)
+    .join(", ");
+  $("robot-tip").textContent = `robot ${robot} at waypoint ${at} → ${action.nextWaypoint}; candidates ${candidates}`;
+}
 
 function drawChart() {
   const c = $("chart"), g = c.getContext("2d");
