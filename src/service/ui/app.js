@@ -21,6 +21,8 @@ const state = {
   models: [],
   selected: null,
   watch: null,
+  // Counts openMission calls: one that a later call overtook while it waited stops there.
+  opening: 0,
   jobs: new Map(),
   lastRates: null,
 };
@@ -285,9 +287,11 @@ const live = {
 window.covplanDashboard = live;
 
 async function openMission(id) {
-  if (state.watch) state.watch.abort();
+  const opening = ++state.opening;
   const site = await api("GET", "/v1/missions/" + encodeURIComponent(id) + "/site");
   const mission = await api("GET", "/v1/missions/" + encodeURIComponent(id));
+  if (opening !== state.opening) return;
+  if (state.watch) state.watch.abort();
   state.selected = mission;
   for (const tr of $("mission-table").tBodies[0].rows) tr.setAttribute("aria-selected", String(tr.dataset.mission === id));
   $("mission-view").hidden = false;
