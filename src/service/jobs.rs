@@ -72,6 +72,21 @@ pub struct JobState {
     pub error: Option<String>,
 }
 
+impl JobState {
+    /// A job just stored, waiting for a slot.
+    fn queued(id: String) -> Self {
+        Self {
+            id,
+            status: JobStatus::Queued,
+            best_stops: 0,
+            iterations: 0,
+            elapsed: Duration::ZERO,
+            result: None,
+            error: None,
+        }
+    }
+}
+
 impl From<SolveStatus> for JobStatus {
     fn from(status: SolveStatus) -> Self {
         match status {
@@ -354,15 +369,7 @@ impl JobRegistry {
                 }
             }
         }
-        let initial = JobState {
-            id: id.clone(),
-            status: JobStatus::Queued,
-            best_stops: 0,
-            iterations: 0,
-            elapsed: Duration::ZERO,
-            result: None,
-            error: None,
-        };
+        let initial = JobState::queued(id.clone());
         if let Some(stored_spec) = stored_spec {
             let row = JobRow {
                 request_id: spec.request_id.clone(),
@@ -407,15 +414,7 @@ impl JobRegistry {
                 self.max_jobs
             )));
         }
-        let initial = JobState {
-            id: engine.new_id("job"),
-            status: JobStatus::Queued,
-            best_stops: 0,
-            iterations: 0,
-            elapsed: Duration::ZERO,
-            result: None,
-            error: None,
-        };
+        let initial = JobState::queued(engine.new_id("job"));
         let row = JobRow {
             request_id: request_id.clone(),
             id: initial.id.clone(),

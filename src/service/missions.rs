@@ -567,6 +567,14 @@ impl Mission {
         }
     }
 
+    /// Stops its simulation and frees its share of the mission memory budget now, not when the last
+    /// watcher or the simulation lets go of it.
+    fn retire(&self) {
+        self.stop.cancel();
+        let mut t = self.lock();
+        t.memory = t.memory.empty();
+    }
+
     fn idle_for(&self) -> Duration {
         self.lock().updated.elapsed()
     }
@@ -719,9 +727,7 @@ impl MissionRegistry {
         self.missions.retain(|id, m| {
             let keep = m.idle_for() < ttl || (m.leased && !m.stop.is_cancelled());
             if !keep {
-                m.stop.cancel();
-                let mut t = m.lock();
-                t.memory = t.memory.empty();
+                m.retire();
                 expired.push(id.clone());
             }
             keep
@@ -881,7 +887,7 @@ impl MissionRegistry {
         });
         match self.missions.entry(id.clone()) {
             dashmap::Entry::Occupied(mut stale) if shared => {
-                stale.get().stop.cancel();
+                stale.get().retire();
                 stale.insert(mission.clone());
             }
             dashmap::Entry::Occupied(_) => {
@@ -1052,9 +1058,7 @@ impl MissionRegistry {
         for id in held.iter().filter(|id| !kept.contains(id)) {
             if let Some((_, m)) = self.missions.remove(id) {
                 tracing::warn!(mission = %id, "lease on a simulated mission lost; another replica runs it");
-                m.stop.cancel();
-                let mut t = m.lock();
-                t.memory = t.memory.empty();
+                m.retire();
             }
         }
     }
@@ -1068,9 +1072,7 @@ impl MissionRegistry {
             let id = row.id.clone();
             // A copy read earlier (a watcher here) gives way to the running one.
             if let Some((_, old)) = self.missions.remove(&id) {
-                old.stop.cancel();
-                let mut t = old.lock();
-                t.memory = t.memory.empty();
+                old.retire();
             }
             match self.restore_one(row, true).await {
                 Ok(_) => {
@@ -1174,9 +1176,7 @@ impl MissionRegistry {
             let (key, store) = (id.to_string(), self.engine.store().clone());
             self.engine.blocking(move || store.delete_mission(&key)).await??;
             if let Some((_, m)) = self.missions.remove(id) {
-                m.stop.cancel();
-                let mut t = m.lock();
-                t.memory = t.memory.empty();
+                m.retire();
             }
             info.state.status = MissionStatus::Deleted;
             info.state.newly_visited.clear();
@@ -1193,11 +1193,9 @@ impl MissionRegistry {
             .missions
             .remove(id)
             .ok_or_else(|| ServiceError::NotFound(format!("no mission `{}`", quoted(id))))?;
-        mission.stop.cancel();
+        mission.retire();
         let event = {
             let mut t = mission.lock();
-            // Free its share of the budget now, not when the last watcher or the simulation lets go.
-            t.memory = t.memory.empty();
             t.last.status = MissionStatus::Deleted;
             t.last.newly_visited.clear();
             t.last.event_id += 1;
@@ -1247,10 +1245,7 @@ impl MissionRegistry {
         }
         let shutdown = self.engine.shutdown_token();
         let repeat = mission.repeat;
-        let ends = move |e: &MissionEvent| {
-            matches!(e.status, MissionStatus::Deleted | MissionStatus::Failed)
-                || (e.status == MissionStatus::Completed && !repeat)
-        };
+        let ends = move |e: &MissionEvent| ends_stream(e, repeat);
         let (tx, rx) = mpsc::channel(16);
         let id = id.to_string();
         tokio::spawn(async move {
@@ -1331,10 +1326,7 @@ impl MissionRegistry {
                 Vec::new()
             };
         }
-        let ends = move |e: &MissionEvent| {
-            matches!(e.status, MissionStatus::Deleted | MissionStatus::Failed)
-                || (e.status == MissionStatus::Completed && !repeat)
-        };
+        let ends = move |e: &MissionEvent| ends_stream(e, repeat);
         let (tx, rx) = mpsc::channel(16);
         let (id, shutdown, wakers) = (id.to_string(), self.engine.shutdown_token(), self.wakers.clone());
         tokio::spawn(async move {
@@ -1418,6 +1410,13 @@ fn info_of_row(row: &MissionRow, summary: bool) -> Result<(MissionInfo, bool), S
     let info =
         MissionInfo { id: row.id.clone(), task, controller, model: head.model, simulated, state: last };
     Ok((info, head.repeat && simulated))
+}
+
+/// Whether `e` is the last event of a watch: the mission was deleted or failed, or completed and does not
+/// start over (`repeat`).
+fn ends_stream(e: &MissionEvent, repeat: bool) -> bool {
+    matches!(e.status, MissionStatus::Deleted | MissionStatus::Failed)
+        || (e.status == MissionStatus::Completed && !repeat)
 }
 
 /// Stored events replayed to a watcher at a time.
