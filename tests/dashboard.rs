@@ -96,6 +96,18 @@ impl Browser {
         }
     }
 
+    /// Waits until mission `id` is in the page's list.
+    async fn until_listed(&self, id: &str) {
+        let script = format!("return !!document.querySelector('#mission-table tr[data-mission=\"{id}\"]')");
+        self.until(&format!("mission {id} in the list"), &script).await;
+    }
+
+    /// Waits until the mission view shows mission `id`.
+    async fn until_open(&self, id: &str) {
+        let script = format!("return document.getElementById('mission-id').textContent === '{id}'");
+        self.until(&format!("mission {id}'s view"), &script).await;
+    }
+
     async fn text(&self, id: &str) -> String {
         self.js(&format!("return document.getElementById('{id}').textContent"))
             .await
@@ -159,15 +171,8 @@ async fn the_demo_moves_live_and_missions_and_plan_jobs_are_made_from_the_page()
     browser.client().goto(&format!("{}/ui/", server.base)).await.unwrap();
 
     // The demo mission is listed and opens; its step and coverage advance from the event stream.
-    browser
-        .until(
-            "the demo mission",
-            "return !!document.querySelector('#mission-table tr[data-mission=\"demo\"]')",
-        )
-        .await;
-    browser
-        .until("the mission view", "return document.getElementById('mission-id').textContent === 'demo'")
-        .await;
+    browser.until_listed("demo").await;
+    browser.until_open("demo").await;
     let (step, coverage) = (number(&browser, "step").await, number(&browser, "coverage").await);
     browser
         .until(
@@ -221,14 +226,8 @@ async fn the_demo_moves_live_and_missions_and_plan_jobs_are_made_from_the_page()
         )
         .await;
     let created = browser.text("create-result").await.trim_start_matches("created ").to_string();
-    let listed = format!("return !!document.querySelector('#mission-table tr[data-mission=\"{created}\"]')");
-    browser.until("the new mission in the list", &listed).await;
-    browser
-        .until(
-            "the new mission's view",
-            &format!("return document.getElementById('mission-id').textContent === '{created}'"),
-        )
-        .await;
+    browser.until_listed(&created).await;
+    browser.until_open(&created).await;
     browser.until("it to progress", "return Number(document.getElementById('step').textContent) >= 3").await;
     let robots = http.get(format!("{}/v1/missions/{created}", server.base)).send().await.unwrap();
     let robots: Value = robots.json().await.unwrap();
@@ -268,9 +267,7 @@ async fn the_demo_moves_live_and_missions_and_plan_jobs_are_made_from_the_page()
     browser
         .js("document.querySelector('#mission-table tr[data-mission=\"demo\"]').click(); return true")
         .await;
-    browser
-        .until("the demo again", "return document.getElementById('mission-id').textContent === 'demo'")
-        .await;
+    browser.until_open("demo").await;
     let weight = browser
         .js("const n = performance.getEntriesByType('navigation')[0]; \
              return performance.getEntriesByType('resource').filter((r) => r.name.includes('/ui/')) \
@@ -311,16 +308,9 @@ async fn with_a_token_the_page_asks_for_it_and_keeps_it_for_the_session_only() {
     browser.set("token", token).await;
     browser.js("document.querySelector('#login-form button').click(); return true").await;
     browser.until("the login to go", "return document.getElementById('login').hidden").await;
-    browser
-        .until(
-            "the demo mission",
-            "return !!document.querySelector('#mission-table tr[data-mission=\"demo\"]')",
-        )
-        .await;
+    browser.until_listed("demo").await;
     // The event stream goes through fetch with the header: the demo moves here too.
-    browser
-        .until("the demo's view", "return document.getElementById('mission-id').textContent === 'demo'")
-        .await;
+    browser.until_open("demo").await;
     let step = number(&browser, "step").await;
     browser
         .until(
@@ -348,16 +338,11 @@ async fn a_hundred_robots_on_the_large_map_animate() {
     post(&http, format!("{}/v1/missions", server.base), &body).await;
     let browser = Browser::start().await;
     browser.client().goto(&format!("{}/ui/", server.base)).await.unwrap();
-    browser
-        .until(
-            "the large mission",
-            "return !!document.querySelector('#mission-table tr[data-mission=\"large\"]')",
-        )
-        .await;
+    browser.until_listed("large").await;
     browser
         .js("document.querySelector('#mission-table tr[data-mission=\"large\"]').click(); return true")
         .await;
-    browser.until("its view", "return document.getElementById('mission-id').textContent === 'large'").await;
+    browser.until_open("large").await;
     browser.until("steps", "return Number(document.getElementById('step').textContent) >= 5").await;
     tokio::time::sleep(Duration::from_secs(3)).await;
     let fps = browser.js("return window.covplanDashboard.fps").await;

@@ -11,8 +11,6 @@ use common::pg::PgSchema;
 use common::process::{self, Served};
 use common::rest::{drive, get, int, post, read_events, wait_for};
 use common::server::{json_snapshot, pb_snapshot, sub_map};
-use covplan::control::Controller;
-use covplan::core::{Simulator, Task};
 use covplan::service::grpc::pb;
 use serde_json::{Value, json};
 
@@ -166,14 +164,7 @@ async fn a_killed_replicas_plan_job_and_simulation_finish_on_another() {
     let end = get(&http, format!("{survivor}/v1/missions/sim")).await["state"].clone();
     assert_eq!(end["status"], "MISSION_STATUS_COMPLETED");
     assert_eq!(int(&end["step"]), u64::from(horizon));
-    let mut own = Simulator::new(&scenario, Task::Coverage).unwrap();
-    let mut greedy = covplan::control::Greedy::new(None);
-    greedy.reset(0, horizon);
-    for _ in 0..horizon {
-        let targets = greedy.next_waypoints(&own.snapshot()).unwrap();
-        own.step(&targets).unwrap();
-    }
-    assert_eq!(int(&end["visited"]), u64::from(own.total_reward()));
+    assert_eq!(int(&end["visited"]), common::greedy_visits(&scenario, horizon));
     // The watcher saw every step once, across the takeover.
     let steps: Vec<u64> = seen.lock().unwrap().iter().map(|(_, e)| int(&e["step"])).collect();
     assert!(steps.windows(2).all(|w| w[1] == w[0] + 1), "{steps:?}");

@@ -565,15 +565,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
     let steps: Vec<u64> = events.iter().map(|(_, e)| e["step"].as_u64().unwrap()).collect();
     assert!(steps.windows(2).all(|w| w[1] == w[0] + 1), "{steps:?}");
     // Greedy on the same scenario in our own simulator visits the same waypoints.
-    let mut own = Simulator::new(&scenario, Task::Coverage).unwrap();
-    let mut greedy = covplan::control::Greedy::new(None);
-    covplan::control::Controller::reset(&mut greedy, 0, 12);
-    for _ in 0..12 {
-        let snap = own.snapshot();
-        let targets = covplan::control::Controller::next_waypoints(&mut greedy, &snap).unwrap();
-        own.step(&targets).unwrap();
-    }
-    assert_eq!(last["visited"].as_u64().unwrap(), u64::from(own.total_reward()));
+    assert_eq!(last["visited"].as_u64().unwrap(), common::greedy_visits(&scenario, 12));
     let status = client
         .next_actions(pb::NextActionsRequest { mission_id: Some("sim-1".into()), ..request(&start_snapshot) })
         .await

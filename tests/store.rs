@@ -11,8 +11,6 @@ use common::pg::PgSchema;
 use common::process::{self, Served};
 use common::rest::{drive, get, int, post, read_events, wait_for};
 use common::server::{json_snapshot, pb_snapshot, sub_map};
-use covplan::control::Controller;
-use covplan::core::{Simulator, Task};
 use serde_json::{Value, json};
 
 async fn serve(store: &str, http: &reqwest::Client) -> Served {
@@ -149,14 +147,7 @@ async fn outlive_a_kill(store: &str) {
     assert!(last > 40, "{last} events");
     assert_eq!(ids, (1..=last).collect::<Vec<_>>());
     assert_eq!(int(&end["state"]["step"]), u64::from(horizon));
-    let mut own = Simulator::new(&scenario, Task::Coverage).unwrap();
-    let mut greedy = covplan::control::Greedy::new(None);
-    greedy.reset(0, horizon);
-    for _ in 0..horizon {
-        let targets = greedy.next_waypoints(&own.snapshot()).unwrap();
-        own.step(&targets).unwrap();
-    }
-    assert_eq!(int(&end["state"]["visited"]), u64::from(own.total_reward()));
+    assert_eq!(int(&end["state"]["visited"]), common::greedy_visits(&scenario, horizon));
     // Deleted is gone for good.
     assert_eq!(http.delete(format!("{base}/v1/missions/driven")).send().await.unwrap().status(), 200);
     drop(second);

@@ -16,6 +16,20 @@ use covplan::core::Scenario;
 use covplan::core::graph::WaypointGraph;
 use covplan::core::scenario::parse_scenarios;
 
+/// Interest waypoints greedy visits in `horizon` steps of `scenario` (coverage), in our own simulator: what
+/// a server-simulated greedy mission on that scenario must end with.
+pub(crate) fn greedy_visits(scenario: &Scenario, horizon: u32) -> u64 {
+    use covplan::control::Controller;
+    let mut own = covplan::core::Simulator::new(scenario, covplan::core::Task::Coverage).unwrap();
+    let mut greedy = covplan::control::Greedy::new(None);
+    greedy.reset(0, horizon);
+    for _ in 0..horizon {
+        let targets = greedy.next_waypoints(&own.snapshot()).unwrap();
+        own.step(&targets).unwrap();
+    }
+    u64::from(own.total_reward())
+}
+
 /// The first `count` scenarios of a benchmark set in `../shared/bench/scenarios`.
 pub(crate) fn bench_scenarios(set: &str, count: usize) -> Vec<Scenario> {
     let path =
