@@ -94,7 +94,11 @@ async fn outlive_a_kill(store: &str) {
         int(&sim_before["state"]["step"]) >= 8
     })
     .await;
-    assert_eq!(get(&http, format!("{base}/v1/plan-jobs/{long_id}")).await["status"], "JOB_STATUS_RUNNING");
+    // Queued until a job slot takes it (on PostgreSQL, the claim loop's), then running for 3 s.
+    wait_for("the long job to run", async || {
+        get(&http, format!("{base}/v1/plan-jobs/{long_id}")).await["status"] == "JOB_STATUS_RUNNING"
+    })
+    .await;
     drop(first); // SIGKILL: no shutdown, nothing flushed on the way out.
     watcher.await.unwrap();
     let before: Vec<(u64, Value)> = seen.lock().unwrap().clone();

@@ -816,10 +816,14 @@ async fn run_on<T: Send + 'static>(
 ) -> Result<T, ServiceError> {
     let (tx, rx) = oneshot::channel();
     pool.spawn(move || {
-        if Instant::now() < deadline {
-            let _ = tx.send(work());
-        }
+        let out = (Instant::now() < deadline).then(work);
+        // The slot is free before the answer leaves: a client that sends its next call once it has the
+        // answer must find it free, even when this low-priority thread is preempted right after the send
+        // (CI once refused a one-slot client's next plan that way).
         drop(permit);
+        if let Some(out) = out {
+            let _ = tx.send(out);
+        }
     });
     let expired = || ServiceError::DeadlineExceeded("the request's deadline passed".into());
     match tokio::time::timeout_at(deadline.into(), rx).await {
