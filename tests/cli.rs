@@ -104,10 +104,9 @@ fn other_sources_build_connected_graphs() {
     assert!(s["waypoints"].as_u64().unwrap() >= 200, "{s}");
 }
 
-#[test]
-fn ros_map_server_maps_load() {
-    let dir = tempfile::tempdir().unwrap();
-    // A 20x10 map: a wall of black pixels in the middle, white elsewhere.
+/// Writes a 20x10 ROS map_server map, `site.yaml` and its `site.pgm`, into `dir`: a wall of black pixels
+/// in the middle, white elsewhere; returns the YAML's path.
+fn small_ros_map(dir: &Path) -> PathBuf {
     let (w, h) = (20usize, 10usize);
     let mut pgm = format!("P5\n{w} {h}\n255\n").into_bytes();
     for r in 0..h {
@@ -115,10 +114,16 @@ fn ros_map_server_maps_load() {
             pgm.push(if (8..12).contains(&c) && (2..8).contains(&r) { 0 } else { 254 });
         }
     }
-    std::fs::write(dir.path().join("site.pgm"), &pgm).unwrap();
+    std::fs::write(dir.join("site.pgm"), &pgm).unwrap();
     let yaml = "image: site.pgm\nresolution: 0.5\norigin: [-5.0, -2.5, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n";
-    std::fs::write(dir.path().join("site.yaml"), yaml).unwrap();
-    let yaml_path = dir.path().join("site.yaml");
+    std::fs::write(dir.join("site.yaml"), yaml).unwrap();
+    dir.join("site.yaml")
+}
+
+#[test]
+fn ros_map_server_maps_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let yaml_path = small_ros_map(dir.path());
     let d = json_of(&["map", "--source", path_str(&yaml_path), "--perimeter", "2", "--json"]);
     assert_eq!(d["components"].as_u64(), Some(1));
     assert!(d["waypoints"].as_u64().unwrap() > 20, "{d}");
@@ -348,6 +353,23 @@ fn serve_refuses_unsafe_or_invalid_configurations() {
     let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().to_string();
     let err = failure(&["healthcheck", "--addr", &free, "--timeout", "1"]);
     assert!(err.contains("cannot connect"), "{err}");
+    // A site directory that is not there, or holds a map that does not load, stops the start.
+    let err =
+        failure(&["serve", "--addr", "127.0.0.1:0", "--store", "memory", "--site-dir", "/nonexistent/sites"]);
+    assert!(err.contains("site_dir") && err.contains("/nonexistent/sites"), "{err}");
+    let sites = dir.path().join("sites");
+    std::fs::create_dir(&sites).unwrap();
+    std::fs::write(sites.join("broken.map"), "type octile\nheight 2\n").unwrap();
+    let err = failure(&[
+        "serve",
+        "--addr",
+        "127.0.0.1:0",
+        "--store",
+        "memory",
+        "--site-dir",
+        sites.to_str().unwrap(),
+    ]);
+    assert!(err.contains("site broken"), "{err}");
 }
 
 #[test]
@@ -360,12 +382,17 @@ fn serve_runs_from_a_config_file_with_a_token_and_the_demo_and_stops_on_sigterm(
     std::fs::write(
         &config,
         format!(
-            "addr: {addr}\nauth_token_file: {}\ndemo: true\nmax_robots: 50\ndata_dir: {}\n",
+            "addr: {addr}\nauth_token_file: {}\ndemo: true\nmax_robots: 50\ndata_dir: {}\nsite_dir: {}\n",
             dir.path().join("token").display(),
-            dir.path().join("data").display()
+            dir.path().join("data").display(),
+            dir.path().join("sites").display()
         ),
     )
     .unwrap();
+    // The site directory's maps are offered as sites, by file stem; other files are skipped.
+    std::fs::create_dir(dir.path().join("sites")).unwrap();
+    small_ros_map(&dir.path().join("sites"));
+    std::fs::write(dir.path().join("sites/notes.txt"), "not a map").unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_covplan"))
         .args(["serve", "--config", config.to_str().unwrap(), "--log-format", "json"])
         .stderr(std::process::Stdio::piped())
@@ -397,6 +424,18 @@ fn serve_runs_from_a_config_file_with_a_token_and_the_demo_and_stops_on_sigterm(
     let (code, body) = http_get(&addr, "/v1/missions/demo", Some(token));
     assert_eq!(code, 200, "{body}");
     assert!(body.contains("\"simulated\":true"), "{body}");
+    let (code, body) = http_get(&addr, "/v1/sites", Some(token));
+    assert_eq!(code, 200, "{body}");
+    let names: Vec<String> = serde_json::from_str::<Value>(&body).unwrap()["sites"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(names, ["city", "site"]);
+    let (code, body) = http_get(&addr, "/v1/sites/site", Some(token));
+    assert_eq!(code, 200, "{body}");
+    assert_eq!(serde_json::from_str::<Value>(&body).unwrap()["robots"].as_array().unwrap().len(), 10);
     let killed = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     assert!(killed.success());
     let started = std::time::Instant::now();
@@ -410,8 +449,11 @@ fn serve_runs_from_a_config_file_with_a_token_and_the_demo_and_stops_on_sigterm(
     assert!(status.success(), "{status:?}");
     let mut logs = String::new();
     std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut logs).unwrap();
-    let first: Value = serde_json::from_str(logs.lines().next().unwrap()).expect("JSON log lines");
-    assert!(first["fields"]["message"].as_str().unwrap().contains("serving"), "{first}");
+    let lines: Vec<Value> = logs.lines().map(|l| serde_json::from_str(l).expect("JSON log lines")).collect();
+    // The site loaded, then the server says it is serving.
+    let said =
+        |what: &str| lines.iter().position(|l| l["fields"]["message"].as_str().unwrap().contains(what));
+    assert!(said("site loaded").unwrap() < said("serving").unwrap(), "{logs}");
     // One line per authenticated request, with its id, operation, status and duration.
     let request = logs
         .lines()

@@ -118,11 +118,14 @@ impl Browser {
 
     /// Sets form field `id` to `value` as a user would (the value, then a change event).
     async fn set(&self, id: &str, value: &str) {
-        self.js(&format!(
-            "const e = document.getElementById('{id}'); e.value = {value:?}; \
-             e.dispatchEvent(new Event('change')); return e.value"
-        ))
-        .await;
+        let now = self
+            .js(&format!(
+                "const e = document.getElementById('{id}'); e.value = {value:?}; \
+                 e.dispatchEvent(new Event('change')); return e.value"
+            ))
+            .await;
+        // A select without that option takes no value: the test would go on with another.
+        assert_eq!(now, value, "#{id} has no choice {value:?}");
     }
 
     /// The browser console's errors so far (chromedriver's log of the page: script errors, failed loads).
@@ -210,10 +213,10 @@ async fn the_demo_moves_live_and_missions_and_plan_jobs_are_made_from_the_page()
     assert!(tip.contains('%') && tip.contains('→'), "{tip}");
     // Every colour has a legend entry, and the chart names its axes.
     let legend = browser.js("return document.querySelectorAll('#mission-view .legend li').length").await;
-    assert_eq!(legend, 6);
+    assert_eq!(legend, 7);
 
     // A simulated mission made from the page appears and progresses.
-    browser.set("create-site", "demo").await;
+    browser.set("create-site", "mission:demo").await;
     browser.set("create-controller", "CONTROLLER_GREEDY").await;
     browser.set("create-robots", "4").await;
     browser.set("create-steps", "40").await;
@@ -234,11 +237,38 @@ async fn the_demo_moves_live_and_missions_and_plan_jobs_are_made_from_the_page()
     assert_eq!(robots["controller"], "CONTROLLER_GREEDY");
     assert_eq!(robots["state"]["robots"].as_array().unwrap().len(), 4);
 
+    // An exploration mission made on a shipped site: what its robots have not discovered yet is drawn
+    // as undiscovered, and the known part grows as they move.
+    browser.set("create-site", "site:city").await;
+    browser.set("create-task", "TASK_EXPLORATION").await;
+    browser.set("create-steps", "60").await;
+    browser.js("document.getElementById('create-result').textContent = ''; return true").await;
+    browser.js("document.querySelector('#create-form button').click(); return true").await;
+    browser
+        .until(
+            "the exploration mission",
+            "return document.getElementById('create-result').textContent.startsWith('created ')",
+        )
+        .await;
+    let exploring = browser.text("create-result").await.trim_start_matches("created ").to_string();
+    browser.until_open(&exploring).await;
+    browser.until("discoveries", "return (window.covplanDashboard.discovered || new Set()).size > 0").await;
+    let first = browser.js("return window.covplanDashboard.discovered.size").await.as_u64().unwrap();
+    browser
+        .until("the known part to grow", &format!("return window.covplanDashboard.discovered.size > {first}"))
+        .await;
+    let (known, total) = (
+        browser.js("return window.covplanDashboard.discovered.size").await.as_u64().unwrap(),
+        browser.js("return window.covplanDashboard.site.waypoints.length").await.as_u64().unwrap(),
+    );
+    assert!(known < total, "{known} of {total} waypoints known after a few steps");
+    browser.set("create-task", "TASK_COVERAGE").await;
+
     // A plan job's walks are drawn, one colour per robot, with a legend.
     browser.js("location.hash = '#jobs'; return true").await;
     browser.until("the jobs view", "return !document.getElementById('jobs').hidden").await;
     browser.until("the site choices", "return document.getElementById('job-site').options.length > 0").await;
-    browser.set("job-site", "demo").await;
+    browser.set("job-site", "mission:demo").await;
     browser.set("job-horizon", "10").await;
     browser.set("job-time", "0.5").await;
     browser.js("document.querySelector('#job-form button').click(); return true").await;
@@ -323,8 +353,9 @@ async fn with_a_token_the_page_asks_for_it_and_keeps_it_for_the_session_only() {
     browser.close().await;
 }
 
-/// The frame rate on the 100-robot, 5659-waypoint exploration map at 10 events per second (printed, not
-/// asserted: the machine is shared).
+/// The frame rate on the 100-robot, 5659-waypoint exploration map at 10 events per second, exploring (so
+/// that every event that discovers waypoints redraws the whole map); printed, not asserted: the machine
+/// is shared.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_hundred_robots_on_the_large_map_animate() {
     let http = reqwest::Client::new();
@@ -332,7 +363,8 @@ async fn a_hundred_robots_on_the_large_map_animate() {
     let scenario = common::bench_scenarios("arl-explorefull-100r", 1).remove(0);
     let snapshot = pb_snapshot(&scenario);
     let body = json!({
-        "id": "large", "snapshot": json_snapshot(&snapshot), "controller": "CONTROLLER_GREEDY",
+        "id": "large", "snapshot": json_snapshot(&snapshot), "task": "TASK_EXPLORATION",
+        "controller": "CONTROLLER_GREEDY",
         "simulate": { "tickHz": 10.0, "horizon": 2000 },
     });
     post(&http, format!("{}/v1/missions", server.base), &body).await;

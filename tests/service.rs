@@ -612,6 +612,75 @@ async fn the_demo_mission_streams_progress_on_the_built_in_map() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sites_are_offered_and_a_simulated_exploration_streams_what_it_discovers() {
+    let server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", server.addr);
+
+    // The built-in city is a site, the same over both transports; an unknown one is NOT_FOUND.
+    let sites = client.list_sites(pb::ListSitesRequest {}).await.unwrap().into_inner().sites;
+    let city = sites.iter().find(|s| s.name == "city").expect("the city site");
+    let over_grpc = client.get_site(pb::GetSiteRequest { name: "city".into() }).await.unwrap().into_inner();
+    assert_eq!((over_grpc.waypoints.len(), over_grpc.robots.len()), (city.waypoints as usize, 10));
+    assert_eq!(over_grpc.edges.len(), city.edges as usize);
+    let over_rest: Value =
+        http.get(format!("{base}/v1/sites/city")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(serde_json::from_value::<pb::Snapshot>(over_rest.clone()).unwrap(), over_grpc);
+    let missing = client.get_site(pb::GetSiteRequest { name: "nowhere".into() }).await.unwrap_err();
+    assert_eq!(missing.code(), Code::NotFound);
+    let missing = http.get(format!("{base}/v1/sites/nowhere")).send().await.unwrap();
+    assert_eq!(missing.status(), 404);
+
+    // An exploration mission simulated on it: each event lists what its step discovered, each waypoint
+    // once, and the robots only ever stand on, and visit, discovered waypoints.
+    let create = |id: &str, task: &str| {
+        json!({
+            "id": id,
+            "snapshot": over_rest.clone(),
+            "task": task,
+            "controller": "CONTROLLER_GREEDY",
+            "simulate": { "tickHz": 50.0, "horizon": 15 },
+        })
+    };
+    for (id, task) in [("explore", "TASK_EXPLORATION"), ("cover", "TASK_COVERAGE")] {
+        let created = http.post(format!("{base}/v1/missions")).json(&create(id, task)).send().await.unwrap();
+        assert_eq!(created.status(), 200, "{id}");
+    }
+    let ids = |e: &Value, field: &str| -> Vec<u64> {
+        e[field].as_array().map(|a| a.iter().map(common::rest::int).collect()).unwrap_or_default()
+    };
+    let events = read_sse(
+        http.get(format!("{base}/v1/missions/explore/events?afterEventId=0")).send().await.unwrap(),
+        |e| e["status"] != "MISSION_STATUS_ACTIVE",
+    )
+    .await;
+    assert_eq!(events.last().unwrap().1["step"], 15);
+    let mut known = std::collections::HashSet::new();
+    for (i, (_, e)) in events.iter().enumerate() {
+        for w in ids(e, "newlyDiscovered") {
+            assert!(known.insert(w), "waypoint {w} discovered twice (event {i})");
+        }
+        for w in ids(e, "newlyVisited") {
+            assert!(known.contains(&w), "waypoint {w} visited undiscovered (event {i})");
+        }
+        for r in e["robots"].as_array().unwrap() {
+            assert!(known.contains(&common::rest::int(&r["waypoint"])), "a robot off the known graph: {r}");
+        }
+    }
+    assert!(!ids(&events[0].1, "newlyDiscovered").is_empty(), "the start discovers the robots' surroundings");
+    assert!(known.len() > ids(&events[0].1, "newlyDiscovered").len(), "the robots discovered nothing");
+    assert!(known.len() < over_grpc.waypoints.len(), "15 steps discovered the whole city");
+    // Coverage knows the whole site from the start: no event lists discoveries.
+    let events = read_sse(
+        http.get(format!("{base}/v1/missions/cover/events?afterEventId=0")).send().await.unwrap(),
+        |e| e["status"] != "MISSION_STATUS_ACTIVE",
+    )
+    .await;
+    assert!(events.iter().all(|(_, e)| ids(e, "newlyDiscovered").is_empty()));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_token_guards_every_operation_but_health() {
     let token = "s3cret-token-for-tests";
     let server = start_with(Limits::default(), Some(token)).await;

@@ -12,6 +12,8 @@ use clap::Args;
 use covplan::service::settings::{LogFormat, Settings, TABLE};
 use covplan::service::{self, Planner, missions, store};
 
+use super::map_source::MapArgs;
+
 /// Options of `covplan serve`: the config file, `--print-config`, and one flag per setting of the
 /// service's settings table (`covplan::service::settings`), each also read from `COVPLAN_<NAME>` and from
 /// the config file (YAML, the same names with `_`): a flag beats the environment, which beats the file,
@@ -141,13 +143,17 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
     let store = service::open_store(&settings.store, &data_dir, settings.store_lease, password.as_deref())
         .context("invalid setting store")?;
     let store_name = store.describe();
-    let planner = Arc::new(Planner::with_store(
+    let mut planner = Planner::with_store(
         settings.default_model.as_deref(),
         settings.model_dir.clone(),
         workers,
         settings.limits(),
         store,
-    )?);
+    )?;
+    if let Some(dir) = &settings.site_dir {
+        load_sites(&mut planner, dir).context("invalid setting site_dir")?;
+    }
+    let planner = Arc::new(planner);
     let demo = settings.demo;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -290,4 +296,39 @@ fn probe_addr(cmd: &HealthcheckCmd) -> anyhow::Result<SocketAddr> {
         });
     }
     Ok(addr)
+}
+
+/// Offers every map of `dir` as a site named by its file stem (see the `site_dir` setting).
+fn load_sites(planner: &mut Planner, dir: &Path) -> anyhow::Result<()> {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read {}", dir.display()))?
+        .filter_map(|entry| entry.ok().map(|e| e.path()))
+        .filter(|p| {
+            let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+            p.is_file() && ["yaml", "yml", "map", "npy", "jsonl"].contains(&ext.as_str())
+        })
+        .collect();
+    // Sorted, so that every replica reading the same directory offers the same sites.
+    paths.sort();
+    for path in paths {
+        let name = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
+        let map = MapArgs {
+            source: path.display().to_string(),
+            cell_size: None,
+            origin: None,
+            perimeter: None,
+            downsample: 1,
+            all_components: false,
+            city_seed: 0,
+            width_from_rows: true,
+            scenario_index: 0,
+        }
+        .load()
+        .with_context(|| format!("site {name}"))?;
+        planner
+            .add_site(&name, &map.label, &map.graph)
+            .with_context(|| format!("site {name} ({})", path.display()))?;
+        tracing::info!(site = %name, waypoints = map.graph.len(), "site loaded");
+    }
+    Ok(())
 }

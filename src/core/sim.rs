@@ -157,6 +157,8 @@ pub struct Simulator {
     visited: Vec<bool>,
     discovered: Vec<bool>,
     n_discovered: usize,
+    /// Waypoints the last sensing discovered (at the start, or by the last step), in discovery order.
+    fresh: Vec<u32>,
     remaining: usize,
     step: u32,
     total_reward: u32,
@@ -229,6 +231,7 @@ impl Simulator {
             visited,
             discovered: vec![matches!(task, Task::Coverage); n],
             n_discovered: if matches!(task, Task::Coverage) { n } else { 0 },
+            fresh: Vec::new(),
             remaining,
             step: 0,
             total_reward: 0,
@@ -243,6 +246,7 @@ impl Simulator {
     }
 
     fn sense(&mut self) {
+        self.fresh.clear();
         let (Task::Exploration { sensing_radius }, Some(buckets)) = (self.task, &self.buckets) else {
             return;
         };
@@ -251,14 +255,22 @@ impl Simulator {
             if !self.discovered[r as usize] {
                 self.discovered[r as usize] = true;
                 self.n_discovered += 1;
+                self.fresh.push(r);
             }
             for v in buckets.near(p) {
                 if !self.discovered[v as usize] && distance(p, self.graph.position(v)) <= sensing_radius {
                     self.discovered[v as usize] = true;
                     self.n_discovered += 1;
+                    self.fresh.push(v);
                 }
             }
         }
+    }
+
+    /// Exploration: the waypoints discovered at the start ([`Simulator::new`]) or by the last step; in
+    /// coverage always empty, since every waypoint is known from the start.
+    pub fn newly_discovered(&self) -> &[u32] {
+        &self.fresh
     }
 
     /// The task.
@@ -571,7 +583,9 @@ mod tests {
         assert_eq!(snap.ids(), &[0, 1]);
         assert!(snap.is_frontier(1) && !snap.is_frontier(0));
         assert!(!snap.interest_flags().iter().any(|&f| f));
+        assert_eq!(sim.newly_discovered(), &[0, 1]);
         sim.step(&[1]).unwrap();
+        assert_eq!(sim.newly_discovered(), &[2]);
         let snap = sim.snapshot();
         assert_eq!(snap.ids(), &[0, 1, 2]);
         assert_eq!(snap.robot_waypoints(), &[1]);

@@ -17,6 +17,7 @@ use super::jobs::{JobRegistry, JobState};
 use super::limits::Limits;
 use super::missions::{MissionEvent, MissionInfo, MissionRegistry, MissionSpec};
 use super::postgres::PostgresStore;
+use super::sites::{SiteInfo, Sites};
 use super::sqlite::SqliteStore;
 use super::store::{MemoryStore, Store, StoreError};
 
@@ -68,6 +69,7 @@ pub struct Planner {
     engine: Arc<Engine>,
     jobs: JobRegistry,
     missions: MissionRegistry,
+    sites: Sites,
     /// Whether the store answered the last check ([`Planner::check_store`]); it had at start.
     store_ok: std::sync::atomic::AtomicBool,
 }
@@ -93,9 +95,30 @@ impl Planner {
         Ok(Self {
             jobs: JobRegistry::new(engine.clone()),
             missions: MissionRegistry::new(engine.clone()),
+            sites: Sites::builtin()?,
             engine,
             store_ok: std::sync::atomic::AtomicBool::new(true),
         })
+    }
+
+    /// Offers `graph` as site `name` too (before serving: the sites are fixed from then on).
+    pub fn add_site(
+        &mut self,
+        name: &str,
+        description: &str,
+        graph: &crate::core::WaypointGraph,
+    ) -> Result<(), ServiceError> {
+        self.sites.add(name, description, graph)
+    }
+
+    /// The sites, by name.
+    pub fn list_sites(&self) -> Vec<SiteInfo> {
+        self.sites.list()
+    }
+
+    /// Site `name`'s snapshot.
+    pub fn get_site(&self, name: &str) -> Result<Arc<SnapshotInput>, ServiceError> {
+        self.sites.get(name)
     }
 
     /// Brings back the store's missions (simulated ones tick on) and plan jobs (unfinished ones run

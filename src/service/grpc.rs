@@ -208,6 +208,18 @@ impl pb::planner_server::Planner for GrpcPlanner {
         )))
     }
 
+    async fn list_sites(
+        &self,
+        _request: Request<pb::ListSitesRequest>,
+    ) -> Result<Response<pb::ListSitesResponse>, Status> {
+        Ok(Response::new(m::sites_pb(self.planner.list_sites())))
+    }
+
+    async fn get_site(&self, request: Request<pb::GetSiteRequest>) -> Result<Response<pb::Snapshot>, Status> {
+        let site = self.planner.get_site(&request.into_inner().name)?;
+        Ok(Response::new(pb::Snapshot::from(&*site)))
+    }
+
     async fn list_models(
         &self,
         _request: Request<pb::ListModelsRequest>,

@@ -274,6 +274,17 @@ async fn metrics(State(planner): State<Arc<Planner>>, headers: HeaderMap) -> Res
     }
 }
 
+async fn list_sites(State(planner): State<Arc<Planner>>) -> Response {
+    Json(m::sites_pb(planner.list_sites())).into_response()
+}
+
+async fn get_site(
+    State(planner): State<Arc<Planner>>,
+    Path(name): Path<String>,
+) -> Result<Response, ServiceError> {
+    Ok(Json(pb::Snapshot::from(&*planner.get_site(&name)?)).into_response())
+}
+
 async fn list_models(State(planner): State<Arc<Planner>>) -> Response {
     Json(m::models_pb(&planner.models())).into_response()
 }
@@ -367,6 +378,8 @@ pub fn routes() -> Vec<RestRoute> {
         rpc(Delete, "/v1/missions/{id}", "DeleteMission", Message, false, delete(delete_mission)),
         rpc(Get, "/v1/missions/{id}/events", "WatchMission", Events("step"), false, get(mission_events)),
         rpc(Get, "/v1/missions/{id}/site", "GetMissionSite", Message, false, get(get_mission_site)),
+        rpc(Get, "/v1/sites", "ListSites", Message, false, get(list_sites)),
+        rpc(Get, "/v1/sites/{name}", "GetSite", Message, false, get(get_site)),
         rpc(Get, "/v1/models", "ListModels", Message, false, get(list_models)),
         rpc(Post, "/v1/models/reload", "ReloadModels", Message, false, post(reload_models)),
         probe(

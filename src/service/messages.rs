@@ -9,6 +9,7 @@ use super::engine::{ModelSet, NextActions, PlanSpec, RoutePlan, SnapshotInput};
 use super::error::ServiceError;
 use super::jobs::{JobState, JobStatus};
 use super::missions::{MissionEvent, MissionInfo, MissionSpec, MissionStatus, SimulateSpec};
+use super::sites::SiteInfo;
 use crate::control::ControllerKind;
 use crate::core::{RobotState, Snapshot, TaskKind, WaypointState};
 use crate::gnn::Architecture;
@@ -235,6 +236,23 @@ pub fn job_pb(job: JobState) -> pb::PlanJob {
     }
 }
 
+/// The sites.
+pub fn sites_pb(sites: Vec<SiteInfo>) -> pb::ListSitesResponse {
+    let n = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
+    pb::ListSitesResponse {
+        sites: sites
+            .into_iter()
+            .map(|s| pb::Site {
+                name: s.name,
+                description: s.description,
+                waypoints: n(s.waypoints),
+                edges: n(s.edges),
+                robots: n(s.robots),
+            })
+            .collect(),
+    }
+}
+
 /// One mission event.
 pub fn event_pb(e: MissionEvent) -> pb::MissionEvent {
     pb::MissionEvent {
@@ -245,6 +263,7 @@ pub fn event_pb(e: MissionEvent) -> pb::MissionEvent {
         coverage: e.coverage,
         robots: e.robots.into_iter().map(|(robot, waypoint)| pb::RobotPosition { robot, waypoint }).collect(),
         newly_visited: e.newly_visited,
+        newly_discovered: e.newly_discovered,
         status: mission_status_pb(e.status).into(),
         event_id: e.event_id,
     }

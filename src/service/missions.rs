@@ -79,11 +79,25 @@ pub struct MissionEvent {
     pub robots: Vec<(u64, u64)>,
     /// Waypoints first visited in this step.
     pub newly_visited: Vec<u64>,
+    /// Exploration missions the server simulates: waypoints discovered in this step (the first event of
+    /// an episode: those known at its start). Empty otherwise: in coverage every waypoint is known, and
+    /// a driven mission's fleet says what it knows in its snapshots.
+    #[serde(default)]
+    pub newly_discovered: Vec<u64>,
     /// The mission's status after this step.
     pub status: MissionStatus,
     /// Its number in the mission's event log (1 at creation, one more per event).
     #[serde(default)]
     pub event_id: u64,
+}
+
+impl MissionEvent {
+    /// Forgets what the last step changed: for an event that changes nothing (a deletion, a failure)
+    /// and for list views.
+    fn clear_changes(&mut self) {
+        self.newly_visited.clear();
+        self.newly_discovered.clear();
+    }
 }
 
 /// What a client asks for.
@@ -157,6 +171,8 @@ fn tracker_bytes(robots: usize, interest: usize) -> usize {
 struct Tracker {
     interest: HashSet<u64>,
     visited: HashSet<u64>,
+    /// A simulated exploration: the waypoints discovered so far (empty otherwise).
+    discovered: HashSet<u64>,
     /// The robots' start waypoints: visited at step 0 without reward, so never interest afterwards.
     starts: HashSet<u64>,
     /// The mission's share of the mission memory budget; grows as snapshots add interest waypoints.
@@ -179,6 +195,8 @@ struct Undo {
 struct StoredProgress {
     interest: Vec<u64>,
     visited: Vec<u64>,
+    #[serde(default)]
+    discovered: Vec<u64>,
     starts: Vec<u64>,
     interest_room: usize,
     last: MissionEvent,
@@ -231,6 +249,7 @@ impl Tracker {
             coverage: if interest.is_empty() { 1.0 } else { 0.0 },
             robots,
             newly_visited: Vec::new(),
+            newly_discovered: Vec::new(),
             status: if interest.is_empty() { MissionStatus::Completed } else { MissionStatus::Active },
             event_id: 1,
         };
@@ -238,6 +257,7 @@ impl Tracker {
         Self {
             interest,
             visited: HashSet::new(),
+            discovered: HashSet::new(),
             starts: on,
             memory,
             interest_room,
@@ -250,6 +270,7 @@ impl Tracker {
         encode(&StoredProgress {
             interest: sorted(&self.interest),
             visited: sorted(&self.visited),
+            discovered: sorted(&self.discovered),
             starts: sorted(&self.starts),
             interest_room: self.interest_room,
             last: self.last.clone(),
@@ -261,6 +282,7 @@ impl Tracker {
         Self {
             interest: p.interest.into_iter().collect(),
             visited: p.visited.into_iter().collect(),
+            discovered: p.discovered.into_iter().collect(),
             starts: p.starts.into_iter().collect(),
             interest_room: p.interest_room,
             memory,
@@ -279,6 +301,22 @@ impl Tracker {
         if self.interest_room > room {
             // Best effort: the replica that admitted the interest holds its share.
             let _ = self.memory.grow((self.interest_room - room) * BYTES_PER_INTEREST);
+        }
+    }
+
+    /// A simulated exploration's start: what the robots discover where they stand.
+    fn discover_start(&mut self, ids: Vec<u64>) {
+        self.discovered = ids.iter().copied().collect();
+        self.last.newly_discovered = ids;
+    }
+
+    /// The state now as a watch's first event: with every waypoint visited and discovered so far, so
+    /// that a new watcher can draw the mission from it.
+    fn state_now(&self) -> MissionEvent {
+        MissionEvent {
+            newly_visited: sorted(&self.visited),
+            newly_discovered: sorted(&self.discovered),
+            ..self.last.clone()
         }
     }
 
@@ -302,11 +340,13 @@ impl Tracker {
             .count()
     }
 
-    /// Applies one step: where the robots stand now and, for a fleet snapshot, the waypoints it knows.
+    /// Applies one step: where the robots stand now and, for a fleet snapshot, the waypoints it knows
+    /// (for a simulated one, those the simulator discovered).
     fn step(
         &mut self,
         robots: Vec<(u64, u64)>,
         known: Option<&Snapshot>,
+        discovered: Vec<u64>,
         out_of_steps: bool,
     ) -> (MissionEvent, Undo) {
         let mut newly = Vec::new();
@@ -336,6 +376,7 @@ impl Tracker {
             }
         }
         newly.sort_unstable();
+        self.discovered.extend(discovered.iter().copied());
         let visited = self.visited.len();
         let remaining = self.interest.len() - visited;
         let status =
@@ -353,6 +394,7 @@ impl Tracker {
             },
             robots,
             newly_visited: newly,
+            newly_discovered: discovered,
             status,
             event_id: before.event_id + 1,
         };
@@ -416,6 +458,7 @@ impl Mission {
             MissionEvent {
                 robots: Vec::new(),
                 newly_visited: Vec::new(),
+                newly_discovered: Vec::new(),
                 mission_id: t.last.mission_id.clone(),
                 ..t.last
             }
@@ -489,7 +532,7 @@ impl Mission {
             if t.last.status != MissionStatus::Active {
                 return Ok(());
             }
-            let (event, undo) = t.step(robot_positions(snapshot), Some(snapshot), false);
+            let (event, undo) = t.step(robot_positions(snapshot), Some(snapshot), Vec::new(), false);
             if let Err(e) = self.persist(&t) {
                 t.undo(undo);
                 return Err(e.into());
@@ -523,7 +566,7 @@ impl Mission {
             if t.last.status != MissionStatus::Active {
                 return None;
             }
-            let (event, undo) = t.step(robot_positions(snapshot), Some(snapshot), false);
+            let (event, undo) = t.step(robot_positions(snapshot), Some(snapshot), Vec::new(), false);
             let row = (t.progress_json(), event.event_id, encode(&event));
             stepped = Some((event, undo));
             Some(row)
@@ -605,6 +648,11 @@ impl SimState {
             .map(|(&r, &p)| (r, self.initial.id(p)))
             .collect();
         Ok((robots, self.sim.steps_taken() >= self.sim.horizon()))
+    }
+
+    /// The waypoints (user ids) the episode's start or its last step discovered.
+    fn discovered(&self) -> Vec<u64> {
+        self.sim.newly_discovered().iter().map(|&v| self.initial.id(v)).collect()
     }
 
     fn restart(&mut self) -> Result<(), String> {
@@ -836,6 +884,9 @@ impl MissionRegistry {
             return Err(ServiceError::AlreadyExists(format!("a mission `{id}` already exists")));
         }
         let mut tracker = Tracker::new(&id, &prepared.snapshot, memory);
+        if let Some((sim, _)) = &prepared.sim {
+            tracker.discover_start(sim.discovered());
+        }
         let store = self.engine.store().clone();
         if store.is_durable() {
             let stored = StoredSpec {
@@ -1006,6 +1057,9 @@ impl MissionRegistry {
             Some(p) => {
                 if restart {
                     tracker.restart(&p.snapshot);
+                    if let Some((sim, _)) = &p.sim {
+                        tracker.discover_start(sim.discovered());
+                    }
                 }
                 site = Some(p.site);
                 (p.task, p.model, p.sim)
@@ -1179,7 +1233,7 @@ impl MissionRegistry {
                 m.retire();
             }
             info.state.status = MissionStatus::Deleted;
-            info.state.newly_visited.clear();
+            info.state.clear_changes();
             info.state.event_id += 1;
             return Ok(info);
         }
@@ -1197,7 +1251,7 @@ impl MissionRegistry {
         let event = {
             let mut t = mission.lock();
             t.last.status = MissionStatus::Deleted;
-            t.last.newly_visited.clear();
+            t.last.clear_changes();
             t.last.event_id += 1;
             t.last.clone()
         };
@@ -1205,7 +1259,8 @@ impl MissionRegistry {
         Ok(mission.info())
     }
 
-    /// The mission's state now, then one event per step, until it completes, fails or is deleted, or
+    /// The mission's state now (listing every waypoint visited and discovered so far, where a step's
+    /// event lists that step's), then one event per step, until it completes, fails or is deleted, or
     /// the server shuts down. With `after` (an `event_id` a watcher saw last), the stored events after it
     /// come first instead of the state now (a durable store keeps the last
     /// [`super::store::EVENT_LOG_LEN`], replayed [`REPLAY_PAGE`] at a time; without
@@ -1225,7 +1280,7 @@ impl MissionRegistry {
         // Subscribe before reading the state (and the log), so no step falls between them; the live
         // loop skips what was already sent by event id.
         let mut events = mission.events.subscribe();
-        let now = mission.lock().last.clone();
+        let now = mission.lock().state_now();
         let mut first = vec![now.clone()];
         // The log is read a page at a time (events carry every robot's position), the first page before
         // answering, so that a store that does not answer fails the call.
@@ -1314,8 +1369,8 @@ impl MissionRegistry {
         // Woken from before the row is read, so no change falls between them.
         let mut wake = self.wakers.entry(id.to_string()).or_insert_with(|| watch::channel(()).0).subscribe();
         let row = self.read_row(id).await?;
-        let (info, repeat) = info_of_row(&row, false)?;
-        let now = info.state;
+        let (_, repeat) = info_of_row(&row, false)?;
+        let now = state_of_row(&row)?;
         let store = self.engine.store().clone();
         let mut first = vec![now.clone()];
         if let Some(after) = after {
@@ -1368,7 +1423,7 @@ impl MissionRegistry {
                         if let Ok(Some(Ok(None))) = gone {
                             let mut deleted = last.clone();
                             deleted.status = MissionStatus::Deleted;
-                            deleted.newly_visited.clear();
+                            deleted.clear_changes();
                             deleted.event_id = last_id + 1;
                             let _ = tx.send(Ok(deleted)).await;
                             break;
@@ -1404,12 +1459,25 @@ fn info_of_row(row: &MissionRow, summary: bool) -> Result<(MissionInfo, bool), S
         ControllerKind::parse(&head.controller).ok_or_else(|| bad("controller", &head.controller))?;
     if summary {
         last.robots = Vec::new();
-        last.newly_visited = Vec::new();
+        last.clear_changes();
     }
     let simulated = head.simulate.is_some();
     let info =
         MissionInfo { id: row.id.clone(), task, controller, model: head.model, simulated, state: last };
     Ok((info, head.repeat && simulated))
+}
+
+/// A stored mission's state now as a watch's first event ([`Tracker::state_now`]).
+fn state_of_row(row: &MissionRow) -> Result<MissionEvent, ServiceError> {
+    #[derive(Deserialize)]
+    struct Sets {
+        last: MissionEvent,
+        visited: Vec<u64>,
+        #[serde(default)]
+        discovered: Vec<u64>,
+    }
+    let Sets { last, visited, discovered } = decode("mission progress", &row.progress)?;
+    Ok(MissionEvent { newly_visited: visited, newly_discovered: discovered, ..last })
 }
 
 /// Whether `e` is the last event of a watch: the mission was deleted or failed, or completed and does not
@@ -1506,7 +1574,10 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
         }
         let st = state.clone();
         let outcome = engine
-            .run_sim(move || st.lock().unwrap_or_else(PoisonError::into_inner).step())
+            .run_sim(move || {
+                let mut s = st.lock().unwrap_or_else(PoisonError::into_inner);
+                s.step().map(|(robots, out_of_steps)| (robots, s.discovered(), out_of_steps))
+            })
             .await
             .unwrap_or_else(|e| Err(e.to_string()));
         engine.metrics().observe_sim_step();
@@ -1514,11 +1585,11 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
             return;
         }
         let event = match outcome {
-            Ok((robots, out_of_steps)) => {
+            Ok((robots, discovered, out_of_steps)) => {
                 let m = mission.clone();
                 let stepped = engine.run_sim(move || {
                     let mut t = m.lock();
-                    let (event, _) = t.step(robots, None, out_of_steps);
+                    let (event, _) = t.step(robots, None, discovered, out_of_steps);
                     m.persist_or_warn(&t);
                     event
                 });
@@ -1534,6 +1605,7 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
                 let failed = engine.run_sim(move || {
                     let mut t = m.lock();
                     t.last.status = MissionStatus::Failed;
+                    t.last.clear_changes();
                     t.last.event_id += 1;
                     m.persist_or_warn(&t);
                     t.last.clone()
@@ -1557,16 +1629,17 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
                 let restarted = engine
                     .run_sim(move || {
                         let mut s = st.lock().unwrap_or_else(PoisonError::into_inner);
-                        s.restart().map(|()| s.initial.clone())
+                        s.restart().map(|()| (s.initial.clone(), s.discovered()))
                     })
                     .await;
-                let Ok(Ok(initial)) = restarted else { return };
+                let Ok(Ok((initial, discovered))) = restarted else { return };
                 // The tracker's restart walks the whole snapshot: simulation work, on its pool.
                 let m = mission.clone();
                 let Ok(first) = engine
                     .run_sim(move || {
                         let mut t = m.lock();
                         t.restart(&initial);
+                        t.discover_start(discovered);
                         m.persist_or_warn(&t);
                         t.last.clone()
                     })
@@ -1591,25 +1664,17 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
 /// The `--demo` mission: 10 robots covering the built-in city with the GNN, simulated at `tick_hz` and
 /// started over after each episode, so that a new user sees progress at once.
 pub fn demo_spec(tick_hz: f64) -> Result<MissionSpec, ServiceError> {
-    use crate::core::map::{CITY_PERIMETER, CityOptions, GridOptions, city_grid};
-    use crate::core::sim::{EpisodeOptions, generate_scenario};
+    use super::sites::{city_graph, site_snapshot};
     let internal = |e: crate::core::CoreError| ServiceError::Internal(format!("demo map: {e}"));
-    let grid = city_grid(&CityOptions::default()).map_err(internal)?;
-    let graph = grid
-        .to_graph(&GridOptions { perimeter: Some(CITY_PERIMETER), largest_component: true })
-        .map_err(internal)?
-        .graph;
-    let options = EpisodeOptions { robots: 10, horizon: 200, ..EpisodeOptions::default() };
-    let scenario = generate_scenario(&graph, &options, 1, "demo".into(), "city".into()).map_err(internal)?;
-    let start = Simulator::new(&scenario, Task::Coverage).map_err(internal)?.snapshot();
-    let snapshot = SnapshotInput::from(&start);
+    // The `city` site, so that a mission made from that site starts as the demo does.
+    let snapshot = site_snapshot(&city_graph().map_err(internal)?, "demo").map_err(internal)?;
     Ok(MissionSpec {
         id: Some("demo".into()),
         snapshot,
         task: TaskKind::Coverage,
         controller: ControllerKind::Gnn,
         model: None,
-        simulate: Some(SimulateSpec { tick_hz, horizon: Some(options.horizon) }),
+        simulate: Some(SimulateSpec { tick_hz, horizon: Some(200) }),
         repeat: true,
     })
 }

@@ -17,6 +17,7 @@ pub mod missions;
 pub mod openapi;
 mod postgres;
 pub mod settings;
+pub mod sites;
 mod sqlite;
 pub mod store;
 mod ui;

@@ -276,6 +276,10 @@ settings! {
     /// A model repository served beside the shipped models: `DIR/NAME/` (a `covplan package` directory)
     /// or `DIR/NAME/VERSION/`; read again on SIGHUP or a ReloadModels call.
     model_dir ("model-dir"): Option<PathBuf> = "";
+    /// A directory of maps offered as sites (ListSites) beside the built-in city: each `NAME.yaml` (ROS
+    /// map_server), `NAME.map` (MovingAI, 5 m cells), `NAME.npy` (occupancy grid) or `NAME.jsonl`
+    /// (scenario set: its first scenario's graph) becomes site NAME; other files are skipped.
+    site_dir ("site-dir"): Option<PathBuf> = "";
     /// A file holding the bearer token every request except health must send (`Authorization: Bearer`).
     auth_token_file ("auth-token-file"): Option<PathBuf> = "";
     /// Listen on a non-loopback address even though requests are not authenticated.

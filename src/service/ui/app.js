@@ -18,6 +18,8 @@ const state = {
   pageToken: "",
   nextToken: "",
   missions: [],
+  // The server's named sites (ListSites), fetched once.
+  sites: null,
   models: [],
   selected: null,
   watch: null,
@@ -170,6 +172,7 @@ async function refreshMissions() {
     body.appendChild(tr);
     if (focused === m.id) tr.focus();
   }
+  if (!state.sites) state.sites = (await api("GET", "/v1/sites")).sites || [];
   fillSiteChoices();
   if (!state.selected && state.missions.length) openMission(state.missions[0].id).catch(problem);
 }
@@ -179,14 +182,23 @@ function fillSiteChoices() {
     const select = $(id);
     const keep = select.value;
     select.replaceChildren();
-    for (const m of state.missions) {
-      const o = document.createElement("option");
-      o.value = m.id;
-      o.textContent = m.id;
-      select.appendChild(o);
-    }
+    const group = (label, entries) => {
+      const g = document.createElement("optgroup");
+      g.label = label;
+      for (const [value, text] of entries) g.appendChild(new Option(text, value));
+      select.appendChild(g);
+    };
+    group("Sites", (state.sites || []).map((s) => ["site:" + s.name, `${s.name} (${s.waypoints} waypoints)`]));
+    group("A mission's site", state.missions.map((m) => ["mission:" + m.id, m.id]));
     if (keep) select.value = keep;
   }
+}
+
+// The snapshot a site choice (`site:NAME` or `mission:ID`) names.
+function siteOf(choice) {
+  const [kind, ...rest] = choice.split(":");
+  const name = encodeURIComponent(rest.join(":"));
+  return api("GET", kind === "site" ? "/v1/sites/" + name : "/v1/missions/" + name + "/site");
 }
 
 $("missions-next").addEventListener("click", () => { state.pageToken = state.nextToken; refreshMissions().catch(problem); });
@@ -200,9 +212,13 @@ function problem(err) {
 // A site drawn on a canvas: positions scaled to fit, the static layer (edges, waypoints) drawn once
 // into an offscreen canvas that visits update in place, robots drawn on top each frame.
 class SiteView {
-  constructor(canvas, site) {
+  // `visited`: the waypoint ids visited so far, and `discovered` those known so far (or null when all
+  // are known): sets the caller grows.
+  constructor(canvas, site, visited, discovered) {
     this.canvas = canvas;
     this.site = site;
+    this.visited = visited || new Set();
+    this.discovered = discovered || null;
     this.index = new Map();
     const ws = site.waypoints || [];
     let minX = Infinity, minY = Infinity, maxX = -Infinity, maxY = -Infinity;
@@ -238,10 +254,23 @@ class SiteView {
       if (a && b) { g.moveTo(a[0], a[1]); g.lineTo(b[0], b[1]); }
     }
     g.stroke();
-    const colours = { interest: css.getPropertyValue("--interest"), plain: css.getPropertyValue("--plain") };
+    const colour = (name) => css.getPropertyValue(name);
+    const known = this.discovered;
+    // While discovery runs, the frontier is what is known next to what is not; else the site's flags.
+    const frontier = new Set();
+    if (known) {
+      for (const e of this.site.edges || []) {
+        const [a, b] = [String(e.a), String(e.b)];
+        if (known.has(a) && !known.has(b)) frontier.add(a);
+        if (known.has(b) && !known.has(a)) frontier.add(b);
+      }
+    }
     (this.site.waypoints || []).forEach((w, i) => {
-      this.dot(g, this.xy[i], w.interest ? colours.interest : colours.plain);
-      if (w.frontier) {
+      const id = String(w.id);
+      if (known && !known.has(id)) { this.dot(g, this.xy[i], colour("--undiscovered")); return; }
+      const state = this.visited.has(id) ? "--visited" : w.interest ? "--interest" : "--plain";
+      this.dot(g, this.xy[i], colour(state));
+      if (known ? frontier.has(id) : w.frontier) {
         g.strokeStyle = css.getPropertyValue("--frontier");
         g.beginPath(); g.arc(this.xy[i][0], this.xy[i][1], this.radius + 1.5, 0, 2 * Math.PI); g.stroke();
       }
@@ -296,19 +325,43 @@ async function openMission(id) {
   for (const tr of $("mission-table").tBodies[0].rows) tr.setAttribute("aria-selected", String(tr.dataset.mission === id));
   $("mission-view").hidden = false;
   $("mission-id").textContent = id;
-  live.view = new SiteView($("map"), site);
+  // A simulated exploration mission's events say what the robots discovered: the rest is drawn as
+  // undiscovered. Other missions' sites are known whole.
+  live.discovered = mission.task === "TASK_EXPLORATION" && mission.simulated ? new Set() : null;
+  live.visited = new Set();
+  live.view = new SiteView($("map"), site, live.visited, live.discovered);
   live.site = site;
   live.model = mission.model;
-  live.visited = new Set();
   live.decisions = null;
   live.series = [];
   live.from = new Map(); live.to = new Map();
   $("interest").textContent = String((site.waypoints || []).filter((w) => w.interest).length);
   const controller = new AbortController();
   state.watch = controller;
-  // The whole stored log first (visits before the page opened), then live.
-  events("/v1/missions/" + encodeURIComponent(id) + "/events?afterEventId=0", controller.signal, (_, e) => onStep(e))
-    .catch(() => {});
+  live.first = true;
+  // The watch's first event is the state now, with everything visited and discovered so far; then live.
+  const path = "/v1/missions/" + encodeURIComponent(id) + "/events";
+  events(path, controller.signal, (_, e) => {
+    if (live.first) history(path, int(e.eventId), controller.signal).catch(() => {});
+    onStep(e);
+  }).catch(() => {});
+}
+
+// The chart's past: the episode's coverage from the stored log (a durable store keeps the last
+// thousand events), read up to the state the view opened on and put before the live points.
+async function history(path, upTo, signal) {
+  const stop = new AbortController();
+  signal.addEventListener("abort", () => stop.abort());
+  let past = [];
+  await events(path + "?afterEventId=0", stop.signal, (_, e) => {
+    if (int(e.eventId) >= upTo) { stop.abort(); return; }
+    if (int(e.step) === 0) past = [];
+    past.push([int(e.step), (e.coverage || 0) * 100]);
+  }).catch(() => {});
+  if (signal.aborted || !past.length) return;
+  const from = live.series.length ? live.series[0][0] : Infinity;
+  live.series = past.filter((p) => p[0] < from).concat(live.series);
+  drawChart();
 }
 
 function onStep(e) {
@@ -318,9 +371,20 @@ function onStep(e) {
   live.from = live.to;
   live.to = new Map((e.robots || []).map((r) => [String(r.robot), String(r.waypoint)]));
   if (live.from.size === 0) live.from = live.to;
-  if (int(e.step) === 0) { live.series = []; live.view.drawBase(); }
-  live.view.visit(e.newlyVisited || []);
+  const found = (e.newlyDiscovered || []).map(String);
+  const first = live.first;
+  live.first = false;
+  if (int(e.step) === 0) {
+    // An episode starts (again): nothing visited, only what its start discovers known.
+    live.series = [];
+    live.visited.clear();
+    if (live.discovered) live.discovered.clear();
+  }
+  if (live.discovered) for (const w of found) live.discovered.add(w);
   for (const w of e.newlyVisited || []) live.visited.add(String(w));
+  // A step that discovered waypoints moves the frontier: the whole base again. Else only the visits.
+  if (first || int(e.step) === 0 || (live.discovered && found.length)) live.view.drawBase();
+  else live.view.visit(e.newlyVisited || []);
   live.decisions = null;
   live.series.push([int(e.step), (e.coverage || 0) * 100]);
   if (live.series.length > 5000) live.series.shift();
@@ -427,7 +491,7 @@ $("create-form").addEventListener("submit", async (e) => {
   e.preventDefault();
   const from = $("create-site").value;
   try {
-    const site = await api("GET", "/v1/missions/" + encodeURIComponent(from) + "/site");
+    const site = await siteOf(from);
     const n = Math.max(1, Number($("create-robots").value));
     // The team starts where the site's robots started, then on waypoints spread over the site.
     const ws = site.waypoints || [];
@@ -464,8 +528,7 @@ $("job-form").addEventListener("submit", (e) => {
 });
 
 async function planJob() {
-  const mission = $("job-site").value;
-  const site = await api("GET", "/v1/missions/" + encodeURIComponent(mission) + "/site");
+  const site = await siteOf($("job-site").value);
   const job = await api("POST", "/v1/plan-jobs", {
     snapshot: site,
     horizon: Number($("job-horizon").value),
