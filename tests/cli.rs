@@ -54,6 +54,20 @@ fn arl_map_reproduces_the_papers_graphs() {
     assert_eq!(d2["components"].as_u64(), Some(1));
     let d12 = json_of(&["map", "--source", path_str(&npy), "--perimeter", "12", "--json"]);
     assert_eq!((d12["waypoints"].as_u64(), d12["diameter"].as_u64()), (Some(5659), Some(205)));
+    assert_eq!(d12["diameter_upper"], d12["diameter"], "exact");
+    // Capped at one search past the double sweep, the bounds still hold the exact 205.
+    let capped = json_of(&[
+        "map",
+        "--source",
+        path_str(&npy),
+        "--perimeter",
+        "12",
+        "--json",
+        "--diameter-searches",
+        "5",
+    ]);
+    let (lower, upper) = (capped["diameter"].as_u64().unwrap(), capped["diameter_upper"].as_u64().unwrap());
+    assert!(lower <= 205 && 205 <= upper, "{capped}");
 }
 
 #[test]

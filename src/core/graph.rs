@@ -260,23 +260,168 @@ impl WaypointGraph {
 
     /// The largest finite hop distance between two waypoints of one component (0 for an empty graph).
     pub fn diameter(&self) -> u32 {
-        let mut dist = vec![UNREACHABLE; self.len()];
-        let mut queue = Vec::with_capacity(self.len());
-        (0..self.len() as u32)
-            .map(|s| {
-                dist.fill(UNREACHABLE);
-                self.bfs_fill(s, UNREACHABLE - 1, &mut dist, &mut queue)
-            })
-            .max()
-            .unwrap_or(0)
+        self.diameter_bounds(None, &mut |_| {}).0
     }
 
+    /// [`Self::diameter`], exact, by iFUB in each component (Crescenzi, Grossi, Habib, Lanzi and
+    /// Marino, "On computing the diameter of real-world undirected graphs", 2013): a breadth-first search
+    /// from a central waypoint `u` (the middle of a double sweep's long path), then the eccentricities of
+    /// the waypoints farthest from `u`, a level at a time, until the lower bound they give meets the upper
+    /// bound `2 (i - 1)` that the levels left allow. On maps that takes a few dozen searches where one
+    /// per waypoint took 513 s on nav2's 175 000-waypoint depot. Returns `(lower, upper)` bounds, equal
+    /// unless `max_searches` cut the work short; `progress` hears after each search.
+    pub fn diameter_bounds(
+        &self,
+        max_searches: Option<usize>,
+        progress: &mut dyn FnMut(DiameterProgress),
+    ) -> (u32, u32) {
+        let n = self.len();
+        let (label, count) = self.components();
+        let mut sizes = vec![0usize; count];
+        let mut first = vec![u32::MAX; count];
+        for (v, &l) in label.iter().enumerate() {
+            sizes[l as usize] += 1;
+            if first[l as usize] == u32::MAX {
+                first[l as usize] = v as u32;
+            }
+        }
+        // Largest components first: a small one cannot beat a diameter already found.
+        let mut order: Vec<usize> = (0..count).collect();
+        order.sort_by_key(|&c| std::cmp::Reverse(sizes[c]));
+        let mut search = Search {
+            graph: self,
+            dist: vec![UNREACHABLE; n],
+            queue: Vec::with_capacity(n),
+            done: 0,
+            max: max_searches.unwrap_or(usize::MAX),
+        };
+        let (mut lower, mut upper) = (0u32, 0u32);
+        for c in order {
+            let most = (sizes[c] as u32).saturating_sub(1);
+            if most <= lower {
+                break;
+            }
+            if search.done >= search.max {
+                // Not searched: at most its size.
+                upper = upper.max(most);
+                continue;
+            }
+            let (l, u) = search.component_diameter(first[c], lower, progress);
+            lower = lower.max(l);
+            upper = upper.max(u);
+        }
+        (lower, upper.max(lower))
+    }
     /// Axis-aligned bounding box `([min_x, min_y], [max_x, max_y])`, or `None` when empty.
     pub fn bounding_box(&self) -> Option<([f64; 2], [f64; 2])> {
         let first = *self.positions.first()?;
         Some(self.positions.iter().fold((first, first), |(lo, hi), p| {
             ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])])
         }))
+    }
+}
+
+/// Where an exact diameter computation stands ([`WaypointGraph::diameter_with_progress`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DiameterProgress {
+    /// Breadth-first searches so far.
+    pub searches: usize,
+    /// The diameter is at least this, and (in the component being searched) at most `upper`.
+    pub lower: u32,
+    pub upper: u32,
+}
+
+/// Breadth-first searches sharing one distance table, which each search resets where it went.
+struct Search<'g> {
+    graph: &'g WaypointGraph,
+    dist: Vec<u32>,
+    queue: Vec<u32>,
+    done: usize,
+    /// Searches allowed in all.
+    max: usize,
+}
+
+impl Search<'_> {
+    /// Runs a search from `s`; afterwards `queue` holds what it reached, by distance, and `dist` their
+    /// distances until [`Search::clear`]. Returns the eccentricity of `s`.
+    fn run(&mut self, s: u32) -> u32 {
+        self.done += 1;
+        self.graph.bfs_fill(s, UNREACHABLE - 1, &mut self.dist, &mut self.queue)
+    }
+
+    fn clear(&mut self) {
+        for &v in &self.queue {
+            self.dist[v as usize] = UNREACHABLE;
+        }
+    }
+
+    fn eccentricity(&mut self, s: u32) -> u32 {
+        let e = self.run(s);
+        self.clear();
+        e
+    }
+
+    /// Bounds on the diameter of `s`'s component (iFUB; equal unless the searches ran out), reporting
+    /// `known` (a diameter found elsewhere) as the lower bound while it is larger.
+    fn component_diameter(
+        &mut self,
+        s: u32,
+        known: u32,
+        progress: &mut dyn FnMut(DiameterProgress),
+    ) -> (u32, u32) {
+        // Double sweep: the farthest waypoint `a` from `s`, then the farthest `b` from `a`.
+        self.run(s);
+        let a = *self.queue.last().unwrap_or(&s);
+        self.clear();
+        let lower = self.run(a);
+        let b = *self.queue.last().unwrap_or(&a);
+        let from_a: Vec<(u32, u32)> = self.queue.iter().map(|&v| (v, self.dist[v as usize])).collect();
+        self.clear();
+        // The middle of that long path: `d(a, x) = lower / 2` and `d(x, b) = lower - lower / 2`.
+        self.run(b);
+        let half = lower / 2;
+        let u = from_a
+            .iter()
+            .find(|&&(v, da)| da == half && self.dist[v as usize] == lower - half)
+            .map_or(a, |&(v, _)| v);
+        self.clear();
+        drop(from_a);
+        let ecc_u = self.run(u);
+        let levels: Vec<(u32, u32)> = self.queue.iter().map(|&v| (v, self.dist[v as usize])).collect();
+        self.clear();
+        let (mut lower, mut upper) = (lower.max(ecc_u), 2 * ecc_u);
+        let report = |progress: &mut dyn FnMut(DiameterProgress), done, lower: u32, upper| {
+            progress(DiameterProgress { searches: done, lower: lower.max(known), upper });
+        };
+        report(progress, self.done, lower, upper);
+        // `levels` is in breadth-first order: each fringe is a contiguous run from the end.
+        let mut end = levels.len();
+        let mut i = ecc_u;
+        while upper > lower && i > 0 {
+            let start = levels[..end].iter().rposition(|&(_, d)| d < i).map_or(0, |p| p + 1);
+            for &(x, _) in &levels[start..end] {
+                if self.done >= self.max {
+                    return (lower, upper);
+                }
+                lower = lower.max(self.eccentricity(x));
+                // A pair with a waypoint of this level not searched yet is at most `2 i` apart.
+                if lower >= 2 * i {
+                    report(progress, self.done, lower, lower);
+                    return (lower, lower);
+                }
+            }
+            // Every pair left is within the levels below: at most `2 (i - 1)` apart.
+            let bound = 2 * (i - 1);
+            if lower > bound {
+                report(progress, self.done, lower, lower);
+                return (lower, lower);
+            }
+            upper = bound;
+            report(progress, self.done, lower, upper);
+            end = start;
+            i -= 1;
+        }
+        (lower, lower)
     }
 }
 
@@ -427,6 +572,64 @@ mod tests {
         assert_eq!(sub.neighbours(1), &[0, 2]);
         assert_eq!(two.all_pairs_hops().get(0, 2), UNREACHABLE_U16);
         assert_eq!(two.diameter(), 2);
+    }
+
+    /// The diameter by one search per waypoint: what iFUB must agree with.
+    fn brute_diameter(g: &WaypointGraph) -> u32 {
+        (0..g.len() as u32)
+            .map(|s| g.hop_distances(s, None).into_iter().filter(|&d| d != UNREACHABLE).max().unwrap_or(0))
+            .max()
+            .unwrap_or(0)
+    }
+
+    #[test]
+    fn ifub_diameter_is_exact_on_random_graphs() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for case in 0..2000 {
+            let n = rng.random_range(1..90u32);
+            let mut edges = Vec::new();
+            match case % 4 {
+                // Sparse random graphs, often in several components.
+                0 => {
+                    for _ in 0..rng.random_range(0..2 * n) {
+                        let (a, b) = (rng.random_range(0..n), rng.random_range(0..n));
+                        if a != b {
+                            edges.push((a, b));
+                        }
+                    }
+                }
+                // Random trees: long paths, where a central start matters most.
+                1 => edges.extend((1..n).map(|v| (rng.random_range(0..v), v))),
+                // Grids with holes, as maps are.
+                _ => {
+                    let w = rng.random_range(1..8u32);
+                    let free: Vec<bool> = (0..n).map(|_| rng.random_bool(0.8)).collect();
+                    for v in 0..n {
+                        for u in [v + 1, v + w] {
+                            let beside = u != v + 1 || (v + 1) % w != 0;
+                            if u < n && beside && free[v as usize] && free[u as usize] {
+                                edges.push((v, u));
+                            }
+                        }
+                    }
+                }
+            }
+            let g = WaypointGraph::new(vec![[0.0, 0.0]; n as usize], &edges).unwrap();
+            let exact = brute_diameter(&g);
+            let mut last = None;
+            let (lower, upper) = g.diameter_bounds(None, &mut |p| {
+                assert!(p.lower <= exact, "{p:?}");
+                last = Some(p);
+            });
+            assert_eq!((lower, upper), (exact, exact), "case {case}: n {n}, edges {edges:?}");
+            if let Some(p) = last {
+                assert!(p.searches >= 1, "{p:?}");
+            }
+            // Cut short, the bounds still hold.
+            let (lower, upper) = g.diameter_bounds(Some(3), &mut |_| {});
+            assert!(lower <= exact && exact <= upper, "case {case}: {lower} {exact} {upper}");
+        }
     }
 
     #[test]

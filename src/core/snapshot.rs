@@ -108,7 +108,17 @@ impl Snapshot {
             }
         }
         let ids: Vec<WaypointId> = order.iter().map(|&i| waypoints[i].id).collect();
-        let lookup = |id: WaypointId| ids.binary_search(&id).ok().map(|v| v as u32);
+        // Ids numbered without gaps (as most fleets number them) index directly; others by search, which
+        // cost a fifth of a large snapshot's decode-to-decision time.
+        let first = ids[0];
+        let contiguous = ids[ids.len() - 1] - first == (ids.len() - 1) as WaypointId;
+        let lookup = |id: WaypointId| {
+            if contiguous {
+                id.checked_sub(first).filter(|&v| v < ids.len() as WaypointId).map(|v| v as u32)
+            } else {
+                ids.binary_search(&id).ok().map(|v| v as u32)
+            }
+        };
         let mut dense_edges = Vec::with_capacity(edges.len());
         for (i, &(a, b)) in edges.iter().enumerate() {
             let (Some(da), Some(db)) = (lookup(a), lookup(b)) else {
@@ -322,5 +332,28 @@ mod tests {
         );
         let dup = [RobotState { id: 1, waypoint: 10 }, RobotState { id: 1, waypoint: 20 }];
         assert!(e(&[wp(10, 0.0), wp(20, 5.0)], &[], &dup).contains("robots[1].id"));
+    }
+
+    #[test]
+    fn ids_without_gaps_index_directly_and_the_same_as_with_gaps() {
+        // 5..9 (contiguous, looked up by offset) and 5, 7, ..., 13 (searched): the same graph.
+        let build = |step: u64| {
+            let w: Vec<WaypointState> = (0..5).rev().map(|i| wp(5 + step * i, i as f64)).collect();
+            let edges: Vec<(u64, u64)> = (0..4).map(|i| (5 + step * i, 5 + step * (i + 1))).collect();
+            Snapshot::new(&w, &edges, &[RobotState { id: 1, waypoint: 5 + step * 2 }]).unwrap()
+        };
+        let (dense, sparse) = (build(1), build(2));
+        assert_eq!(dense.ids(), &[5, 6, 7, 8, 9]);
+        assert_eq!(dense.robot_waypoints(), sparse.robot_waypoints());
+        for v in 0..5 {
+            assert_eq!(dense.graph().neighbours(v), sparse.graph().neighbours(v));
+        }
+        // Outside the contiguous range, below and above, is not in the snapshot.
+        let w: Vec<WaypointState> = (5..10).map(|i| wp(i, i as f64)).collect();
+        let r = [RobotState { id: 1, waypoint: 5 }];
+        for missing in [4, 10] {
+            let err = Snapshot::new(&w, &[(5, missing)], &r).unwrap_err().to_string();
+            assert!(err.contains(&format!("edges[0]: waypoint {missing} is not")), "{err}");
+        }
     }
 }

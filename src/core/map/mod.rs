@@ -23,8 +23,10 @@ pub struct MapStats {
     pub waypoints: usize,
     /// Number of undirected edges.
     pub edges: usize,
-    /// Largest finite hop distance.
+    /// Largest finite hop distance (exact, unless the search was capped: then a lower bound).
     pub diameter: u32,
+    /// An upper bound on the diameter: equal to it when it is exact.
+    pub diameter_upper: u32,
     /// Number of connected components.
     pub components: usize,
     /// Waypoints in the largest component.
@@ -38,8 +40,18 @@ pub struct MapStats {
 }
 
 impl MapStats {
-    /// Computes the figures (the diameter costs one breadth-first search per waypoint).
+    /// Computes the figures, the diameter exact.
     pub fn of(graph: &WaypointGraph) -> Self {
+        Self::with_progress(graph, None, &mut |_| {})
+    }
+
+    /// [`MapStats::of`], with the diameter's breadth-first searches capped at `max_searches` (then
+    /// `diameter` and `diameter_upper` bound it) and reported to `progress`.
+    pub fn with_progress(
+        graph: &WaypointGraph,
+        max_searches: Option<usize>,
+        progress: &mut dyn FnMut(crate::core::graph::DiameterProgress),
+    ) -> Self {
         let (labels, components) = graph.components();
         let mut sizes = vec![0usize; components];
         for l in labels {
@@ -51,10 +63,12 @@ impl MapStats {
             degree_histogram[graph.degree(v)] += 1;
         }
         let (lo, hi) = graph.bounding_box().unwrap_or(([0.0; 2], [0.0; 2]));
+        let (diameter, diameter_upper) = graph.diameter_bounds(max_searches, progress);
         Self {
             waypoints: graph.len(),
             edges: graph.num_edges(),
-            diameter: graph.diameter(),
+            diameter,
+            diameter_upper,
             components,
             largest_component: sizes.into_iter().max().unwrap_or(0),
             degree_histogram,
