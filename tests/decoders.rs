@@ -26,7 +26,7 @@ fn seeds(decoder: &str) -> Vec<Vec<u8>> {
             .map(|id| pb::Waypoint { id, x: id as f64, y: 0.0, interest: id == 3, frontier: false })
             .collect(),
         edges: vec![pb::Edge { a: 1, b: 2 }, pb::Edge { a: 2, b: 3 }],
-        robots: vec![pb::Robot { id: 7, waypoint: 1 }],
+        robots: vec![pb::Robot { id: 7, waypoint: 1, committed_to: None }],
     };
     let model = |name: &str| {
         let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models").join(name);
@@ -65,7 +65,7 @@ fn seeds(decoder: &str) -> Vec<Vec<u8>> {
             vec![body(&small), body(&snapshot)]
         }
         "snapshot_protobuf" => {
-            let req = |s: &pb::Snapshot| pb::NextActionsRequest { snapshot: Some(s.clone()), model: Some("coverage-nl19".into()), mission_id: None }.encode_to_vec();
+            let req = |s: &pb::Snapshot| pb::NextActionsRequest { snapshot: Some(s.clone()), model: Some("coverage-nl19".into()), mission_id: None, decide_for: Vec::new() }.encode_to_vec();
             vec![req(&small), req(&snapshot)]
         }
         "config_yaml" => vec![b"addr: 127.0.0.1:8080\nworkers: 2\nmax_plan_memory: 4GiB\nmax_robots: 50\ndemo: true\nlog_format: json\n".to_vec()],

@@ -28,7 +28,7 @@ fn line_snapshot(n: u64, interest: &[u64], robots: &[u64]) -> Snapshot {
         .collect();
     let edges: Vec<(u64, u64)> = (1..n).map(|i| (i - 1, i)).collect();
     let robots: Vec<RobotState> =
-        robots.iter().enumerate().map(|(i, &w)| RobotState { id: i as u64, waypoint: w }).collect();
+        robots.iter().enumerate().map(|(i, &w)| RobotState::at(i as u64, w)).collect();
     Snapshot::new(&wps, &edges, &robots).unwrap()
 }
 

@@ -293,7 +293,10 @@ fn small_site() -> pb::Snapshot {
             .map(|id| pb::Waypoint { id, x: id as f64, y: 0.0, interest: true, frontier: false })
             .collect(),
         edges: vec![pb::Edge { a: 1, b: 2 }, pb::Edge { a: 2, b: 3 }, pb::Edge { a: 3, b: 4 }],
-        robots: vec![pb::Robot { id: 10, waypoint: 1 }, pb::Robot { id: 11, waypoint: 2 }],
+        robots: vec![
+            pb::Robot { id: 10, waypoint: 1, committed_to: None },
+            pb::Robot { id: 11, waypoint: 2, committed_to: None },
+        ],
     }
 }
 

@@ -151,7 +151,7 @@ fn tiny_snapshot(interest: &[u64], robots: &[(u64, u64)], edges: &[(u64, u64)]) 
             frontier: false,
         })
         .collect();
-    let robots: Vec<RobotState> = robots.iter().map(|&(id, waypoint)| RobotState { id, waypoint }).collect();
+    let robots: Vec<RobotState> = robots.iter().map(|&(id, waypoint)| RobotState::at(id, waypoint)).collect();
     Snapshot::new(&waypoints, edges, &robots).unwrap()
 }
 
@@ -187,7 +187,7 @@ fn bad_and_degenerate_input() {
 
     // Robots on unknown or shared waypoints and empty teams are rejected when the snapshot is built.
     let wps = [WaypointState { id: 0, position: [0.0, 0.0], interest: true, frontier: false }];
-    assert!(Snapshot::new(&wps, &[], &[RobotState { id: 0, waypoint: 7 }]).is_err());
+    assert!(Snapshot::new(&wps, &[], &[RobotState::at(0, 7)]).is_err());
     assert!(Snapshot::new(&wps, &[], &[]).is_err());
 
     // The plan checker rejects broken walks.

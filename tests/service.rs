@@ -612,6 +612,154 @@ async fn the_demo_mission_streams_progress_on_the_built_in_map() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn asynchronous_next_actions_decide_for_the_robots_that_arrived() {
+    let server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", server.addr);
+    let mut snapshot = pb_snapshot(&sub_map(0));
+    let held: std::collections::HashSet<u64> = snapshot.robots.iter().map(|r| r.waypoint).collect();
+    let neighbours = |w: u64| -> Vec<u64> {
+        snapshot
+            .edges
+            .iter()
+            .filter_map(|e| {
+                if e.a == w {
+                    Some(e.b)
+                } else if e.b == w {
+                    Some(e.a)
+                } else {
+                    None
+                }
+            })
+            .collect()
+    };
+    // Robot 0 is on its way to a free neighbour.
+    let (left, to) = (
+        snapshot.robots[0].waypoint,
+        *neighbours(snapshot.robots[0].waypoint).iter().find(|w| !held.contains(w)).unwrap(),
+    );
+    let far = snapshot
+        .waypoints
+        .iter()
+        .map(|w| w.id)
+        .find(|w| !neighbours(left).contains(w) && *w != left)
+        .unwrap();
+    snapshot.robots[0].committed_to = Some(to);
+    let ids: Vec<u64> = snapshot.robots.iter().map(|r| r.id).collect();
+
+    // Asked for two of the standing robots: their answers only, avoiding the committed waypoint and the
+    // waypoint of the standing robot not asked.
+    let asked = pb::NextActionsRequest { decide_for: vec![ids[2], ids[1]], ..request(&snapshot) };
+    let answer = client.next_actions(asked.clone()).await.unwrap().into_inner();
+    let robots: Vec<u64> = answer.actions.iter().map(|a| a.robot).collect();
+    assert_eq!(robots, [ids[1], ids[2]]);
+    let mut ends = std::collections::HashSet::from([to, snapshot.robots[3].waypoint]);
+    for a in &answer.actions {
+        assert!(ends.insert(a.next_waypoint), "{a:?} ends where another robot is or goes");
+    }
+    // The same over REST, with the JSON names.
+    let mut body = json!({ "snapshot": json_snapshot(&snapshot), "decideFor": [ids[2].to_string(), ids[1]] });
+    body["snapshot"]["robots"][0]["committedTo"] = json!(to);
+    let rest: Value =
+        http.post(format!("{base}/v1/next-actions")).json(&body).send().await.unwrap().json().await.unwrap();
+    let rest_targets: Vec<u64> =
+        rest["actions"].as_array().unwrap().iter().map(|a| common::rest::int(&a["nextWaypoint"])).collect();
+    assert_eq!(rest_targets, answer.actions.iter().map(|a| a.next_waypoint).collect::<Vec<_>>());
+    // Naming nobody decides for every robot that stands.
+    let all = client.next_actions(request(&snapshot)).await.unwrap().into_inner();
+    assert_eq!(all.actions.iter().map(|a| a.robot).collect::<Vec<_>>(), ids[1..]);
+    assert!(all.actions.iter().all(|a| a.next_waypoint != to));
+
+    // What is refused, naming the field.
+    let refused = |req: pb::NextActionsRequest| {
+        let mut client = client.clone();
+        async move { client.next_actions(req).await.unwrap_err() }
+    };
+    for (req, field, words) in [
+        (
+            pb::NextActionsRequest { decide_for: vec![ids[0]], ..request(&snapshot) },
+            "decide_for[0]",
+            "in transit",
+        ),
+        (
+            pb::NextActionsRequest { decide_for: vec![ids[1], 999_999], ..request(&snapshot) },
+            "decide_for[1]",
+            "no robot",
+        ),
+        (
+            pb::NextActionsRequest { decide_for: vec![ids[1], ids[1]], ..request(&snapshot) },
+            "decide_for[1]",
+            "twice",
+        ),
+    ] {
+        let status = refused(req).await;
+        assert_eq!(status.code(), Code::InvalidArgument, "{field}");
+        assert!(status.message().contains(field) && status.message().contains(words), "{}", status.message());
+    }
+    for (committed, words) in [(far, "not a neighbour"), (snapshot.robots[1].waypoint, "already holds robot")]
+    {
+        let mut bad = snapshot.clone();
+        bad.robots[0].committed_to = Some(committed);
+        if words == "already holds robot" {
+            // Robot 1 must stand next to robot 0's waypoint for that: put it there.
+            bad.robots[1].waypoint = to;
+            bad.robots[0].committed_to = Some(to);
+        }
+        let status = refused(request(&bad)).await;
+        assert_eq!(status.code(), Code::InvalidArgument);
+        assert!(
+            status.message().contains("snapshot.robots[0].committed_to") && status.message().contains(words),
+            "{}",
+            status.message()
+        );
+    }
+
+    // A driven mission counts a waypoint visited when a robot arrives there, not when it sets off.
+    let mut start = snapshot.clone();
+    start.robots[0].committed_to = None;
+    for w in &mut start.waypoints {
+        w.interest = w.id == to;
+    }
+    client
+        .create_mission(pb::CreateMissionRequest {
+            id: Some("fleet".into()),
+            snapshot: Some(start.clone()),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    let mut on_the_way = start.clone();
+    on_the_way.robots[0].committed_to = Some(to);
+    let step = |s: &pb::Snapshot| pb::NextActionsRequest {
+        mission_id: Some("fleet".into()),
+        decide_for: vec![ids[1]],
+        ..request(s)
+    };
+    client.next_actions(step(&on_the_way)).await.unwrap();
+    let mission =
+        client.get_mission(pb::GetMissionRequest { id: "fleet".into() }).await.unwrap().into_inner();
+    assert_eq!(mission.state.as_ref().unwrap().visited, 0, "visited before arriving");
+    let mut arrived = start.clone();
+    arrived.robots[0].waypoint = to;
+    client.next_actions(step(&arrived)).await.unwrap();
+    let mission =
+        client.get_mission(pb::GetMissionRequest { id: "fleet".into() }).await.unwrap().into_inner();
+    assert_eq!(mission.state.unwrap().visited, 1, "arrived");
+    // A simulated mission moves in steps from waypoints: robots in transit are refused there.
+    let status = client
+        .create_mission(pb::CreateMissionRequest {
+            snapshot: Some(on_the_way),
+            simulate: Some(pb::Simulate { tick_hz: 10.0, horizon: Some(5) }),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().contains("committed_to"), "{}", status.message());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sites_are_offered_and_a_simulated_exploration_streams_what_it_discovers() {
     let server = start(Limits::default()).await;
     let mut client = grpc(server.addr).await;
@@ -901,7 +1049,11 @@ fn corrupt(good: &pb::Snapshot, rng: &mut impl rand::Rng) -> pb::Snapshot {
         5 => s.waypoints.clear(),
         6 => {
             let r = s.robots[0];
-            s.robots.push(pb::Robot { id: r.id, waypoint: s.waypoints[rng.random_range(0..n)].id });
+            s.robots.push(pb::Robot {
+                id: r.id,
+                waypoint: s.waypoints[rng.random_range(0..n)].id,
+                committed_to: None,
+            });
         }
         7 => {
             let w = s.robots[0].waypoint;

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use covplan::control::{Controller, Greedy, RandomController};
 use covplan::core::graph::{UNREACHABLE, WaypointGraph, distance};
 use covplan::core::sim::{EpisodeOptions, Simulator, Task, generate_scenario, resolve_moves};
-use covplan::core::{Scenario, Snapshot};
+use covplan::core::{RobotState, Scenario, Snapshot, WaypointState};
 use covplan::eval::{check_episode, run_episode};
 use proptest::prelude::*;
 
@@ -196,4 +196,95 @@ fn shared_graphs_are_not_copied_per_snapshot() {
     let scenario = Scenario::new("s".into(), "t".into(), graph.clone(), vec![0], vec![1], 1).unwrap();
     let mut sim = Simulator::new(&scenario, Task::Coverage).unwrap();
     assert!(Arc::ptr_eq(sim.snapshot().graph_arc(), &graph));
+}
+
+/// A fleet in mid-move on a random graph: robots on distinct waypoints, some of them in transit along an
+/// edge to a neighbour nobody else holds, and a random subset of the standing ones asking for a
+/// decision (as robots that just arrived do).
+fn arb_fleet() -> impl Strategy<Value = (Snapshot, Vec<bool>)> {
+    (arb_graph(), 1usize..10, any::<u64>()).prop_filter_map(
+        "graph too small for the team",
+        |(graph, team, seed)| {
+            let mut state = seed | 1;
+            let mut next = move || {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                state
+            };
+            let n = graph.len() as u64;
+            // Where each robot stands, or will arrive: distinct.
+            let mut held = HashSet::new();
+            let mut robots = Vec::new();
+            for id in 0..team as u64 {
+                let Some(w) = (0..20).map(|_| next() % n).find(|w| !held.contains(w)) else { continue };
+                let free: Vec<u32> = graph
+                    .neighbours(w as u32)
+                    .iter()
+                    .copied()
+                    .filter(|&v| !held.contains(&u64::from(v)))
+                    .collect();
+                if !free.is_empty() && next() % 2 == 0 {
+                    let to = u64::from(free[(next() % free.len() as u64) as usize]);
+                    held.insert(to);
+                    robots.push(RobotState { id, waypoint: w, committed_to: Some(to) });
+                } else {
+                    held.insert(w);
+                    robots.push(RobotState::at(id, w));
+                }
+            }
+            // A robot that stands on the waypoint another one left is fine; one that stands where another
+            // arrives is not, and was never drawn.
+            let waypoints: Vec<WaypointState> = (0..graph.len() as u32)
+                .map(|v| WaypointState {
+                    id: u64::from(v),
+                    position: graph.position(v),
+                    interest: next() % 2 == 0,
+                    frontier: false,
+                })
+                .collect();
+            let edges: Vec<(u64, u64)> = graph.edges().map(|(a, b)| (u64::from(a), u64::from(b))).collect();
+            let snapshot = Snapshot::new(&waypoints, &edges, &robots).ok()?;
+            let deciding = robots.iter().map(|r| r.committed_to.is_none() && next() % 3 != 0).collect();
+            Some((snapshot, deciding))
+        },
+    )
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
+
+    /// Asynchronous decisions with every shipped model: robots not asked keep their waypoint (in transit,
+    /// the one they are committed to), and the robots asked move to a neighbour or stay, never onto a
+    /// waypoint another robot holds or is given, never swapping.
+    #[test]
+    fn asynchronous_decisions_never_conflict_with_committed_robots((snapshot, deciding) in arb_fleet()) {
+        let at = snapshot.robot_waypoints();
+        for model in covplan::gnn::SHIPPED_MODELS {
+            let kernel = model.kernel().unwrap();
+            let decision = covplan::gnn::decide_for(&kernel, &snapshot, &deciding, &mut Default::default());
+            let targets = &decision.targets;
+            let mut given = HashSet::new();
+            for r in 0..at.len() {
+                if !deciding[r] {
+                    prop_assert_eq!(targets[r], at[r], "robot {} was not asked", r);
+                    prop_assert!(!decision.held_back[r]);
+                } else {
+                    prop_assert!(targets[r] == at[r] || snapshot.graph().has_edge(at[r], targets[r]));
+                }
+                prop_assert!(given.insert(targets[r]), "two robots end on waypoint {}", targets[r]);
+            }
+            for i in 0..at.len() {
+                for j in 0..at.len() {
+                    prop_assert!(i == j || !(targets[i] == at[j] && targets[j] == at[i] && at[i] != at[j]), "robots {} and {} swap", i, j);
+                }
+            }
+            // A robot in transit is never met head-on: nobody moves from its target to the waypoint it left.
+            for t in 0..at.len() {
+                if let Some(left) = snapshot.robot_left(t) {
+                    prop_assert!((0..at.len()).all(|r| !(at[r] == at[t] && targets[r] == left) || r == t));
+                }
+            }
+        }
+    }
 }

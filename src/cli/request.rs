@@ -37,6 +37,7 @@ pub(crate) fn run(cmd: RequestCmd) -> anyhow::Result<()> {
         snapshot: Some(pb::Snapshot::from(&snapshot)),
         model: None,
         mission_id: cmd.mission_id,
+        decide_for: Vec::new(),
     };
     println!("{}", serde_json::to_string(&request)?);
     Ok(())

@@ -161,7 +161,7 @@ mod tests {
             }
         }
         let robots: Vec<RobotState> =
-            robots.iter().enumerate().map(|(i, &w)| RobotState { id: i as u64, waypoint: w }).collect();
+            robots.iter().enumerate().map(|(i, &w)| RobotState::at(i as u64, w)).collect();
         Snapshot::new(&wps, &edges, &robots).unwrap()
     }
 

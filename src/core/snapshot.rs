@@ -2,6 +2,10 @@
 //!
 //! A snapshot is validated when it is built, so holding one means its ids are unique, its edges join
 //! known waypoints, its positions are finite and no two robots share a waypoint.
+//!
+//! A robot in transit (a fleet's robots do not move in lock-step) left one waypoint for a neighbour it is
+//! committed to. Controllers see it where it will arrive, on the waypoint it is committed to, which it
+//! holds as a robot standing there would: nobody else may move there. The waypoint it left is free.
 
 use std::sync::Arc;
 
@@ -32,8 +36,17 @@ pub struct WaypointState {
 pub struct RobotState {
     /// Identifier, unique in the snapshot.
     pub id: RobotId,
-    /// The waypoint it is on.
+    /// The waypoint it is on, or in transit the one it left.
     pub waypoint: WaypointId,
+    /// In transit: the neighbour of `waypoint` it is committed to.
+    pub committed_to: Option<WaypointId>,
+}
+
+impl RobotState {
+    /// A robot standing on `waypoint`.
+    pub fn at(id: RobotId, waypoint: WaypointId) -> Self {
+        Self { id, waypoint, committed_to: None }
+    }
 }
 
 /// A validated mission graph snapshot. Waypoints are held in ascending id order, so dense index order is
@@ -45,7 +58,10 @@ pub struct Snapshot {
     interest: Vec<bool>,
     frontier: Vec<bool>,
     robot_ids: Vec<RobotId>,
+    /// Where each robot stands, or in transit the waypoint it is committed to.
     robot_at: Vec<u32>,
+    /// In transit: the waypoint each robot left (empty when no robot is in transit).
+    robot_left: Vec<Option<u32>>,
 }
 
 impl Snapshot {
@@ -74,8 +90,7 @@ impl Snapshot {
         }
         let n = side * side;
         let robots = robots.clamp(1, n.max(1));
-        let robots: Vec<RobotState> =
-            (0..robots).map(|r| RobotState { id: r + 1, waypoint: r * n / robots }).collect();
+        let robots: Vec<RobotState> = (0..robots).map(|r| RobotState::at(r + 1, r * n / robots)).collect();
         Self::new(&waypoints, &edges, &robots)
     }
 
@@ -139,17 +154,53 @@ impl Snapshot {
         let frontier = order.iter().map(|&i| waypoints[i].frontier).collect();
         let mut robot_ids = Vec::with_capacity(robots.len());
         let mut robot_at = Vec::with_capacity(robots.len());
+        let mut robot_left = Vec::new();
         for (i, r) in robots.iter().enumerate() {
-            let Some(at) = lookup(r.waypoint) else {
+            let Some(from) = lookup(r.waypoint) else {
                 return Err(CoreError::invalid(
                     format!("robots[{i}].waypoint"),
                     format!("waypoint {} is not in the snapshot", r.waypoint),
                 ));
             };
+            let at = match r.committed_to {
+                None => from,
+                Some(to) => {
+                    let to_index = lookup(to).filter(|&t| graph.has_edge(from, t)).ok_or_else(|| {
+                        CoreError::invalid(
+                            format!("robots[{i}].committed_to"),
+                            format!("waypoint {to} is not a neighbour of waypoint {}", r.waypoint),
+                        )
+                    })?;
+                    if robot_left.is_empty() {
+                        robot_left = vec![None; robots.len()];
+                    }
+                    robot_left[i] = Some(from);
+                    to_index
+                }
+            };
             robot_ids.push(r.id);
             robot_at.push(at);
         }
-        Self::from_parts(ids, Arc::new(graph), interest, frontier, robot_ids, robot_at)
+        if !robot_left.is_empty() {
+            // A robot in transit that would arrive where another robot is (or arrives) is the one named.
+            let mut holder: std::collections::HashMap<u32, usize> =
+                (0..robots.len()).filter(|&i| robot_left[i].is_none()).map(|i| (robot_at[i], i)).collect();
+            for i in (0..robots.len()).filter(|&i| robot_left[i].is_some()) {
+                if let Some(&j) = holder.get(&robot_at[i]) {
+                    return Err(CoreError::invalid(
+                        format!("robots[{i}].committed_to"),
+                        format!(
+                            "waypoint {} already holds robot {}",
+                            ids[robot_at[i] as usize], robot_ids[j]
+                        ),
+                    ));
+                }
+                holder.insert(robot_at[i], i);
+            }
+        }
+        let mut snapshot = Self::from_parts(ids, Arc::new(graph), interest, frontier, robot_ids, robot_at)?;
+        snapshot.robot_left = robot_left;
+        Ok(snapshot)
     }
 
     /// Builds a snapshot from dense parts (the simulator's fast path). `ids` must be strictly increasing.
@@ -205,7 +256,7 @@ impl Snapshot {
             }
             holder[at as usize] = i;
         }
-        Ok(Self { ids, graph, interest, frontier, robot_ids, robot_at })
+        Ok(Self { ids, graph, interest, frontier, robot_ids, robot_at, robot_left: Vec::new() })
     }
 
     /// The graph over dense waypoint indices.
@@ -273,9 +324,25 @@ impl Snapshot {
         &self.robot_ids
     }
 
-    /// Dense waypoint of every robot, in snapshot order.
+    /// Dense waypoint of every robot, in snapshot order: where it stands, or in transit the waypoint it is
+    /// committed to.
     pub fn robot_waypoints(&self) -> &[u32] {
         &self.robot_at
+    }
+
+    /// In transit, the dense waypoint robot `robot` left; `None` when it stands on its waypoint.
+    pub fn robot_left(&self, robot: usize) -> Option<u32> {
+        self.robot_left.get(robot).copied().flatten()
+    }
+
+    /// The dense waypoint robot `robot` last stood on: its own, or in transit the one it left.
+    pub fn robot_standing(&self, robot: usize) -> u32 {
+        self.robot_left(robot).unwrap_or(self.robot_at[robot])
+    }
+
+    /// Whether any robot is in transit.
+    pub fn has_transit(&self) -> bool {
+        self.robot_left.iter().any(Option::is_some)
     }
 
     /// The waypoints as client-facing records, ascending by id.
@@ -308,7 +375,7 @@ mod tests {
         let s = Snapshot::new(
             &[wp(30, 10.0), wp(10, 0.0), wp(20, 5.0)],
             &[(10, 20), (30, 20)],
-            &[RobotState { id: 7, waypoint: 20 }],
+            &[RobotState::at(7, 20)],
         )
         .unwrap();
         assert_eq!(s.ids(), &[10, 20, 30]);
@@ -319,19 +386,44 @@ mod tests {
         let e = |w: &[WaypointState], ed: &[(u64, u64)], r: &[RobotState]| {
             Snapshot::new(w, ed, r).unwrap_err().to_string()
         };
-        let r = [RobotState { id: 1, waypoint: 10 }];
+        let r = [RobotState::at(1, 10)];
         assert!(e(&[], &[], &r).contains("waypoints"));
         assert!(e(&[wp(10, 0.0), wp(10, 1.0)], &[], &r).contains("waypoints[1].id"));
         assert!(e(&[wp(10, f64::NAN)], &[], &r).contains("waypoints[0].position"));
         assert!(e(&[wp(10, 0.0)], &[(10, 11)], &r).contains("edges[0]: waypoint 11"));
-        assert!(e(&[wp(10, 0.0)], &[], &[RobotState { id: 1, waypoint: 99 }]).contains("robots[0].waypoint"));
+        assert!(e(&[wp(10, 0.0)], &[], &[RobotState::at(1, 99)]).contains("robots[0].waypoint"));
         assert!(e(&[wp(10, 0.0)], &[], &[]).contains("robots"));
-        let two = [RobotState { id: 1, waypoint: 10 }, RobotState { id: 2, waypoint: 10 }];
+        let two = [RobotState::at(1, 10), RobotState::at(2, 10)];
         assert!(
             e(&[wp(10, 0.0)], &[], &two).contains("robots[1].waypoint: waypoint 10 already holds robot 1")
         );
-        let dup = [RobotState { id: 1, waypoint: 10 }, RobotState { id: 1, waypoint: 20 }];
+        let dup = [RobotState::at(1, 10), RobotState::at(1, 20)];
         assert!(e(&[wp(10, 0.0), wp(20, 5.0)], &[], &dup).contains("robots[1].id"));
+    }
+
+    #[test]
+    fn robots_in_transit_hold_the_waypoint_they_are_committed_to() {
+        let w = [wp(10, 0.0), wp(20, 5.0), wp(30, 10.0)];
+        let edges = [(10, 20), (20, 30)];
+        let moving = RobotState { id: 1, waypoint: 10, committed_to: Some(20) };
+        // Robot 2 stands on the waypoint robot 1 left: that is free.
+        let s = Snapshot::new(&w, &edges, &[moving, RobotState::at(2, 10)]).unwrap();
+        assert_eq!(s.robot_waypoints(), &[1, 0]);
+        assert_eq!((s.robot_left(0), s.robot_left(1)), (Some(0), None));
+        assert_eq!((s.robot_standing(0), s.robot_standing(1)), (0, 0));
+        assert!(s.has_transit());
+        let e = |r: &[RobotState]| Snapshot::new(&w, &edges, r).unwrap_err().to_string();
+        let far = RobotState { committed_to: Some(30), ..moving };
+        assert!(e(&[far]).contains("robots[0].committed_to: waypoint 30 is not a neighbour of waypoint 10"));
+        let unknown = RobotState { committed_to: Some(99), ..moving };
+        assert!(e(&[unknown]).contains("robots[0].committed_to"));
+        // Arriving where a robot stands, or where another arrives: the one in transit is named.
+        assert!(
+            e(&[RobotState::at(2, 20), moving])
+                .contains("robots[1].committed_to: waypoint 20 already holds robot 2")
+        );
+        let other = RobotState { id: 3, waypoint: 30, committed_to: Some(20) };
+        assert!(e(&[moving, other]).contains("robots[1].committed_to: waypoint 20 already holds robot 1"));
     }
 
     #[test]
@@ -340,7 +432,7 @@ mod tests {
         let build = |step: u64| {
             let w: Vec<WaypointState> = (0..5).rev().map(|i| wp(5 + step * i, i as f64)).collect();
             let edges: Vec<(u64, u64)> = (0..4).map(|i| (5 + step * i, 5 + step * (i + 1))).collect();
-            Snapshot::new(&w, &edges, &[RobotState { id: 1, waypoint: 5 + step * 2 }]).unwrap()
+            Snapshot::new(&w, &edges, &[RobotState::at(1, 5 + step * 2)]).unwrap()
         };
         let (dense, sparse) = (build(1), build(2));
         assert_eq!(dense.ids(), &[5, 6, 7, 8, 9]);
@@ -350,7 +442,7 @@ mod tests {
         }
         // Outside the contiguous range, below and above, is not in the snapshot.
         let w: Vec<WaypointState> = (5..10).map(|i| wp(i, i as f64)).collect();
-        let r = [RobotState { id: 1, waypoint: 5 }];
+        let r = [RobotState::at(1, 5)];
         for missing in [4, 10] {
             let err = Snapshot::new(&w, &[(5, missing)], &r).unwrap_err().to_string();
             assert!(err.contains(&format!("edges[0]: waypoint {missing} is not")), "{err}");

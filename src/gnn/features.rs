@@ -134,7 +134,7 @@ mod tests {
                 frontier: id == 0,
             })
             .collect();
-        let snap = Snapshot::new(&wps, &[(0, 1), (1, 2)], &[RobotState { id: 5, waypoint: 1 }]).unwrap();
+        let snap = Snapshot::new(&wps, &[(0, 1), (1, 2)], &[RobotState::at(5, 1)]).unwrap();
         let g = ObsGraph::from_snapshot(&snap);
         assert_eq!((g.n_robots, g.n_nodes, g.n_edges()), (1, 4, 4 + 6));
         assert_eq!(&g.node_features[..8], &[1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0]);

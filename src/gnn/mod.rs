@@ -427,16 +427,28 @@ impl Decision {
 /// decode the logits without conflicts, and check the moves against the simulator's own rule (the
 /// decoder never asks for a conflicting move, so the rule holds by the simulator's check, not by trust).
 pub fn decide(kernel: &Kernel, snapshot: &Snapshot, workspace: &mut Workspace) -> Decision {
+    decide_for(kernel, snapshot, &vec![true; snapshot.num_robots()], workspace)
+}
+
+/// [`decide`] for the robots `deciding` marks only (robots that just arrived, when a fleet moves
+/// asynchronously); the others keep their waypoint (in transit: the one they are committed to), and the
+/// moves decided avoid it. The model sees every robot where it stands or will arrive, as always.
+pub fn decide_for(
+    kernel: &Kernel,
+    snapshot: &Snapshot,
+    deciding: &[bool],
+    workspace: &mut Workspace,
+) -> Decision {
     let graph = ObsGraph::from_snapshot(snapshot);
     let scores = kernel.logits(&graph, workspace).to_vec();
     let probabilities = candidate_probabilities(&graph, &scores);
-    let mut targets = decode_with_probabilities(&graph, &scores, &probabilities);
+    let mut targets = decode_for(&graph, &scores, &probabilities, Some(deciding));
     let held_by_rule = crate::core::sim::resolve_moves(snapshot.robot_waypoints(), &mut targets);
     let held_back = (0..graph.n_robots)
         .map(|r| {
             let range = graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize;
             let best = range.clone().fold(range.start, |b, c| if scores[c] > scores[b] { c } else { b });
-            held_by_rule[r] || graph.candidate_waypoints[best] != targets[r]
+            deciding[r] && (held_by_rule[r] || graph.candidate_waypoints[best] != targets[r])
         })
         .collect();
     Decision {
@@ -477,6 +489,17 @@ pub fn decode_without_conflicts(graph: &ObsGraph, scores: &[f32]) -> Vec<u32> {
 
 /// [`decode_without_conflicts`] for a caller that already has [`candidate_probabilities`].
 pub fn decode_with_probabilities(graph: &ObsGraph, scores: &[f32], probabilities: &[f32]) -> Vec<u32> {
+    decode_for(graph, scores, probabilities, None)
+}
+
+/// [`decode_with_probabilities`] where only the robots `deciding` marks (all, for `None`) choose; the
+/// others keep their own waypoint, which nobody else may then take.
+fn decode_for(
+    graph: &ObsGraph,
+    scores: &[f32],
+    probabilities: &[f32],
+    deciding: Option<&[bool]>,
+) -> Vec<u32> {
     let robots = graph.n_robots;
     let range = |r: usize| graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize;
     let confidence: Vec<f32> =
@@ -490,6 +513,11 @@ pub fn decode_with_probabilities(graph: &ObsGraph, scores: &[f32], probabilities
     let mut target = vec![0u32; robots];
     for r in order {
         standing.remove(&own(r));
+        if deciding.is_some_and(|d| !d[r]) {
+            taken.insert(own(r));
+            target[r] = own(r);
+            continue;
+        }
         let mut cands: Vec<usize> = range(r).collect();
         // Stable: among equal scores the earlier candidate (own waypoint, then lower ids) wins.
         cands.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));

@@ -60,6 +60,8 @@ pub struct NextActionsSpec {
     pub model: Option<String>,
     /// The mission the snapshot updates.
     pub mission_id: Option<String>,
+    /// The robots to decide for (empty: every robot not in transit).
+    pub decide_for: Vec<u64>,
 }
 
 /// The planner behind both transports: the engine (models, pools, budgets), the plan jobs and the
@@ -292,6 +294,7 @@ impl Planner {
         self.engine
             .next_actions(
                 spec.snapshot,
+                spec.decide_for,
                 model,
                 deadline,
                 move |snapshot| admitting.map_or(Ok(()), |m| m.admit(snapshot, max_interest)),

@@ -3,6 +3,7 @@
 //! never on the async I/O threads. The job and mission registries and the `Planner` sit on it.
 
 use std::cell::RefCell;
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -42,6 +43,7 @@ impl From<&SnapshotInput> for StoredSnapshot {
                 .collect(),
             edges: s.edges.clone(),
             robots: s.robots.iter().map(|r| (r.id, r.waypoint)).collect(),
+            transit: s.robots.iter().filter_map(|r| r.committed_to.map(|to| (r.id, to))).collect(),
         }
     }
 }
@@ -60,7 +62,15 @@ impl From<StoredSnapshot> for SnapshotInput {
                 })
                 .collect(),
             edges: s.edges,
-            robots: s.robots.into_iter().map(|(id, waypoint)| RobotState { id, waypoint }).collect(),
+            robots: s
+                .robots
+                .into_iter()
+                .map(|(id, waypoint)| RobotState {
+                    id,
+                    waypoint,
+                    committed_to: s.transit.iter().find(|&&(r, _)| r == id).map(|&(_, to)| to),
+                })
+                .collect(),
         }
     }
 }
@@ -74,8 +84,12 @@ impl From<&Snapshot> for SnapshotInput {
             robots: snap
                 .robot_ids()
                 .iter()
-                .zip(snap.robot_waypoints())
-                .map(|(&id, &w)| RobotState { id, waypoint: snap.id(w) })
+                .enumerate()
+                .map(|(r, &id)| RobotState {
+                    id,
+                    waypoint: snap.id(snap.robot_standing(r)),
+                    committed_to: snap.robot_left(r).map(|_| snap.id(snap.robot_waypoints()[r])),
+                })
                 .collect(),
         }
     }
@@ -628,11 +642,12 @@ impl Engine {
     }
 
     /// Validates `input`, passes the snapshot to `admit` (a refusal ends the call, with nothing changed),
-    /// scores it with `loaded` and decides each robot's move, then hands the snapshot to `commit`: all on
-    /// the worker pool.
+    /// scores it with `loaded` and decides the move of each robot of `decide_for` (empty: of each robot
+    /// not in transit), then hands the snapshot to `commit`: all on the worker pool.
     pub async fn next_actions(
         &self,
         input: SnapshotInput,
+        decide_for: Vec<u64>,
         loaded: Arc<LoadedModel>,
         deadline: Instant,
         admit: impl FnOnce(&Snapshot) -> Result<(), ServiceError> + Send + 'static,
@@ -645,13 +660,14 @@ impl Engine {
         let (actions, inference) = self
             .run(deadline, move || -> Result<_, ServiceError> {
                 let snapshot = input.validate(&limits)?;
+                let deciding = deciding(&snapshot, &decide_for)?;
                 admit(&snapshot)?;
                 let kernel = if snapshot.num_robots() >= WIDE_TEAM { &wide } else { &narrow };
                 let t = Instant::now();
-                let decision =
-                    WORKSPACE.with(|ws| crate::gnn::decide(kernel, &snapshot, &mut ws.borrow_mut()));
+                let decision = WORKSPACE
+                    .with(|ws| crate::gnn::decide_for(kernel, &snapshot, &deciding, &mut ws.borrow_mut()));
                 let inference = t.elapsed();
-                let actions = actions_of(&snapshot, decision);
+                let actions = actions_of(&snapshot, &deciding, decision);
                 // Only a request that succeeded updates its mission: a rejected one changes nothing.
                 commit(&snapshot)?;
                 Ok((actions, inference))
@@ -866,8 +882,37 @@ fn background_pool(name: &'static str, threads: usize) -> Result<rayon::ThreadPo
 }
 
 /// The policy's decision in the API's terms (ids, candidates with scores and probabilities).
-fn actions_of(snapshot: &Snapshot, decision: Decision) -> Vec<RobotAction> {
+/// Which robots a NextActions call decides for: those `decide_for` names (each once, standing on its
+/// waypoint), or when it names none every robot not in transit.
+fn deciding(snapshot: &Snapshot, decide_for: &[u64]) -> Result<Vec<bool>, ServiceError> {
+    let robots = snapshot.robot_ids();
+    if decide_for.is_empty() {
+        return Ok((0..robots.len()).map(|r| snapshot.robot_left(r).is_none()).collect());
+    }
+    let index: HashMap<u64, usize> = robots.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+    let mut deciding = vec![false; robots.len()];
+    for (i, id) in decide_for.iter().enumerate() {
+        let field = || format!("decide_for[{i}]");
+        let &r = index
+            .get(id)
+            .ok_or_else(|| ServiceError::invalid(field(), format!("no robot {id} in the snapshot")))?;
+        if snapshot.robot_left(r).is_some() {
+            let to = snapshot.id(snapshot.robot_waypoints()[r]);
+            return Err(ServiceError::invalid(
+                field(),
+                format!("robot {id} is in transit to waypoint {to}; it is decided for once it arrives"),
+            ));
+        }
+        if std::mem::replace(&mut deciding[r], true) {
+            return Err(ServiceError::invalid(field(), format!("robot {id} is named twice")));
+        }
+    }
+    Ok(deciding)
+}
+
+fn actions_of(snapshot: &Snapshot, deciding: &[bool], decision: Decision) -> Vec<RobotAction> {
     (0..snapshot.num_robots())
+        .filter(|&r| deciding[r])
         .map(|r| RobotAction {
             robot: snapshot.robot_ids()[r],
             next_waypoint: snapshot.id(decision.targets[r]),

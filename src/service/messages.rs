@@ -49,7 +49,11 @@ impl From<&SnapshotInput> for pb::Snapshot {
                 })
                 .collect(),
             edges: input.edges.iter().map(|&(a, b)| pb::Edge { a, b }).collect(),
-            robots: input.robots.iter().map(|r| pb::Robot { id: r.id, waypoint: r.waypoint }).collect(),
+            robots: input
+                .robots
+                .iter()
+                .map(|r| pb::Robot { id: r.id, waypoint: r.waypoint, committed_to: r.committed_to })
+                .collect(),
         }
     }
 }
@@ -69,7 +73,11 @@ pub fn snapshot_input(snapshot: Option<pb::Snapshot>) -> Result<SnapshotInput, S
             })
             .collect(),
         edges: s.edges.iter().map(|e| (e.a, e.b)).collect(),
-        robots: s.robots.iter().map(|r| RobotState { id: r.id, waypoint: r.waypoint }).collect(),
+        robots: s
+            .robots
+            .iter()
+            .map(|r| RobotState { id: r.id, waypoint: r.waypoint, committed_to: r.committed_to })
+            .collect(),
     })
 }
 
@@ -150,6 +158,7 @@ pub fn next_actions_spec(req: pb::NextActionsRequest) -> Result<NextActionsSpec,
         snapshot: snapshot_input(req.snapshot)?,
         model: req.model,
         mission_id: req.mission_id,
+        decide_for: req.decide_for,
     })
 }
 

@@ -416,8 +416,15 @@ impl Tracker {
     }
 }
 
+/// `(robot id, waypoint id)` of every robot where it last stood: a robot in transit has not visited the
+/// waypoint it is committed to yet.
 fn robot_positions(snapshot: &Snapshot) -> Vec<(u64, u64)> {
-    snapshot.robot_ids().iter().zip(snapshot.robot_waypoints()).map(|(&r, &w)| (r, snapshot.id(w))).collect()
+    snapshot
+        .robot_ids()
+        .iter()
+        .enumerate()
+        .map(|(r, &id)| (id, snapshot.id(snapshot.robot_standing(r))))
+        .collect()
 }
 
 /// One stored mission.
@@ -1514,9 +1521,17 @@ fn prepare(
 ) -> Result<Prepared, ServiceError> {
     let snapshot = Arc::new(input.validate(limits)?);
     let site = Arc::new(SnapshotInput::from(&*snapshot));
+    if sim_steps.is_some() && snapshot.has_transit() {
+        let r = (0..snapshot.num_robots()).find(|&r| snapshot.robot_left(r).is_some()).unwrap_or(0);
+        return Err(ServiceError::invalid(
+            format!("snapshot.robots[{r}].committed_to"),
+            "a simulated mission moves its robots in steps from waypoints: send them standing",
+        ));
+    }
+    // As the tracker counts: where the robots last stood is visited, without reward.
     let mut on_robot = vec![false; snapshot.len()];
-    for &w in snapshot.robot_waypoints() {
-        on_robot[w as usize] = true;
+    for r in 0..snapshot.num_robots() {
+        on_robot[snapshot.robot_standing(r) as usize] = true;
     }
     let interest: Vec<u32> =
         (0..snapshot.len() as u32).filter(|&v| snapshot.is_interest(v) && !on_robot[v as usize]).collect();

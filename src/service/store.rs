@@ -264,6 +264,9 @@ pub(crate) struct StoredSnapshot {
     pub(crate) edges: Vec<(u64, u64)>,
     /// `(id, waypoint)`.
     pub(crate) robots: Vec<(u64, u64)>,
+    /// `(robot id, committed_to)` of the robots in transit.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub(crate) transit: Vec<(u64, u64)>,
 }
 
 /// `value` as stored JSON.

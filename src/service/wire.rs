@@ -122,13 +122,25 @@ pub(super) fn check_request(
 ) -> Result<usize, ServiceError> {
     let malformed = |why: String| ServiceError::invalid("message", format!("malformed protobuf: {why}"));
     let mut snapshot = None;
+    // NextActions' `decide_for` (field 4; packed, or one varint per entry): a list that decodes to 8
+    // bytes an entry, so it is bounded too. Field 4 of the other requests with a snapshot in field 1 is a
+    // single varint (a seed), never over the limit.
+    let mut listed = 0usize;
     for_each_field(message, |field, payload| {
         if field == snapshot_field {
             snapshot = payload;
+        } else if field == 4 && snapshot_field == 1 {
+            listed += payload.map_or(1, |p| p.iter().filter(|&&b| b & 0x80 == 0).count());
         }
         Ok(())
     })
     .map_err(malformed)?;
+    if listed > limits.max_robots {
+        return Err(ServiceError::invalid(
+            "decide_for",
+            format!("{listed} entries, the limit is {} (max_robots)", limits.max_robots),
+        ));
+    }
     let Some(snapshot) = snapshot else { return Ok(decoded_bytes(message.len(), [0; 3])) };
     let mut counts = [0usize; 3];
     for_each_field(snapshot, |field, _| {
@@ -266,7 +278,7 @@ mod tests {
         let snapshot = |n: u64| pb::Snapshot {
             waypoints: (0..n).map(|id| pb::Waypoint { id, ..Default::default() }).collect(),
             edges: vec![pb::Edge { a: 0, b: 1 }],
-            robots: vec![pb::Robot { id: 7, waypoint: 0 }],
+            robots: vec![pb::Robot { id: 7, waypoint: 0, committed_to: None }],
         };
         let ok = pb::NextActionsRequest {
             snapshot: Some(snapshot(3)),
