@@ -144,6 +144,17 @@ fn ros_map_server_maps_load() {
     assert_eq!(d["median_edge_length"].as_f64(), Some(0.5));
     let bbox = &d["bounding_box"];
     assert!(bbox[0][0].as_f64().unwrap() >= -5.0 && bbox[1][1].as_f64().unwrap() <= 2.5, "{d}");
+    // A lattice 1 m apart (every second cell) with 0.5 m of clearance: fewer waypoints, edges 1 m long.
+    let all = json_of(&["map", "--source", path_str(&yaml_path), "--json"]);
+    let lattice =
+        json_of(&["map", "--source", path_str(&yaml_path), "--lattice", "1", "--clearance", "0.5", "--json"]);
+    let n = lattice["waypoints"].as_u64().unwrap();
+    assert!(n > 10 && n * 3 < all["waypoints"].as_u64().unwrap(), "{lattice} vs {all}");
+    assert_eq!(lattice["median_edge_length"].as_f64(), Some(1.0));
+    let err = failure(&["map", "--source", path_str(&yaml_path), "--lattice", "1", "--perimeter", "2"]);
+    assert!(err.contains("--lattice") && err.contains("--perimeter"), "{err}");
+    let err = failure(&["map", "--source", path_str(&yaml_path), "--lattice", "0.1"]);
+    assert!(err.contains("at least the cell size"), "{err}");
 }
 
 #[test]

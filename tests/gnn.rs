@@ -7,8 +7,8 @@ use candle_core::{Device, Tensor};
 use covplan::core::{RobotState, Simulator, Snapshot, Task, WaypointState};
 use covplan::eval::{check_episode, run_episode};
 use covplan::gnn::{
-    Architecture, GnnConfig, GnnController, GraphTensors, ObsGraph, load_model_dir, policy_from_tensors,
-    random_tensors, save_model_dir,
+    Architecture, GnnConfig, GnnController, GraphTensors, Kernel, ObsGraph, Workspace, load_model_dir,
+    policy_from_tensors, random_tensors, save_model_dir,
 };
 
 mod common;
@@ -177,7 +177,6 @@ fn gnn_controller_runs_checked_episodes_deterministically() {
 fn the_kernel_matches_the_candle_model() {
     use covplan::core::graph::WaypointGraph;
     use covplan::core::sim::{EpisodeOptions, generate_scenario};
-    use covplan::gnn::{Kernel, Workspace};
     let mut ws = Workspace::default();
     for (arch, k, latent) in
         [(Architecture::NonLinear, 19, 16), (Architecture::Linear, 19, 16), (Architecture::NonLinear, 4, 8)]
@@ -335,4 +334,65 @@ fn shipped_models_load_and_match_their_manifests() {
         assert!(manifest["training"]["seconds"].as_f64().unwrap() > 0.0, "{}", m.name);
         assert!(!manifest["evaluation"].as_array().unwrap().is_empty(), "{}", m.name);
     }
+}
+
+/// The observation graph cut to the model's reach gives the same logits, to the bit, as the whole graph:
+/// on random lattices with holes, for receptive fields 1 to 4 and both architectures, and for the shipped
+/// models.
+#[test]
+fn the_graph_near_the_robots_scores_as_the_whole_graph() {
+    let mut state = 99u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let mut kernels: Vec<Kernel> = covplan::gnn::SHIPPED_MODELS.iter().map(|m| m.kernel().unwrap()).collect();
+    for (i, arch) in [Architecture::NonLinear, Architecture::Linear].into_iter().enumerate() {
+        for k in 1..=4 {
+            let cfg = tiny(arch, k);
+            kernels.push(
+                Kernel::from_tensors(&cfg, &random_tensors(&cfg, 10 * i as u64 + k as u64).unwrap()).unwrap(),
+            );
+        }
+    }
+    let mut cut_smaller = 0;
+    for case in 0..15 {
+        let side = 8 + (next() % 20);
+        let mut wps = Vec::new();
+        let mut edges = Vec::new();
+        for id in 0..side * side {
+            wps.push(WaypointState {
+                id,
+                position: [(id % side) as f64 * 5.0, (id / side) as f64 * 5.0],
+                interest: next() % 2 == 0,
+                frontier: next() % 7 == 0,
+            });
+            if id % side + 1 < side && next() % 6 != 0 {
+                edges.push((id, id + 1));
+            }
+            if id + side < side * side && next() % 6 != 0 {
+                edges.push((id, id + side));
+            }
+        }
+        let mut robots: Vec<u64> = (0..1 + next() % 6).map(|_| next() % (side * side)).collect();
+        robots.sort_unstable();
+        robots.dedup();
+        let robots: Vec<RobotState> =
+            robots.iter().enumerate().map(|(i, &w)| RobotState::at(i as u64, w)).collect();
+        let snapshot = Snapshot::new(&wps, &edges, &robots).unwrap();
+        let whole = ObsGraph::from_snapshot(&snapshot);
+        for kernel in &kernels {
+            let near = ObsGraph::near_robots(&snapshot, kernel.config().k);
+            assert_eq!(near.candidate_waypoints, whole.candidate_waypoints);
+            assert_eq!(near.candidate_offsets, whole.candidate_offsets);
+            let mut ws = Workspace::default();
+            let a = kernel.logits(&whole, &mut ws).to_vec();
+            let b = kernel.logits(&near, &mut ws).to_vec();
+            assert_eq!(a, b, "case {case}, k {}", kernel.config().k);
+            cut_smaller += usize::from(near.n_nodes < whole.n_nodes);
+        }
+    }
+    assert!(cut_smaller > 50, "the cut graphs were rarely smaller: {cut_smaller}");
 }

@@ -56,6 +56,8 @@ fn suite_map(suite: Suite, shared: &Path) -> MapArgs {
         perimeter,
         downsample,
         all_components: false,
+        lattice: None,
+        clearance: 0.0,
         city_seed: 0,
         // The Paris file's header says 257 columns where every row has 256.
         width_from_rows: true,

@@ -7,7 +7,9 @@ use clap::Args;
 use covplan::core::map::movingai::parse_movingai;
 use covplan::core::map::npy::parse_npy_grid;
 use covplan::core::map::ros::{parse_ros_yaml, ros_grid};
-use covplan::core::map::{CITY_PERIMETER, CityOptions, GridFrame, GridOptions, OccupancyGrid, city_grid};
+use covplan::core::map::{
+    CITY_PERIMETER, CityOptions, GridFrame, GridOptions, LatticeOptions, OccupancyGrid, city_grid,
+};
 use covplan::core::scenario::parse_scenarios;
 use covplan::core::{Scenario, WaypointGraph};
 
@@ -34,6 +36,14 @@ pub(crate) struct MapArgs {
     /// Keep every connected component instead of only the largest.
     #[arg(long)]
     pub(crate) all_components: bool,
+    /// Grid sources: waypoints on a lattice this many metres apart instead of one per cell (for maps at
+    /// native resolution), each with `--clearance` to the nearest obstacle, joined to its lattice
+    /// neighbours when the corridor between them has that clearance too.
+    #[arg(long)]
+    pub(crate) lattice: Option<f64>,
+    /// With `--lattice`: the least distance in metres from a waypoint, or an edge, to an obstacle.
+    #[arg(long, default_value_t = 0.0, requires = "lattice")]
+    pub(crate) clearance: f64,
     /// Seed of the built-in city layout.
     #[arg(long, default_value_t = 0)]
     pub(crate) city_seed: u64,
@@ -139,8 +149,25 @@ impl MapArgs {
         label: String,
     ) -> anyhow::Result<LoadedMap> {
         let grid = if self.downsample > 1 { grid.downsample(self.downsample)? } else { grid };
-        let options = GridOptions { perimeter, largest_component: !self.all_components };
-        let built = grid.to_graph(&options).with_context(|| format!("building waypoints from {label}"))?;
+        let built = match self.lattice {
+            None => grid.to_graph(&GridOptions { perimeter, largest_component: !self.all_components }),
+            Some(spacing) => {
+                if self.perimeter.is_some() {
+                    bail!("--perimeter keeps a band of cells; --lattice places its own waypoints: give one");
+                }
+                let cell = grid.frame().cell_size;
+                if !(spacing.is_finite() && spacing >= cell) {
+                    bail!("--lattice {spacing}: at least the cell size, {cell} m");
+                }
+                let options = LatticeOptions {
+                    stride: (spacing / cell).round() as usize,
+                    clearance: self.clearance / cell,
+                    largest_component: !self.all_components,
+                };
+                grid.to_lattice_graph(&options)
+            }
+        }
+        .with_context(|| format!("building waypoints from {label}"))?;
         Ok(LoadedMap { graph: built.graph, label })
     }
 }

@@ -319,6 +319,8 @@ fn load_sites(planner: &mut Planner, dir: &Path) -> anyhow::Result<()> {
             perimeter: None,
             downsample: 1,
             all_components: false,
+            lattice: None,
+            clearance: 0.0,
             city_seed: 0,
             width_from_rows: true,
             scenario_index: 0,

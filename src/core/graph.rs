@@ -140,8 +140,10 @@ impl WaypointGraph {
         if lengths.is_empty() {
             return None;
         }
-        lengths.sort_unstable_by(f64::total_cmp);
-        Some(lengths[lengths.len() / 2])
+        // The element a sort would put in the middle, without the sort (every large snapshot's features
+        // need it).
+        let middle = lengths.len() / 2;
+        Some(*lengths.select_nth_unstable_by(middle, f64::total_cmp).1)
     }
 
     /// Breadth-first hop distances from `source`, at most `max_hops` (None = unbounded).

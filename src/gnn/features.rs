@@ -104,6 +104,103 @@ impl ObsGraph {
         }
     }
 
+    /// The part of [`ObsGraph::from_snapshot`] a `k`-layer model reads: the robots and the waypoints
+    /// within `k + 1` hops of one (the model's cone is `k`; one more keeps every in-edge of the cone's
+    /// nodes), with the edges among them, in the same order as the whole graph has them, so that a
+    /// `k`-layer model's logits are the same to the bit (candidate waypoints keep the snapshot's dense
+    /// indices). A decision on a 175 000-waypoint map then reads a few thousand waypoints.
+    pub fn near_robots(snapshot: &Snapshot, k: usize) -> Self {
+        let graph = snapshot.graph();
+        let (r, n) = (snapshot.num_robots(), graph.len());
+        // A robot's candidates are one hop from it: a waypoint `h >= 1` hops from a robot's waypoint is
+        // `h` hops from the robot, and the waypoint itself one.
+        let mut hops = vec![u32::MAX; n];
+        let mut queue: Vec<u32> = Vec::new();
+        for &w in snapshot.robot_waypoints() {
+            if hops[w as usize] == u32::MAX {
+                hops[w as usize] = 0;
+                queue.push(w);
+            }
+        }
+        let mut head = 0;
+        while head < queue.len() {
+            let u = queue[head];
+            head += 1;
+            if hops[u as usize] as usize > k {
+                continue;
+            }
+            for &w in graph.neighbours(u) {
+                if hops[w as usize] == u32::MAX {
+                    hops[w as usize] = hops[u as usize] + 1;
+                    queue.push(w);
+                }
+            }
+        }
+        if queue.len() == n {
+            return Self::from_snapshot(snapshot);
+        }
+        // Kept waypoints in snapshot order, renumbered after the robots.
+        queue.sort_unstable();
+        let mut node = vec![u32::MAX; n];
+        for (i, &v) in queue.iter().enumerate() {
+            node[v as usize] = (r + i) as u32;
+        }
+        let scale = graph.median_edge_length().filter(|&m| m > 0.0).unwrap_or(1.0);
+        let mut node_features = Vec::with_capacity((r + queue.len()) * NODE_FEATURES);
+        for _ in 0..r {
+            node_features.extend_from_slice(&[1.0, 0.0, 0.0, 0.0]);
+        }
+        let flag = |b: bool| if b { 1.0 } else { 0.0 };
+        for &v in &queue {
+            node_features.extend_from_slice(&[
+                0.0,
+                1.0,
+                flag(snapshot.is_interest(v)),
+                flag(snapshot.is_frontier(v)),
+            ]);
+        }
+        let (mut senders, mut receivers, mut edge_features) = (Vec::new(), Vec::new(), Vec::new());
+        for &u in &queue {
+            for &w in graph.neighbours(u) {
+                if node[w as usize] != u32::MAX {
+                    senders.push(node[u as usize]);
+                    receivers.push(node[w as usize]);
+                    edge_features.push((distance(graph.position(u), graph.position(w)) / scale) as f32);
+                }
+            }
+        }
+        let mut candidate_edges = Vec::new();
+        let mut candidate_offsets = Vec::with_capacity(r + 1);
+        let mut candidate_waypoints = Vec::new();
+        candidate_offsets.push(0);
+        for robot in 0..r {
+            let at = snapshot.robot_waypoints()[robot];
+            for c in snapshot.candidates(robot) {
+                let length = (distance(graph.position(at), graph.position(c)) / scale) as f32;
+                candidate_edges.push(senders.len() as u32);
+                candidate_waypoints.push(c);
+                senders.push(node[c as usize]);
+                receivers.push(robot as u32);
+                edge_features.push(length);
+                senders.push(robot as u32);
+                receivers.push(node[c as usize]);
+                edge_features.push(length);
+            }
+            candidate_offsets.push(candidate_edges.len() as u32);
+        }
+        Self {
+            n_robots: r,
+            n_nodes: r + queue.len(),
+            node_features,
+            senders,
+            receivers,
+            edge_features,
+            candidate_edges,
+            candidate_offsets,
+            candidate_waypoints,
+        }
+    }
+
     /// Number of edges.
     pub fn n_edges(&self) -> usize {
         self.senders.len()

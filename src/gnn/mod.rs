@@ -439,7 +439,8 @@ pub fn decide_for(
     deciding: &[bool],
     workspace: &mut Workspace,
 ) -> Decision {
-    let graph = ObsGraph::from_snapshot(snapshot);
+    // Only what the model's receptive field reaches: the same logits, without the rest of a large map.
+    let graph = ObsGraph::near_robots(snapshot, kernel.config().k);
     let scores = kernel.logits(&graph, workspace).to_vec();
     let probabilities = candidate_probabilities(&graph, &scores);
     let mut targets = decode_for(&graph, &scores, &probabilities, Some(deciding));

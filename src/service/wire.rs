@@ -12,6 +12,7 @@ use axum::extract::{Request, State};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use prost::Message;
+use prost::bytes::Buf;
 use tonic::Status;
 use tonic::codec::{BufferSettings, Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 
@@ -257,7 +258,11 @@ impl<U: Message + Default> Decoder for CheckedDecoder<U> {
     type Error = Status;
 
     fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
-        U::decode(buf)
+        // One contiguous slice (taking the frame's bytes, without a copy): prost's varint fast path reads
+        // it directly, where through `DecodeBuf` every field went through `chunk` and `advance`. That
+        // was a third of a 175 000-waypoint NextActions call.
+        let bytes = buf.copy_to_bytes(buf.remaining());
+        U::decode(bytes.as_ref())
             .map(Some)
             .map_err(|e| Status::invalid_argument(format!("invalid message: malformed protobuf: {e}")))
     }

@@ -259,6 +259,96 @@ impl OccupancyGrid {
     }
 }
 
+/// How a grid becomes a sparse lattice of waypoints, for robots on a map at native resolution (a ROS map
+/// at 0.05 m has a waypoint every 5 cm otherwise): points every `stride` cells, kept only where a robot
+/// of radius `clearance` fits, joined to their lattice neighbours when the straight corridor between
+/// them is clear too.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LatticeOptions {
+    /// Cells between neighbouring points (at least 1; 1 is every free cell with enough clearance).
+    pub stride: usize,
+    /// Least distance from a point, or from any cell of an edge's corridor, to a blocked cell, in cells.
+    pub clearance: f64,
+    /// Keep only the largest connected component.
+    pub largest_component: bool,
+}
+
+impl OccupancyGrid {
+    /// The lattice waypoint graph ([`LatticeOptions`]). Points sit at the cells `(offset + i stride,
+    /// offset + j stride)` with `offset = stride / 2`, so that a stride's block is centred on its point;
+    /// edges are metric (their length is the points' distance, `stride` cells).
+    pub fn to_lattice_graph(&self, options: &LatticeOptions) -> Result<GridGraph> {
+        let LatticeOptions { stride, clearance, largest_component } = *options;
+        if stride == 0 {
+            return Err(CoreError::invalid("stride", "must be at least 1 cell"));
+        }
+        if !(clearance.is_finite() && clearance >= 0.0) {
+            return Err(CoreError::invalid(
+                "clearance",
+                format!("must be a non-negative distance, got {clearance}"),
+            ));
+        }
+        let sq = self.squared_distance_to_blocked();
+        let need = clearance * clearance - 1e-9;
+        let clear = |r: usize, c: usize| !self.is_blocked(r, c) && sq[r * self.cols + c] >= need;
+        let offset = stride / 2;
+        let (lat_rows, lat_cols) = (
+            self.rows.saturating_sub(offset).div_ceil(stride),
+            self.cols.saturating_sub(offset).div_ceil(stride),
+        );
+        let cell = |i: usize, j: usize| (offset + i * stride, offset + j * stride);
+        // Enumerated column by column, rows fastest, as `to_graph` does.
+        let mut index = vec![u32::MAX; lat_rows * lat_cols];
+        let mut cells = Vec::new();
+        let mut positions = Vec::new();
+        for j in 0..lat_cols {
+            for i in 0..lat_rows {
+                let (r, c) = cell(i, j);
+                if clear(r, c) {
+                    index[i * lat_cols + j] = cells.len() as u32;
+                    cells.push((r, c));
+                    positions.push(self.frame.cell_centre(r, c));
+                }
+            }
+        }
+        let mut edges = Vec::new();
+        for i in 0..lat_rows {
+            for j in 0..lat_cols {
+                let v = index[i * lat_cols + j];
+                if v == u32::MAX {
+                    continue;
+                }
+                let (r, c) = cell(i, j);
+                if i + 1 < lat_rows
+                    && index[(i + 1) * lat_cols + j] != u32::MAX
+                    && (1..stride).all(|k| clear(r + k, c))
+                {
+                    edges.push((v, index[(i + 1) * lat_cols + j]));
+                }
+                if j + 1 < lat_cols
+                    && index[i * lat_cols + j + 1] != u32::MAX
+                    && (1..stride).all(|k| clear(r, c + k))
+                {
+                    edges.push((v, index[i * lat_cols + j + 1]));
+                }
+            }
+        }
+        let graph = WaypointGraph::new(positions, &edges)?;
+        if graph.is_empty() {
+            return Err(CoreError::invalid(
+                "clearance",
+                format!("no lattice point has {clearance} cells of clearance (empty graph)"),
+            ));
+        }
+        if !largest_component {
+            return Ok(GridGraph { graph, cells });
+        }
+        let (graph, keep) = graph.largest_component_graph();
+        let cells = keep.iter().map(|&v| cells[v as usize]).collect();
+        Ok(GridGraph { graph, cells })
+    }
+}
+
 /// One-dimensional squared distance transform of `f` (lower envelope of parabolas). Entries of `f` at
 /// or above `big` stand for "no blocked cell"; they stay at or above `big` in the output.
 fn edt_1d(f: &[f64], big: f64, out: &mut Vec<f64>) {
@@ -319,6 +409,48 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn the_lattice_keeps_its_clearance_and_at_stride_one_is_the_plain_graph() {
+        // 24 x 24, a wall down column 12 with a door in rows 8 to 15.
+        let (rows, cols) = (24, 24);
+        let blocked: Vec<bool> =
+            (0..rows * cols).map(|i| i % cols == 12 && !(8..16).contains(&(i / cols))).collect();
+        let grid = OccupancyGrid::new(rows, cols, blocked, GridFrame::lower_left([0.0, 0.0], rows, 0.5, 0.0))
+            .unwrap();
+        let plain = grid.to_graph(&GridOptions { perimeter: None, largest_component: false }).unwrap();
+        let one = grid
+            .to_lattice_graph(&LatticeOptions { stride: 1, clearance: 0.0, largest_component: false })
+            .unwrap();
+        assert_eq!(one.cells, plain.cells);
+        for v in 0..plain.graph.len() as u32 {
+            assert_eq!(one.graph.neighbours(v), plain.graph.neighbours(v));
+        }
+        let sq = grid.squared_distance_to_blocked();
+        let lattice = grid
+            .to_lattice_graph(&LatticeOptions { stride: 3, clearance: 1.5, largest_component: true })
+            .unwrap();
+        assert!(lattice.graph.len() > 20, "{}", lattice.graph.len());
+        for &(r, c) in &lattice.cells {
+            assert!(sq[r * cols + c] >= 2.25 - 1e-9 && (r % 3, c % 3) == (1, 1), "({r}, {c})");
+        }
+        for (a, b) in lattice.graph.edges() {
+            let ((ra, ca), (rb, cb)) = (lattice.cells[a as usize], lattice.cells[b as usize]);
+            assert_eq!(ra.abs_diff(rb) + ca.abs_diff(cb), 3, "lattice neighbours only");
+            // The corridor: every cell between the two points is clear.
+            for k in 0..=3 {
+                let (r, c) =
+                    (ra.min(rb) + if ra == rb { 0 } else { k }, ca.min(cb) + if ca == cb { 0 } else { k });
+                assert!(sq[r * cols + c] >= 2.25 - 1e-9, "edge through ({r}, {c})");
+            }
+        }
+        // Through the door only: the largest component spans both sides.
+        let xs: Vec<f64> = (0..lattice.graph.len() as u32).map(|v| lattice.graph.position(v)[0]).collect();
+        assert!(xs.iter().any(|&x| x < 6.0) && xs.iter().any(|&x| x > 6.5));
+        let err =
+            grid.to_lattice_graph(&LatticeOptions { stride: 3, clearance: 50.0, largest_component: true });
+        assert!(err.unwrap_err().to_string().contains("clearance"));
     }
 
     #[test]

@@ -11,7 +11,7 @@ pub mod ros;
 pub mod window;
 
 pub use city::{CITY_PERIMETER, CityOptions, city_grid};
-pub use grid::{GridFrame, GridGraph, GridOptions, OccupancyGrid};
+pub use grid::{GridFrame, GridGraph, GridOptions, LatticeOptions, OccupancyGrid};
 pub use window::{WindowOptions, sample_window};
 
 use crate::core::graph::WaypointGraph;
