@@ -341,13 +341,7 @@ fn shipped_models_load_and_match_their_manifests() {
 /// models.
 #[test]
 fn the_graph_near_the_robots_scores_as_the_whole_graph() {
-    let mut state = 99u64;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        state
-    };
+    let mut next = common::xorshift(99);
     let mut kernels: Vec<Kernel> = covplan::gnn::SHIPPED_MODELS.iter().map(|m| m.kernel().unwrap()).collect();
     for (i, arch) in [Architecture::NonLinear, Architecture::Linear].into_iter().enumerate() {
         for k in 1..=4 {
@@ -366,13 +360,13 @@ fn the_graph_near_the_robots_scores_as_the_whole_graph() {
             wps.push(WaypointState {
                 id,
                 position: [(id % side) as f64 * 5.0, (id / side) as f64 * 5.0],
-                interest: next() % 2 == 0,
-                frontier: next() % 7 == 0,
+                interest: next().is_multiple_of(2),
+                frontier: next().is_multiple_of(7),
             });
-            if id % side + 1 < side && next() % 6 != 0 {
+            if id % side + 1 < side && !next().is_multiple_of(6) {
                 edges.push((id, id + 1));
             }
-            if id + side < side * side && next() % 6 != 0 {
+            if id + side < side * side && !next().is_multiple_of(6) {
                 edges.push((id, id + side));
             }
         }

@@ -10,17 +10,13 @@ use covplan::core::{RobotState, Scenario, Snapshot, WaypointState};
 use covplan::eval::{check_episode, run_episode};
 use proptest::prelude::*;
 
+mod common;
+
 /// A random planar-ish graph: points on a jittered lattice, edges between close lattice neighbours,
 /// some removed at random.
 fn arb_graph() -> impl Strategy<Value = WaypointGraph> {
     (3usize..12, 3usize..12, any::<u64>()).prop_map(|(w, h, seed)| {
-        let mut state = seed | 1;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = common::xorshift(seed);
         let mut positions = Vec::new();
         for y in 0..h {
             for x in 0..w {
@@ -32,10 +28,10 @@ fn arb_graph() -> impl Strategy<Value = WaypointGraph> {
         for y in 0..h {
             for x in 0..w {
                 let v = (y * w + x) as u32;
-                if x + 1 < w && next() % 5 != 0 {
+                if x + 1 < w && !next().is_multiple_of(5) {
                     edges.push((v, v + 1));
                 }
-                if y + 1 < h && next() % 5 != 0 {
+                if y + 1 < h && !next().is_multiple_of(5) {
                     edges.push((v, v + w as u32));
                 }
             }
@@ -205,13 +201,7 @@ fn arb_fleet() -> impl Strategy<Value = (Snapshot, Vec<bool>)> {
     (arb_graph(), 1usize..10, any::<u64>()).prop_filter_map(
         "graph too small for the team",
         |(graph, team, seed)| {
-            let mut state = seed | 1;
-            let mut next = move || {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                state
-            };
+            let mut next = common::xorshift(seed);
             let n = graph.len() as u64;
             // Where each robot stands, or will arrive: distinct.
             let mut held = HashSet::new();
@@ -224,7 +214,7 @@ fn arb_fleet() -> impl Strategy<Value = (Snapshot, Vec<bool>)> {
                     .copied()
                     .filter(|&v| !held.contains(&u64::from(v)))
                     .collect();
-                if !free.is_empty() && next() % 2 == 0 {
+                if !free.is_empty() && next().is_multiple_of(2) {
                     let to = u64::from(free[(next() % free.len() as u64) as usize]);
                     held.insert(to);
                     robots.push(RobotState { id, waypoint: w, committed_to: Some(to) });
@@ -239,13 +229,14 @@ fn arb_fleet() -> impl Strategy<Value = (Snapshot, Vec<bool>)> {
                 .map(|v| WaypointState {
                     id: u64::from(v),
                     position: graph.position(v),
-                    interest: next() % 2 == 0,
+                    interest: next().is_multiple_of(2),
                     frontier: false,
                 })
                 .collect();
             let edges: Vec<(u64, u64)> = graph.edges().map(|(a, b)| (u64::from(a), u64::from(b))).collect();
             let snapshot = Snapshot::new(&waypoints, &edges, &robots).ok()?;
-            let deciding = robots.iter().map(|r| r.committed_to.is_none() && next() % 3 != 0).collect();
+            let deciding =
+                robots.iter().map(|r| r.committed_to.is_none() && !next().is_multiple_of(3)).collect();
             Some((snapshot, deciding))
         },
     )

@@ -49,20 +49,9 @@ fn suite_map(suite: Suite, shared: &Path) -> MapArgs {
         Suite::Diameter | Suite::ReceptiveField => (shared.join("maps/arl/grid_slice10.npy"), Some(2.0), 1),
         Suite::TeamSize | Suite::Timing => (shared.join("maps/arl/grid_slice10.npy"), Some(12.0), 1),
     };
-    MapArgs {
-        source: source.display().to_string(),
-        cell_size: None,
-        origin: None,
-        perimeter,
-        downsample,
-        all_components: false,
-        lattice: None,
-        clearance: 0.0,
-        city_seed: 0,
-        // The Paris file's header says 257 columns where every row has 256.
-        width_from_rows: true,
-        scenario_index: 0,
-    }
+    // `file` takes the Paris file's width from its rows: its header says 257 columns where every row has
+    // 256.
+    MapArgs { perimeter, downsample, ..MapArgs::file(&source) }
 }
 
 fn read_done(path: &Path) -> anyhow::Result<Vec<PointResult>> {

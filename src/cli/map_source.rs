@@ -83,6 +83,24 @@ pub(crate) fn load_scenarios(path: &Path) -> anyhow::Result<Vec<Scenario>> {
 }
 
 impl MapArgs {
+    /// A map file as it is, with every option at its default except one: a MovingAI file whose rows
+    /// disagree with its width header takes the rows' width (the shared Paris map is such a file).
+    pub(crate) fn file(path: &Path) -> Self {
+        Self {
+            source: path.display().to_string(),
+            cell_size: None,
+            origin: None,
+            perimeter: None,
+            downsample: 1,
+            all_components: false,
+            lattice: None,
+            clearance: 0.0,
+            city_seed: 0,
+            width_from_rows: true,
+            scenario_index: 0,
+        }
+    }
+
     /// Loads and builds the map.
     pub(crate) fn load(&self) -> anyhow::Result<LoadedMap> {
         if self.source == "city" || self.source == "builtin:city" {

@@ -312,21 +312,7 @@ fn load_sites(planner: &mut Planner, dir: &Path) -> anyhow::Result<()> {
     paths.sort();
     for path in paths {
         let name = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
-        let map = MapArgs {
-            source: path.display().to_string(),
-            cell_size: None,
-            origin: None,
-            perimeter: None,
-            downsample: 1,
-            all_components: false,
-            lattice: None,
-            clearance: 0.0,
-            city_seed: 0,
-            width_from_rows: true,
-            scenario_index: 0,
-        }
-        .load()
-        .with_context(|| format!("site {name}"))?;
+        let map = MapArgs::file(&path).load().with_context(|| format!("site {name}"))?;
         planner
             .add_site(&name, &map.label, &map.graph)
             .with_context(|| format!("site {name} ({})", path.display()))?;

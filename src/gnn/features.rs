@@ -41,67 +41,8 @@ pub struct ObsGraph {
 impl ObsGraph {
     /// Builds the observation graph of `snapshot`.
     pub fn from_snapshot(snapshot: &Snapshot) -> Self {
-        let graph = snapshot.graph();
-        let r = snapshot.num_robots();
-        let n = graph.len();
-        let scale = graph.median_edge_length().filter(|&m| m > 0.0).unwrap_or(1.0);
-        let mut node_features = Vec::with_capacity((r + n) * NODE_FEATURES);
-        for _ in 0..r {
-            node_features.extend_from_slice(&[1.0, 0.0, 0.0, 0.0]);
-        }
-        for v in 0..n as u32 {
-            let flag = |b: bool| if b { 1.0 } else { 0.0 };
-            node_features.extend_from_slice(&[
-                0.0,
-                1.0,
-                flag(snapshot.is_interest(v)),
-                flag(snapshot.is_frontier(v)),
-            ]);
-        }
-        let n_motion = 2 * graph.num_edges();
-        let n_candidates: usize = snapshot.robot_waypoints().iter().map(|&w| graph.degree(w) + 1).sum();
-        let n_edges = n_motion + 2 * n_candidates;
-        let mut senders = Vec::with_capacity(n_edges);
-        let mut receivers = Vec::with_capacity(n_edges);
-        let mut edge_features = Vec::with_capacity(n_edges);
-        let node = |v: u32| v + r as u32;
-        for u in 0..n as u32 {
-            for &w in graph.neighbours(u) {
-                senders.push(node(u));
-                receivers.push(node(w));
-                edge_features.push((distance(graph.position(u), graph.position(w)) / scale) as f32);
-            }
-        }
-        let mut candidate_edges = Vec::with_capacity(n_candidates);
-        let mut candidate_offsets = Vec::with_capacity(r + 1);
-        let mut candidate_waypoints = Vec::with_capacity(n_candidates);
-        candidate_offsets.push(0);
-        for robot in 0..r {
-            let at = snapshot.robot_waypoints()[robot];
-            for c in snapshot.candidates(robot) {
-                let length = (distance(graph.position(at), graph.position(c)) / scale) as f32;
-                candidate_edges.push(senders.len() as u32);
-                candidate_waypoints.push(c);
-                senders.push(node(c));
-                receivers.push(robot as u32);
-                edge_features.push(length);
-                senders.push(robot as u32);
-                receivers.push(node(c));
-                edge_features.push(length);
-            }
-            candidate_offsets.push(candidate_edges.len() as u32);
-        }
-        Self {
-            n_robots: r,
-            n_nodes: r + n,
-            node_features,
-            senders,
-            receivers,
-            edge_features,
-            candidate_edges,
-            candidate_offsets,
-            candidate_waypoints,
-        }
+        let r = snapshot.num_robots() as u32;
+        Self::over(snapshot, 0..snapshot.len() as u32, |v| Some(v + r))
     }
 
     /// The part of [`ObsGraph::from_snapshot`] a `k`-layer model reads: the robots and the waypoints
@@ -145,13 +86,27 @@ impl ObsGraph {
         for (i, &v) in queue.iter().enumerate() {
             node[v as usize] = (r + i) as u32;
         }
+        Self::over(snapshot, queue.iter().copied(), |v| Some(node[v as usize]).filter(|&i| i != u32::MAX))
+    }
+
+    /// The observation graph on the waypoints `kept` (ascending dense indices; each robot's candidates
+    /// among them), `node(v)` being waypoint `v`'s node (after the robots' `0..R`) and `None` for one
+    /// left out, whose edges are left out too. Edge features are scaled by the whole graph's median
+    /// edge length, whatever is kept.
+    fn over(
+        snapshot: &Snapshot,
+        kept: impl Iterator<Item = u32> + Clone,
+        node: impl Fn(u32) -> Option<u32>,
+    ) -> Self {
+        let graph = snapshot.graph();
+        let r = snapshot.num_robots();
         let scale = graph.median_edge_length().filter(|&m| m > 0.0).unwrap_or(1.0);
-        let mut node_features = Vec::with_capacity((r + queue.len()) * NODE_FEATURES);
+        let flag = |b: bool| if b { 1.0 } else { 0.0 };
+        let mut node_features = Vec::with_capacity((r + kept.clone().count()) * NODE_FEATURES);
         for _ in 0..r {
             node_features.extend_from_slice(&[1.0, 0.0, 0.0, 0.0]);
         }
-        let flag = |b: bool| if b { 1.0 } else { 0.0 };
-        for &v in &queue {
+        for v in kept.clone() {
             node_features.extend_from_slice(&[
                 0.0,
                 1.0,
@@ -159,38 +114,45 @@ impl ObsGraph {
                 flag(snapshot.is_frontier(v)),
             ]);
         }
-        let (mut senders, mut receivers, mut edge_features) = (Vec::new(), Vec::new(), Vec::new());
-        for &u in &queue {
+        let n_motion: usize = kept.clone().map(|v| graph.degree(v)).sum();
+        let n_candidates: usize = snapshot.robot_waypoints().iter().map(|&w| graph.degree(w) + 1).sum();
+        let n_edges = n_motion + 2 * n_candidates;
+        let mut senders = Vec::with_capacity(n_edges);
+        let mut receivers = Vec::with_capacity(n_edges);
+        let mut edge_features = Vec::with_capacity(n_edges);
+        for u in kept {
+            let Some(from) = node(u) else { continue };
             for &w in graph.neighbours(u) {
-                if node[w as usize] != u32::MAX {
-                    senders.push(node[u as usize]);
-                    receivers.push(node[w as usize]);
+                if let Some(to) = node(w) {
+                    senders.push(from);
+                    receivers.push(to);
                     edge_features.push((distance(graph.position(u), graph.position(w)) / scale) as f32);
                 }
             }
         }
-        let mut candidate_edges = Vec::new();
+        let mut candidate_edges = Vec::with_capacity(n_candidates);
         let mut candidate_offsets = Vec::with_capacity(r + 1);
-        let mut candidate_waypoints = Vec::new();
+        let mut candidate_waypoints = Vec::with_capacity(n_candidates);
         candidate_offsets.push(0);
         for robot in 0..r {
             let at = snapshot.robot_waypoints()[robot];
             for c in snapshot.candidates(robot) {
+                let cn = node(c).expect("a robot's candidates are kept");
                 let length = (distance(graph.position(at), graph.position(c)) / scale) as f32;
                 candidate_edges.push(senders.len() as u32);
                 candidate_waypoints.push(c);
-                senders.push(node[c as usize]);
+                senders.push(cn);
                 receivers.push(robot as u32);
                 edge_features.push(length);
                 senders.push(robot as u32);
-                receivers.push(node[c as usize]);
+                receivers.push(cn);
                 edge_features.push(length);
             }
             candidate_offsets.push(candidate_edges.len() as u32);
         }
         Self {
             n_robots: r,
-            n_nodes: r + queue.len(),
+            n_nodes: node_features.len() / NODE_FEATURES,
             node_features,
             senders,
             receivers,

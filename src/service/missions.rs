@@ -1168,7 +1168,7 @@ impl MissionRegistry {
     pub async fn get(&self, id: &str) -> Result<MissionInfo, ServiceError> {
         if self.engine.is_shared() {
             let row = self.read_row(id).await?;
-            return Ok(info_of_row(&row, false)?.0);
+            return info_of_row(&row, false);
         }
         Ok(self.mission(id)?.info())
     }
@@ -1198,10 +1198,7 @@ impl MissionRegistry {
             let mut rows = self.engine.shared(move |s| s.mission_page(&from, size + 1)).await?;
             let more = rows.len() > size;
             rows.truncate(size);
-            let page = rows
-                .iter()
-                .map(|r| info_of_row(r, true).map(|(info, _)| info))
-                .collect::<Result<Vec<_>, _>>()?;
+            let page = rows.iter().map(|r| info_of_row(r, true)).collect::<Result<Vec<_>, _>>()?;
             let next = match (more, rows.last()) {
                 (true, Some(last)) => format!("after:{}", last.id),
                 _ => String::new(),
@@ -1233,7 +1230,7 @@ impl MissionRegistry {
         if self.engine.is_shared() {
             // The row is the mission: its last state answers, and every replica's watchers see it go.
             let row = self.read_row(id).await?;
-            let (mut info, _) = info_of_row(&row, false)?;
+            let mut info = info_of_row(&row, false)?;
             let (key, store) = (id.to_string(), self.engine.store().clone());
             self.engine.blocking(move || store.delete_mission(&key)).await??;
             if let Some((_, m)) = self.missions.remove(id) {
@@ -1376,8 +1373,7 @@ impl MissionRegistry {
         // Woken from before the row is read, so no change falls between them.
         let mut wake = self.wakers.entry(id.to_string()).or_insert_with(|| watch::channel(()).0).subscribe();
         let row = self.read_row(id).await?;
-        let (_, repeat) = info_of_row(&row, false)?;
-        let now = state_of_row(&row)?;
+        let (now, repeat) = state_of_row(&row)?;
         let store = self.engine.store().clone();
         let mut first = vec![now.clone()];
         if let Some(after) = after {
@@ -1451,8 +1447,8 @@ impl MissionRegistry {
 }
 
 /// A stored mission as clients see it (`summary`: the list view, without robot positions and the step's
-/// new visits), and whether it starts over after each episode.
-fn info_of_row(row: &MissionRow, summary: bool) -> Result<(MissionInfo, bool), ServiceError> {
+/// new visits).
+fn info_of_row(row: &MissionRow, summary: bool) -> Result<MissionInfo, ServiceError> {
     #[derive(Deserialize)]
     struct Last {
         last: MissionEvent,
@@ -1469,13 +1465,12 @@ fn info_of_row(row: &MissionRow, summary: bool) -> Result<(MissionInfo, bool), S
         last.clear_changes();
     }
     let simulated = head.simulate.is_some();
-    let info =
-        MissionInfo { id: row.id.clone(), task, controller, model: head.model, simulated, state: last };
-    Ok((info, head.repeat && simulated))
+    Ok(MissionInfo { id: row.id.clone(), task, controller, model: head.model, simulated, state: last })
 }
 
-/// A stored mission's state now as a watch's first event ([`Tracker::state_now`]).
-fn state_of_row(row: &MissionRow) -> Result<MissionEvent, ServiceError> {
+/// A stored mission's state now as a watch's first event ([`Tracker::state_now`]), and whether it starts
+/// over after each episode.
+fn state_of_row(row: &MissionRow) -> Result<(MissionEvent, bool), ServiceError> {
     #[derive(Deserialize)]
     struct Sets {
         last: MissionEvent,
@@ -1483,8 +1478,10 @@ fn state_of_row(row: &MissionRow) -> Result<MissionEvent, ServiceError> {
         #[serde(default)]
         discovered: Vec<u64>,
     }
+    let head: SpecHead = decode("mission spec", &row.spec)?;
     let Sets { last, visited, discovered } = decode("mission progress", &row.progress)?;
-    Ok(MissionEvent { newly_visited: visited, newly_discovered: discovered, ..last })
+    let repeat = head.repeat && head.simulate.is_some();
+    Ok((MissionEvent { newly_visited: visited, newly_discovered: discovered, ..last }, repeat))
 }
 
 /// Whether `e` is the last event of a watch: the mission was deleted or failed, or completed and does not

@@ -30,6 +30,18 @@ pub(crate) fn greedy_visits(scenario: &Scenario, horizon: u32) -> u64 {
     u64::from(own.total_reward())
 }
 
+/// A seeded xorshift64 stream (`seed | 1`, so never stuck at zero): cheap randomness for tests that build
+/// their own random graphs.
+pub(crate) fn xorshift(seed: u64) -> impl FnMut() -> u64 {
+    let mut state = seed | 1;
+    move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    }
+}
+
 /// The first `count` scenarios of a benchmark set in `../shared/bench/scenarios`.
 pub(crate) fn bench_scenarios(set: &str, count: usize) -> Vec<Scenario> {
     let path =
