@@ -599,7 +599,7 @@ async fn the_demo_mission_streams_progress_on_the_built_in_map() {
     let server = start(Limits::default()).await;
     server
         .planner
-        .create_mission(covplan::service::missions::demo_spec(50.0).unwrap(), server.planner.deadline(None))
+        .create_mission(server.planner.demo_spec(50.0).unwrap(), server.planner.deadline(None))
         .await
         .unwrap();
     let response = reqwest::get(format!("http://{}/v1/missions/demo/events", server.addr)).await.unwrap();

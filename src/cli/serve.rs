@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Args;
 use covplan::service::settings::{LogFormat, Settings, TABLE};
-use covplan::service::{self, Planner, missions, store};
+use covplan::service::{self, Planner, store};
 
 use super::map_source::MapArgs;
 
@@ -168,7 +168,7 @@ pub(crate) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
         // The demo mission comes back from a durable store like any other.
         if demo && planner.get_mission("demo").await.is_err() {
             // Replicas sharing a store start together: the first one's demo is everyone's.
-            match planner.create_mission(missions::demo_spec(2.0)?, planner.deadline(None)).await {
+            match planner.create_mission(planner.demo_spec(2.0)?, planner.deadline(None)).await {
                 Ok(_) | Err(service::ServiceError::AlreadyExists(_)) => {}
                 Err(e) => return Err(e.into()),
             }

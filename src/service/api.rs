@@ -123,6 +123,12 @@ impl Planner {
         self.sites.get(name)
     }
 
+    /// The `--demo` mission, on the `city` site (so that a mission made from that site starts as the demo
+    /// does), simulated at `tick_hz`.
+    pub fn demo_spec(&self, tick_hz: f64) -> Result<MissionSpec, ServiceError> {
+        Ok(super::missions::demo_spec(&*self.sites.get("city")?, tick_hz))
+    }
+
     /// Brings back the store's missions (simulated ones tick on) and plan jobs (unfinished ones run
     /// again from the start); returns how many of each.
     pub async fn restore(&self) -> Result<(usize, usize), ServiceError> {

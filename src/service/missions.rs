@@ -1673,20 +1673,17 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
     }
 }
 
-/// The `--demo` mission: 10 robots covering the built-in city with the GNN, simulated at `tick_hz` and
-/// started over after each episode, so that a new user sees progress at once.
-pub fn demo_spec(tick_hz: f64) -> Result<MissionSpec, ServiceError> {
-    use super::sites::{city_graph, site_snapshot};
-    let internal = |e: crate::core::CoreError| ServiceError::Internal(format!("demo map: {e}"));
-    // The `city` site, so that a mission made from that site starts as the demo does.
-    let snapshot = site_snapshot(&city_graph().map_err(internal)?, "demo").map_err(internal)?;
-    Ok(MissionSpec {
+/// The `--demo` mission: the `city` site's 10 robots covering it with the GNN, simulated at `tick_hz`
+/// and started over after each episode, so that a new user sees progress at once
+/// ([`super::api::Planner::demo_spec`] hands it the site).
+pub fn demo_spec(city: &SnapshotInput, tick_hz: f64) -> MissionSpec {
+    MissionSpec {
         id: Some("demo".into()),
-        snapshot,
+        snapshot: city.clone(),
         task: TaskKind::Coverage,
         controller: ControllerKind::Gnn,
         model: None,
         simulate: Some(SimulateSpec { tick_hz, horizon: Some(200) }),
         repeat: true,
-    })
+    }
 }

@@ -41,7 +41,7 @@ pub struct Sites {
 
 /// A site's snapshot: `graph` with [`SITE_ROBOTS`] robots (fewer on a small graph) started near each
 /// other and half the waypoints of interest, as the paper's episodes start.
-pub fn site_snapshot(graph: &WaypointGraph, name: &str) -> Result<SnapshotInput, CoreError> {
+fn site_snapshot(graph: &WaypointGraph, name: &str) -> Result<SnapshotInput, CoreError> {
     let options = EpisodeOptions {
         robots: SITE_ROBOTS.min(graph.len().max(1)),
         horizon: 200,
@@ -51,8 +51,8 @@ pub fn site_snapshot(graph: &WaypointGraph, name: &str) -> Result<SnapshotInput,
     Ok(SnapshotInput::from(&Simulator::new(&scenario, Task::Coverage)?.snapshot()))
 }
 
-/// The built-in city's waypoint graph (the default layout), as `--demo` and the `city` site use it.
-pub fn city_graph() -> Result<WaypointGraph, CoreError> {
+/// The built-in city's waypoint graph (the default layout): the `city` site, which `--demo` runs on.
+fn city_graph() -> Result<WaypointGraph, CoreError> {
     let grid = city_grid(&CityOptions::default())?;
     Ok(grid.to_graph(&GridOptions { perimeter: Some(CITY_PERIMETER), largest_component: true })?.graph)
 }
