@@ -1674,8 +1674,8 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
 }
 
 /// The `--demo` mission: the `city` site's 10 robots covering it with the GNN, simulated at `tick_hz`
-/// and started over after each episode, so that a new user sees progress at once
-/// ([`super::api::Planner::demo_spec`] hands it the site).
+/// and started over after each episode, so that a new user sees progress at once (the planner's
+/// `demo_spec` hands it the site).
 pub fn demo_spec(city: &SnapshotInput, tick_hz: f64) -> MissionSpec {
     MissionSpec {
         id: Some("demo".into()),
