@@ -310,6 +310,25 @@ mod tests {
     }
 
     #[test]
+    fn decide_for_is_bounded_by_max_robots_packed_or_not() {
+        let limits = Limits { max_robots: 3, ..Limits::default() };
+        let request = |n: u64| pb::NextActionsRequest { decide_for: (0..n).collect(), ..Default::default() };
+        check_request(&request(3).encode_to_vec(), 1, &limits).unwrap();
+        let e = check_request(&request(4).encode_to_vec(), 1, &limits).unwrap_err();
+        assert!(matches!(&e, ServiceError::InvalidArgument { field, .. } if field == "decide_for"), "{e}");
+        // Unpacked (one varint field per entry), as a proto3 parser must also accept: counted the same.
+        let mut unpacked = Vec::new();
+        for id in 0..4u8 {
+            unpacked.extend_from_slice(&[4 << 3, id]);
+        }
+        assert!(check_request(&unpacked, 1, &limits).is_err());
+        assert!(check_request(&unpacked[..6], 1, &limits).is_ok());
+        // A PlanRoutes seed is field 4 too: one varint, never over.
+        let plan = pb::PlanRoutesRequest { seed: 300, ..Default::default() };
+        check_request(&plan.encode_to_vec(), 1, &limits).unwrap();
+    }
+
+    #[test]
     fn the_decode_limit_follows_the_size_limits() {
         let small = Limits { max_waypoints: 10, max_edges: 10, max_robots: 1, ..Limits::default() };
         assert!(max_message_bytes(&small) < 128 * 1024);
