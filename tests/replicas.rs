@@ -139,7 +139,11 @@ async fn a_killed_replicas_plan_job_and_simulation_finish_on_another() {
     let pid: u32 = owner.unwrap().split('/').nth(1).unwrap().parse().unwrap();
     let victim = replicas.iter().position(|r| r.child.id() == pid).expect("the job's replica is one of ours");
     let base = replicas[victim].base.clone();
-    assert_eq!(get(&http, format!("{base}/v1/plan-jobs/{job_id}")).await["status"], "JOB_STATUS_RUNNING");
+    // Claimed (the lease is written first), then running once its slot and plan memory are taken.
+    wait_for("the job to run", async || {
+        get(&http, format!("{base}/v1/plan-jobs/{job_id}")).await["status"] == "JOB_STATUS_RUNNING"
+    })
+    .await;
     // A simulated mission on the same replica, which holds it by lease too.
     let horizon = 40;
     let sim = json!({
