@@ -213,6 +213,35 @@ fn eval_generates_episodes_writes_csv_and_is_deterministic() {
 }
 
 #[test]
+fn eval_in_continuous_time() {
+    // The ARL map's edges are all 5 m: at 5 m/s and one decision a second an edge takes one tick, so 49 s
+    // of continuous time are the lock-step 49 moves.
+    let npy = shared().join("maps/arl/grid_slice10.npy");
+    let common = ["eval", "--source", path_str(&npy), "--perimeter", "2", "--robots", "6", "--episodes", "2"];
+    let lock_step = json_of(&[&common[..], &["--controller", "gnn", "--json", "--quiet"]].concat());
+    let continuous = [
+        &common[..],
+        &["--controller", "gnn", "--time", "continuous", "--speed", "5", "--decision-hz", "1"],
+        &["--duration", "49", "--json", "--quiet"],
+    ]
+    .concat();
+    assert_eq!(json_of(&continuous)["per_episode"], lock_step["per_episode"]);
+    // Slower robots visit fewer waypoints in the same time.
+    let slow = [
+        &common[..],
+        &["--controller", "gnn", "--time", "continuous", "--speed", "1", "--decision-hz", "1"],
+        &["--duration", "49", "--json", "--quiet"],
+    ]
+    .concat();
+    let slow = json_of(&slow);
+    assert!(slow["mean"].as_f64() < lock_step["mean"].as_f64(), "{slow} {lock_step}");
+    let err = failure(&[&common[..], &["--speed", "2"]].concat());
+    assert!(err.contains("--speed applies to --time continuous only"), "{err}");
+    let err = failure(&[&common[..], &["--time", "continuous", "--decision-hz", "0"]].concat());
+    assert!(err.contains("decision_hz") && err.contains("positive"), "{err}");
+}
+
+#[test]
 fn scenarios_round_trip_through_the_file_format() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("gen.jsonl");

@@ -41,17 +41,39 @@ fn suites_sweep_their_points_and_points_reproduce() {
     let mut episodes = 0;
     let first = run_point(Suite::TeamSize, greedy, || episodes += 1).unwrap();
     assert_eq!(episodes, 3);
+    assert_eq!(first.len(), 1, "a lock-step point is one row");
+    let first = &first[0];
     // Everything but the measured decision time reproduces.
-    let second = run_point(Suite::TeamSize, greedy, || {}).unwrap();
+    let second = &run_point(Suite::TeamSize, greedy, || {}).unwrap()[0];
     assert_eq!((first.mean, first.std, first.sem), (second.mean, second.std, second.sem));
     assert!(first.mean > 0.0 && first.episodes == 3);
 
     assert!(Suite::parse("no-such-suite").is_none());
-    for name in ["team-size", "street-map", "timing"] {
+    for name in ["team-size", "street-map", "timing", "quadrotor"] {
         let suite = Suite::parse(name).unwrap();
         assert_eq!(suite.name(), name);
         assert!(!suite_points(suite, &on_map(&graph), 1, 0).unwrap().points.is_empty(), "{name}");
     }
+}
+
+#[test]
+fn the_quadrotor_suite_gives_a_curve_per_controller() {
+    let graph = common::grid_graph(20, 20, |_, _| false);
+    let points = suite_points(Suite::Quadrotor, &on_map(&graph), 2, 5).unwrap().points;
+    let labels: Vec<&str> = points.iter().map(|p| p.label.as_str()).collect();
+    assert_eq!(labels, ["greedy", "greedy-claim", "gnn-nl19", "expert"]);
+    assert!(points.iter().all(|p| p.scenarios.iter().all(|s| s.robots().len() == 10)));
+    let greedy = &points[0];
+    assert!(matches!(greedy.time, covplan::eval::Time::Continuous(_)));
+    let rows = run_point(Suite::Quadrotor, greedy, || {}).unwrap();
+    let xs: Vec<f64> = rows.iter().map(|r| r.x).collect();
+    assert_eq!(xs, greedy.xs());
+    assert_eq!((xs.first(), xs.last(), xs.len()), (Some(&0.0), Some(&400.0), 21));
+    assert_eq!(rows[0].mean, 0.0);
+    assert!(rows.windows(2).all(|w| w[0].mean <= w[1].mean), "coverage only grows");
+    assert!(rows.last().unwrap().mean > 0.0);
+    // The curve's last row is the point's key, which the CLI resumes by.
+    assert_eq!(rows.last().unwrap().key(), greedy.key(Suite::Quadrotor));
 }
 
 #[test]
@@ -91,10 +113,10 @@ fn receptive_field_sweeps_every_k_and_reports_the_sweep_models_it_lacks() {
     assert_eq!(shipped, [19.0, 19.0, 19.0]);
 
     // The sweep model runs, and it is the shipped model's policy under another name.
-    let sweep = run_point(Suite::ReceptiveField, gnn[0], || {}).unwrap();
+    let sweep = &run_point(Suite::ReceptiveField, gnn[0], || {}).unwrap()[0];
     let same =
         plan.points.iter().find(|p| p.label == "gnn-nl19-shipped" && p.task.name() == "coverage").unwrap();
-    assert_eq!(sweep.mean, run_point(Suite::ReceptiveField, same, || {}).unwrap().mean);
+    assert_eq!(sweep.mean, run_point(Suite::ReceptiveField, same, || {}).unwrap()[0].mean);
     std::fs::remove_dir_all(&models).unwrap();
 }
 

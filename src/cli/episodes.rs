@@ -5,12 +5,54 @@ use std::path::PathBuf;
 use clap::Args;
 use covplan::core::Scenario;
 use covplan::core::TaskKind;
+use covplan::core::continuous::TimeOptions;
 use covplan::core::map::WindowOptions;
 use covplan::core::rng::derive_seed;
 use covplan::core::sim::{DEFAULT_SENSING_RADIUS, Task};
 use covplan::core::sim::{EpisodeOptions, generate_scenario};
+use covplan::eval::Time;
 
 use super::map_source::{LoadedMap, MapArgs, load_scenarios};
+
+/// How episodes advance in time.
+#[derive(Debug, Clone, Args)]
+pub(crate) struct TimeArgs {
+    /// `discrete`: lock-step moves for the scenario's horizon (the paper's simulator); `continuous`:
+    /// robots cross edges at --speed, decide when they arrive in a loop at --decision-hz, for --duration
+    /// seconds (reward: interest waypoints reached within it).
+    #[arg(long, default_value = "discrete", value_parser = ["discrete", "continuous"])]
+    pub(crate) time: String,
+    /// Continuous time: every robot's speed along an edge, m/s [default: 1].
+    #[arg(long)]
+    pub(crate) speed: Option<f64>,
+    /// Continuous time: the episode's length in seconds [default: 400].
+    #[arg(long)]
+    pub(crate) duration: Option<f64>,
+    /// Continuous time: decisions per second [default: 10].
+    #[arg(long)]
+    pub(crate) decision_hz: Option<f64>,
+}
+
+impl TimeArgs {
+    /// The time mode; the continuous options are checked here, and are an error in discrete time.
+    pub(crate) fn time(&self) -> anyhow::Result<Time> {
+        let given =
+            [("--speed", self.speed), ("--duration", self.duration), ("--decision-hz", self.decision_hz)];
+        if self.time == "discrete" {
+            if let Some((flag, _)) = given.iter().find(|(_, v)| v.is_some()) {
+                anyhow::bail!("{flag} applies to --time continuous only");
+            }
+            return Ok(Time::Discrete);
+        }
+        let options = TimeOptions {
+            speed: self.speed.unwrap_or(1.0),
+            duration: self.duration.unwrap_or(400.0),
+            decision_hz: self.decision_hz.unwrap_or(10.0),
+        };
+        options.validate().map_err(|e| anyhow::anyhow!("--time continuous: {e}"))?;
+        Ok(Time::Continuous(options))
+    }
+}
 
 /// How generated episodes are laid out (defaults: the paper's).
 #[derive(Debug, Clone, Args)]

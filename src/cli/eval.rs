@@ -6,11 +6,12 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Args;
 use covplan::control::ControllerKind;
-use covplan::eval::{ControllerSpec, build_controller, evaluate};
+use covplan::eval::Time;
+use covplan::eval::{ControllerSpec, build_controller, evaluate_in};
 use covplan::routing::SolverOptions;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::episodes::{ScenarioSource, TaskArgs};
+use super::episodes::{ScenarioSource, TaskArgs, TimeArgs};
 
 /// Options of `covplan eval`.
 #[derive(Debug, Args)]
@@ -24,6 +25,8 @@ pub(crate) struct EvalCmd {
     k: Option<u32>,
     #[command(flatten)]
     task: TaskArgs,
+    #[command(flatten)]
+    time: TimeArgs,
     #[command(flatten)]
     source: ScenarioSource,
     /// Seed for controllers that use randomness (derived per episode).
@@ -56,6 +59,7 @@ pub(crate) struct EvalCmd {
 pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
     let scenarios = cmd.source.load()?;
     let task = cmd.task.task();
+    let time = cmd.time.time()?;
     let spec = ControllerSpec {
         kind: cmd.controller,
         // `--k` is the controller's receptive field: a radius for greedy, a lookahead for the expert.
@@ -82,7 +86,7 @@ pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
     );
     bar.set_prefix(controller.name());
     let mut sum = 0u64;
-    let report = evaluate(&scenarios, task, controller.as_mut(), cmd.controller_seed, |i, r| {
+    let report = evaluate_in(&scenarios, task, time, controller.as_mut(), cmd.controller_seed, |i, r| {
         sum += u64::from(r.reward);
         bar.set_message(format!("mean {:.2}", sum as f64 / (i + 1) as f64));
         bar.inc(1);
@@ -110,7 +114,8 @@ pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
         let held: u32 = report.details.iter().map(|d| d.held_back).sum();
         let ms: f64 = report.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>()
             / report.episodes.max(1) as f64;
-        println!("held-back moves {held}, decision time {ms:.3} ms per step");
+        let per = if matches!(time, Time::Continuous(_)) { "decision" } else { "step" };
+        println!("held-back moves {held}, decision time {ms:.3} ms per {per}");
     }
     Ok(())
 }

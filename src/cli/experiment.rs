@@ -14,7 +14,7 @@ use super::map_source::{MapArgs, load_scenarios};
 /// Options of `covplan experiment`.
 #[derive(Debug, Args)]
 pub(crate) struct ExperimentCmd {
-    /// The suite: receptive-field, team-size, diameter, street-map or timing.
+    /// The suite: receptive-field, team-size, diameter, street-map, timing or quadrotor.
     #[arg(value_parser = parse_suite)]
     suite: Suite,
     /// Episodes per point.
@@ -41,12 +41,14 @@ pub(crate) struct ExperimentCmd {
 }
 
 /// The suite's map: the 5659-waypoint ARL map (perimeter band 12, as `arl-explorefull-100r`), the
-/// 1266-waypoint one (band 2, whose windows the sub-map scenarios are) for `diameter` and
-/// `receptive-field`, or the Paris street map merged 3 x 3 (3822 waypoints, 15 m apart).
+/// 1266-waypoint one (band 2, whose windows the sub-map scenarios are) for `diameter`,
+/// `receptive-field` and `quadrotor`, or the Paris street map merged 3 x 3 (3822 waypoints, 15 m apart).
 fn suite_map(suite: Suite, shared: &Path) -> MapArgs {
     let (source, perimeter, downsample) = match suite {
         Suite::StreetMap => (shared.join("maps/movingai/Paris_1_256.map"), None, 3),
-        Suite::Diameter | Suite::ReceptiveField => (shared.join("maps/arl/grid_slice10.npy"), Some(2.0), 1),
+        Suite::Diameter | Suite::ReceptiveField | Suite::Quadrotor => {
+            (shared.join("maps/arl/grid_slice10.npy"), Some(2.0), 1)
+        }
         Suite::TeamSize | Suite::Timing => (shared.join("maps/arl/grid_slice10.npy"), Some(12.0), 1),
     };
     // `file` takes the Paris file's width from its rows: its header says 257 columns where every row has
@@ -132,14 +134,15 @@ pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
             continue;
         }
         bar.set_message(format!("{} {} {}={}", point.task.name(), point.label, point.x_name, point.x));
-        let result = run_point(suite, point, || bar.inc(1))?;
-        rows.retain(|r| r.key() != key);
-        rows.push(result);
+        let results = run_point(suite, point, || bar.inc(1))?;
+        let keys = point.keys(suite);
+        rows.retain(|r| !keys.contains(&r.key()));
+        rows.extend(results);
         // Written after every point, so an interrupted run resumes where it stopped.
         write_rows(&csv_path, &rows)?;
     }
     bar.finish_and_clear();
-    let order: Vec<_> = points.iter().map(|p| p.key(suite)).collect();
+    let order: Vec<_> = points.iter().flat_map(|p| p.keys(suite)).collect();
     rows.retain(|r| order.contains(&r.key()));
     rows.sort_by_key(|r| order.iter().position(|k| *k == r.key()));
     write_rows(&csv_path, &rows)?;
@@ -330,6 +333,12 @@ fn draw<DB: plotters::prelude::DrawingBackend>(
                 .map_err(err)?
                 .label(format!("paper: {c}"))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(1)));
+            // A published figure may be a single point (the quadrotor run's final counts).
+            chart
+                .draw_series(
+                    series(reference, c).iter().map(|r| Cross::new((r.x, r.mean), 5, color.stroke_width(2))),
+                )
+                .map_err(err)?;
         }
         chart
             .configure_series_labels()

@@ -86,7 +86,19 @@ pub trait Controller: Send {
     /// one of its neighbours. Conflicts between robots are resolved by the caller's move rule.
     fn next_waypoints(&mut self, snapshot: &Snapshot) -> Result<Vec<WaypointId>>;
 
+    /// The next waypoint of the robots `deciding` marks, when the others are in transit (held at the
+    /// waypoint they are committed to): entries of the others are not used. Controllers that can decide
+    /// for a part of the team with the rest fixed override it; the default decides for every robot.
+    fn next_waypoints_for(&mut self, snapshot: &Snapshot, deciding: &[bool]) -> Result<Vec<WaypointId>> {
+        let _ = deciding;
+        self.next_waypoints(snapshot)
+    }
+
     /// Called at the start of every episode with its seed and its horizon (moves per robot); stateless
     /// controllers ignore it.
     fn reset(&mut self, _seed: u64, _horizon: u32) {}
+
+    /// Called before a decision in continuous time with the moves' worth of time already spent, so a
+    /// controller that plans to the horizon knows what is left (in lock-step, that is the steps taken).
+    fn elapsed(&mut self, _moves: u32) {}
 }

@@ -3,6 +3,7 @@
 //! Architecture invariant: nothing here does I/O, reads the clock, spawns threads or uses a global RNG.
 //! Parsers take bytes plus a label for messages; randomness comes from explicit seeds.
 
+pub mod continuous;
 pub mod error;
 pub mod graph;
 pub mod map;

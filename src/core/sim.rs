@@ -146,26 +146,214 @@ pub fn resolve_moves(current: &[u32], targets: &mut [u32]) -> Vec<bool> {
     held
 }
 
-/// A running episode of one task on one scenario.
+/// What an episode knows and has done, whatever moves the robots: the interest, visited and discovered
+/// waypoints, sensing, and the snapshot controllers see. The lock-step [`Simulator`] and the
+/// continuous-time one (`super::continuous`) both keep their robots' motion beside one of these.
 #[derive(Debug, Clone)]
-pub struct Simulator {
-    graph: Arc<WaypointGraph>,
-    task: Task,
-    horizon: u32,
-    positions: Vec<u32>,
+pub(crate) struct Field {
+    pub(crate) graph: Arc<WaypointGraph>,
+    pub(crate) task: Task,
     is_interest: Vec<bool>,
     visited: Vec<bool>,
     discovered: Vec<bool>,
     n_discovered: usize,
-    /// Waypoints the last sensing discovered (at the start, or by the last step), in discovery order.
+    /// Waypoints the last sensing discovered, in discovery order.
     fresh: Vec<u32>,
     remaining: usize,
-    step: u32,
     total_reward: u32,
     /// The graph over discovered waypoints and their ids, rebuilt only when discovery grows.
     visible: Option<(usize, Arc<WaypointGraph>, Vec<WaypointId>)>,
     /// Exploration: waypoints bucketed by position, so sensing looks only near each robot.
     buckets: Option<Buckets>,
+}
+
+impl Field {
+    /// The state at the start: the start waypoints count as visited (without reward); nothing is sensed
+    /// yet.
+    pub(crate) fn new(scenario: &Scenario, task: Task) -> Result<Self> {
+        if let Task::Exploration { sensing_radius } = task
+            && !(sensing_radius.is_finite() && sensing_radius >= 0.0)
+        {
+            return Err(CoreError::invalid(
+                "sensing_radius",
+                format!("must be non-negative, got {sensing_radius}"),
+            ));
+        }
+        let n = scenario.graph().len();
+        let mut is_interest = vec![false; n];
+        for &w in scenario.interest() {
+            is_interest[w as usize] = true;
+        }
+        let mut visited = vec![false; n];
+        for &w in scenario.robots() {
+            visited[w as usize] = true;
+        }
+        let remaining = (0..n).filter(|&v| is_interest[v] && !visited[v]).count();
+        Ok(Self {
+            graph: scenario.graph().clone(),
+            task,
+            is_interest,
+            visited,
+            discovered: vec![matches!(task, Task::Coverage); n],
+            n_discovered: if matches!(task, Task::Coverage) { n } else { 0 },
+            fresh: Vec::new(),
+            remaining,
+            total_reward: 0,
+            visible: None,
+            buckets: match task {
+                Task::Coverage => None,
+                Task::Exploration { sensing_radius } => Some(Buckets::new(scenario.graph(), sensing_radius)),
+            },
+        })
+    }
+
+    /// Exploration: discovers what robots sense, each standing on waypoint `on` (which it always senses)
+    /// or in transit with no waypoint under it, at position `at`. `fresh` then lists what this sensing
+    /// discovered.
+    pub(crate) fn sense(&mut self, robots: impl Iterator<Item = (Option<u32>, [f64; 2])>) {
+        self.fresh.clear();
+        let (Task::Exploration { sensing_radius }, Some(buckets)) = (self.task, &self.buckets) else {
+            return;
+        };
+        for (on, p) in robots {
+            if let Some(r) = on
+                && !self.discovered[r as usize]
+            {
+                self.discovered[r as usize] = true;
+                self.n_discovered += 1;
+                self.fresh.push(r);
+            }
+            for v in buckets.near(p) {
+                if !self.discovered[v as usize] && distance(p, self.graph.position(v)) <= sensing_radius {
+                    self.discovered[v as usize] = true;
+                    self.n_discovered += 1;
+                    self.fresh.push(v);
+                }
+            }
+        }
+    }
+
+    /// A robot reached `v`: true when that earned a reward.
+    pub(crate) fn visit(&mut self, v: u32) -> bool {
+        if self.visited[v as usize] {
+            return false;
+        }
+        self.visited[v as usize] = true;
+        if self.is_interest[v as usize] {
+            self.remaining -= 1;
+            self.total_reward += 1;
+            return true;
+        }
+        false
+    }
+
+    pub(crate) fn newly_discovered(&self) -> &[u32] {
+        &self.fresh
+    }
+
+    pub(crate) fn total_reward(&self) -> u32 {
+        self.total_reward
+    }
+
+    pub(crate) fn remaining(&self) -> usize {
+        self.remaining
+    }
+
+    pub(crate) fn is_visited(&self, v: u32) -> bool {
+        self.visited[v as usize]
+    }
+
+    pub(crate) fn is_discovered(&self, v: u32) -> bool {
+        self.discovered[v as usize]
+    }
+
+    /// What the controllers see (see [`Simulator::snapshot`]), with each robot at the scenario waypoint
+    /// `robot_at` (in transit: the one it is committed to) and, in transit, `robot_left` the one it left
+    /// (empty when every robot stands).
+    pub(crate) fn snapshot(&mut self, robot_at: &[u32], robot_left: &[Option<u32>]) -> Snapshot {
+        let robot_ids: Vec<u64> = (0..robot_at.len() as u64).collect();
+        let n = self.graph.len();
+        let flags = |v: usize| self.is_interest[v] && !self.visited[v];
+        let (snapshot, dense) = match self.task {
+            Task::Coverage => {
+                let ids = (0..n as u64).collect();
+                let interest = (0..n).map(flags).collect();
+                let snapshot = Snapshot::from_parts(
+                    ids,
+                    self.graph.clone(),
+                    interest,
+                    vec![false; n],
+                    robot_ids,
+                    robot_at.to_vec(),
+                );
+                (snapshot, None)
+            }
+            Task::Exploration { .. } => {
+                let fresh = self.visible.as_ref().is_some_and(|(count, _, _)| *count == self.n_discovered);
+                if !fresh {
+                    let keep: Vec<u32> = (0..n as u32).filter(|&v| self.discovered[v as usize]).collect();
+                    let sub = self.graph.induced_subgraph(&keep);
+                    let ids = keep.iter().map(|&v| u64::from(v)).collect();
+                    self.visible = Some((self.n_discovered, Arc::new(sub), ids));
+                }
+                let (_, sub, ids) = self.visible.as_ref().expect("visible graph was just built");
+                let interest = ids.iter().map(|&v| flags(v as usize)).collect();
+                let frontier = ids
+                    .iter()
+                    .map(|&v| self.graph.neighbours(v as u32).iter().any(|&w| !self.discovered[w as usize]))
+                    .collect();
+                // Robots always stand on (or head for) discovered waypoints, so their dense index exists.
+                let dense = |p: u32| ids.binary_search(&u64::from(p)).unwrap_or(0) as u32;
+                let robot_at = robot_at.iter().map(|&p| dense(p)).collect();
+                let snapshot =
+                    Snapshot::from_parts(ids.clone(), sub.clone(), interest, frontier, robot_ids, robot_at);
+                (snapshot, Some(ids))
+            }
+        };
+        // The simulator's own state is always a valid snapshot.
+        let snapshot = snapshot.expect("simulator state forms a valid snapshot");
+        if robot_left.iter().all(Option::is_none) {
+            return snapshot;
+        }
+        let left = robot_left
+            .iter()
+            .map(|l| {
+                l.map(|v| match dense {
+                    Some(ids) => ids.binary_search(&u64::from(v)).unwrap_or(0) as u32,
+                    None => v,
+                })
+            })
+            .collect();
+        snapshot.with_transit(left).expect("a robot in transit left a neighbour of its target")
+    }
+
+    /// Checks that robot `i`, standing on `at`, may ask for waypoint id `t`; returns it dense.
+    pub(crate) fn check_target(&self, i: usize, at: u32, t: WaypointId) -> Result<u32> {
+        let ok = t < self.graph.len() as u64 && (t == u64::from(at) || self.graph.has_edge(at, t as u32));
+        if !ok {
+            return Err(CoreError::invalid(
+                format!("targets[{i}]"),
+                format!("waypoint {t} is neither robot {i}'s waypoint {at} nor a neighbour of it"),
+            ));
+        }
+        if !self.discovered[t as usize] {
+            return Err(CoreError::invalid(
+                format!("targets[{i}]"),
+                format!("waypoint {t} is not discovered"),
+            ));
+        }
+        Ok(t as u32)
+    }
+}
+
+/// A running episode of one task on one scenario, in lock-step: every robot moves (or stays) once per
+/// step.
+#[derive(Debug, Clone)]
+pub struct Simulator {
+    field: Field,
+    horizon: u32,
+    positions: Vec<u32>,
+    step: u32,
 }
 
 /// Waypoints in square buckets of side `size` (at least the sensing radius).
@@ -204,83 +392,35 @@ impl Buckets {
 impl Simulator {
     /// Starts an episode: robots on their start waypoints, which count as visited (without reward).
     pub fn new(scenario: &Scenario, task: Task) -> Result<Self> {
-        if let Task::Exploration { sensing_radius } = task
-            && !(sensing_radius.is_finite() && sensing_radius >= 0.0)
-        {
-            return Err(CoreError::invalid(
-                "sensing_radius",
-                format!("must be non-negative, got {sensing_radius}"),
-            ));
-        }
-        let n = scenario.graph().len();
-        let mut is_interest = vec![false; n];
-        for &w in scenario.interest() {
-            is_interest[w as usize] = true;
-        }
-        let mut visited = vec![false; n];
-        for &w in scenario.robots() {
-            visited[w as usize] = true;
-        }
-        let remaining = (0..n).filter(|&v| is_interest[v] && !visited[v]).count();
         let mut sim = Self {
-            graph: scenario.graph().clone(),
-            task,
+            field: Field::new(scenario, task)?,
             horizon: scenario.horizon(),
             positions: scenario.robots().to_vec(),
-            is_interest,
-            visited,
-            discovered: vec![matches!(task, Task::Coverage); n],
-            n_discovered: if matches!(task, Task::Coverage) { n } else { 0 },
-            fresh: Vec::new(),
-            remaining,
             step: 0,
-            total_reward: 0,
-            visible: None,
-            buckets: match task {
-                Task::Coverage => None,
-                Task::Exploration { sensing_radius } => Some(Buckets::new(scenario.graph(), sensing_radius)),
-            },
         };
         sim.sense();
         Ok(sim)
     }
 
     fn sense(&mut self) {
-        self.fresh.clear();
-        let (Task::Exploration { sensing_radius }, Some(buckets)) = (self.task, &self.buckets) else {
-            return;
-        };
-        for &r in &self.positions {
-            let p = self.graph.position(r);
-            if !self.discovered[r as usize] {
-                self.discovered[r as usize] = true;
-                self.n_discovered += 1;
-                self.fresh.push(r);
-            }
-            for v in buckets.near(p) {
-                if !self.discovered[v as usize] && distance(p, self.graph.position(v)) <= sensing_radius {
-                    self.discovered[v as usize] = true;
-                    self.n_discovered += 1;
-                    self.fresh.push(v);
-                }
-            }
-        }
+        let graph = self.field.graph.clone();
+        self.field.sense(self.positions.iter().map(|&r| (Some(r), graph.position(r))));
     }
 
     /// Exploration: the waypoints discovered at the start ([`Simulator::new`]) or by the last step; in
     /// coverage always empty, since every waypoint is known from the start.
     pub fn newly_discovered(&self) -> &[u32] {
-        &self.fresh
+        self.field.newly_discovered()
     }
 
     /// The task.
     pub fn task(&self) -> Task {
-        self.task
+        self.field.task
     }
 
     /// The full graph (simulator internals: evaluation code only, never controllers).
     pub fn graph(&self) -> &Arc<WaypointGraph> {
-        &self.graph
+        &self.field.graph
     }
 
     /// Robot waypoints, by robot index.
@@ -300,74 +440,34 @@ impl Simulator {
 
     /// Reward collected so far.
     pub fn total_reward(&self) -> u32 {
-        self.total_reward
+        self.field.total_reward()
     }
 
     /// Interest waypoints not yet visited.
     pub fn remaining_interest(&self) -> usize {
-        self.remaining
+        self.field.remaining()
     }
 
     /// True when waypoint `v` has been visited.
     pub fn is_visited(&self, v: u32) -> bool {
-        self.visited[v as usize]
+        self.field.is_visited(v)
     }
 
     /// True when waypoint `v` has been discovered (always in coverage).
     pub fn is_discovered(&self, v: u32) -> bool {
-        self.discovered[v as usize]
+        self.field.is_discovered(v)
     }
 
     /// True when the horizon is used up or nothing is left to visit.
     pub fn done(&self) -> bool {
-        self.step >= self.horizon || self.remaining == 0
+        self.step >= self.horizon || self.field.remaining() == 0
     }
 
     /// What the controllers see: in coverage the whole graph; in exploration only discovered waypoints and
     /// the edges between them, with frontier flags. Waypoint ids are the scenario's waypoint indices and
     /// robot ids are robot indices.
     pub fn snapshot(&mut self) -> Snapshot {
-        let robot_ids: Vec<u64> = (0..self.positions.len() as u64).collect();
-        let n = self.graph.len();
-        let flags = |v: usize| self.is_interest[v] && !self.visited[v];
-        let snapshot = match self.task {
-            Task::Coverage => {
-                let ids = (0..n as u64).collect();
-                let interest = (0..n).map(flags).collect();
-                Snapshot::from_parts(
-                    ids,
-                    self.graph.clone(),
-                    interest,
-                    vec![false; n],
-                    robot_ids,
-                    self.positions.clone(),
-                )
-            }
-            Task::Exploration { .. } => {
-                let fresh = self.visible.as_ref().is_some_and(|(count, _, _)| *count == self.n_discovered);
-                if !fresh {
-                    let keep: Vec<u32> = (0..n as u32).filter(|&v| self.discovered[v as usize]).collect();
-                    let sub = self.graph.induced_subgraph(&keep);
-                    let ids = keep.iter().map(|&v| u64::from(v)).collect();
-                    self.visible = Some((self.n_discovered, Arc::new(sub), ids));
-                }
-                let (_, sub, ids) = self.visible.as_ref().expect("visible graph was just built");
-                let interest = ids.iter().map(|&v| flags(v as usize)).collect();
-                let frontier = ids
-                    .iter()
-                    .map(|&v| self.graph.neighbours(v as u32).iter().any(|&w| !self.discovered[w as usize]))
-                    .collect();
-                // Robots always stand on discovered waypoints, so their dense index exists.
-                let robot_at = self
-                    .positions
-                    .iter()
-                    .map(|&p| ids.binary_search(&u64::from(p)).unwrap_or(0) as u32)
-                    .collect();
-                Snapshot::from_parts(ids.clone(), sub.clone(), interest, frontier, robot_ids, robot_at)
-            }
-        };
-        // The simulator's own state is always a valid snapshot.
-        snapshot.expect("simulator state forms a valid snapshot")
+        self.field.snapshot(&self.positions, &[])
     }
 
     /// Applies one step. `targets[i]` is the waypoint id robot i asks for (its own or a neighbour's).
@@ -384,38 +484,17 @@ impl Simulator {
         }
         let mut dense = Vec::with_capacity(targets.len());
         for (i, &t) in targets.iter().enumerate() {
-            let at = self.positions[i];
-            let ok = t < self.graph.len() as u64 && (t == u64::from(at) || self.graph.has_edge(at, t as u32));
-            if !ok {
-                return Err(CoreError::invalid(
-                    format!("targets[{i}]"),
-                    format!("waypoint {t} is neither robot {i}'s waypoint {at} nor a neighbour of it"),
-                ));
-            }
-            if !self.discovered[t as usize] {
-                return Err(CoreError::invalid(
-                    format!("targets[{i}]"),
-                    format!("waypoint {t} is not discovered"),
-                ));
-            }
-            dense.push(t as u32);
+            dense.push(self.field.check_target(i, self.positions[i], t)?);
         }
         let held_back = resolve_moves(&self.positions, &mut dense);
         self.positions = dense;
-        let mut reward = 0;
+        let before = self.field.total_reward();
         for &p in &self.positions {
-            if !self.visited[p as usize] {
-                self.visited[p as usize] = true;
-                if self.is_interest[p as usize] {
-                    reward += 1;
-                    self.remaining -= 1;
-                }
-            }
+            self.field.visit(p);
         }
         self.step += 1;
-        self.total_reward += reward;
         self.sense();
-        Ok(StepOutcome { reward, held_back })
+        Ok(StepOutcome { reward: self.field.total_reward() - before, held_back })
     }
 }
 

@@ -259,6 +259,26 @@ impl Snapshot {
         Ok(Self { ids, graph, interest, frontier, robot_ids, robot_at, robot_left: Vec::new() })
     }
 
+    /// This snapshot with robots in transit: `left[i]` is the dense waypoint robot `i` left for the one it
+    /// is committed to (where it is held now), `None` for a robot that stands.
+    pub fn with_transit(mut self, left: Vec<Option<u32>>) -> Result<Self> {
+        if left.len() != self.robot_at.len() {
+            return Err(CoreError::invalid("robots", "transit and robots disagree in length"));
+        }
+        for (i, l) in left.iter().enumerate() {
+            if let Some(from) = *l
+                && !((from as usize) < self.len() && self.graph.has_edge(from, self.robot_at[i]))
+            {
+                return Err(CoreError::invalid(
+                    format!("robots[{i}].waypoint"),
+                    "a robot in transit must have left a neighbour of the waypoint it is committed to",
+                ));
+            }
+        }
+        self.robot_left = if left.iter().any(Option::is_some) { left } else { Vec::new() };
+        Ok(self)
+    }
+
     /// The graph over dense waypoint indices.
     pub fn graph(&self) -> &WaypointGraph {
         &self.graph

@@ -6,9 +6,11 @@ use std::path::{Path, PathBuf};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::runner::{EvalError, evaluate};
+use super::runner::{EvalError, Time, evaluate_in};
+use super::stats::Summary;
 use crate::control::ControllerKind;
 use crate::core::Scenario;
+use crate::core::continuous::TimeOptions;
 use crate::core::graph::WaypointGraph;
 use crate::core::map::WindowOptions;
 use crate::core::rng::{derive_seed, seeded};
@@ -28,12 +30,20 @@ pub enum Suite {
     StreetMap,
     /// Decision time against team size.
     Timing,
+    /// The paper's quadrotor demonstration: ten robots on the whole map in continuous time.
+    Quadrotor,
 }
 
 impl Suite {
     /// Every suite, in the order the docs list them.
-    pub const ALL: [Suite; 5] =
-        [Self::ReceptiveField, Self::TeamSize, Self::Diameter, Self::StreetMap, Self::Timing];
+    pub const ALL: [Suite; 6] = [
+        Self::ReceptiveField,
+        Self::TeamSize,
+        Self::Diameter,
+        Self::StreetMap,
+        Self::Timing,
+        Self::Quadrotor,
+    ];
 
     /// Its one spelling.
     pub fn name(self) -> &'static str {
@@ -43,6 +53,7 @@ impl Suite {
             Self::Diameter => "diameter",
             Self::StreetMap => "street-map",
             Self::Timing => "timing",
+            Self::Quadrotor => "quadrotor",
         }
     }
 
@@ -64,6 +75,17 @@ pub const DIAMETER_BINS: &[u32] = &[30, 40, 50, 60, 70, 80, 90, 100, 110, 120];
 /// Ruin-and-recreate iterations per solve of the `timing` suite's expert: about 0.1 s per step for 4 to
 /// 100 robots on this 2-core machine, where its default (20 per interest waypoint) takes seconds.
 pub const TIMING_EXPERT_ITERATIONS: u64 = 10_000;
+
+/// The `quadrotor` suite's flight: 1 m/s along every edge (a cautious waypoint-following speed for a small
+/// quadrotor; the paper does not state its own), 400 s, decisions at 10 Hz as the original's ROS loop
+/// (reference 7, "Quadrotor simulation").
+pub const QUADROTOR_TIME: TimeOptions = TimeOptions { speed: 1.0, duration: 400.0, decision_hz: 10.0 };
+
+/// The `quadrotor` suite's team.
+pub const QUADROTOR_ROBOTS: usize = 10;
+
+/// Seconds between the points of the `quadrotor` suite's coverage-against-time curves.
+pub const QUADROTOR_EVERY: f64 = 20.0;
 
 /// The directory name of a sweep model (`covplan train` run packaged with `covplan package`) for
 /// `task`, the linear or non-linear architecture and receptive field `k`, e.g. `coverage-nl-k7`.
@@ -132,12 +154,41 @@ pub struct PointSpec {
     pub x: f64,
     /// The scenarios, generated from fixed seeds.
     pub scenarios: Vec<Scenario>,
+    /// How its episodes advance. In continuous time a point is a curve: it gives a result row at every
+    /// `curve_every` seconds up to `x` (the duration).
+    pub time: Time,
+    /// Continuous time: seconds between the rows of its curve.
+    pub curve_every: f64,
 }
 
 impl PointSpec {
-    /// The key that identifies this point in a results file.
+    /// The key that identifies this point in a results file (a curve's: its last row's).
     pub fn key(&self, suite: Suite) -> (String, String, String, String) {
-        (suite.name().to_string(), self.task.name().to_string(), self.label.clone(), format!("{}", self.x))
+        self.key_at(suite, self.x)
+    }
+
+    fn key_at(&self, suite: Suite, x: f64) -> (String, String, String, String) {
+        (suite.name().to_string(), self.task.name().to_string(), self.label.clone(), format!("{x}"))
+    }
+
+    /// The x of every row the point gives: its own, or a curve's from 0 to the duration.
+    pub fn xs(&self) -> Vec<f64> {
+        match self.time {
+            Time::Discrete => vec![self.x],
+            Time::Continuous(_) => {
+                let n = (self.x / self.curve_every + 1e-9).floor() as usize;
+                let mut xs: Vec<f64> = (0..=n).map(|i| i as f64 * self.curve_every).collect();
+                if xs.last().is_some_and(|&l| l < self.x - 1e-9) {
+                    xs.push(self.x);
+                }
+                xs
+            }
+        }
+    }
+
+    /// The keys of every row the point gives.
+    pub fn keys(&self, suite: Suite) -> Vec<(String, String, String, String)> {
+        self.xs().into_iter().map(|x| self.key_at(suite, x)).collect()
     }
 }
 
@@ -211,6 +262,7 @@ pub fn suite_points(
         Suite::TeamSize | Suite::StreetMap | Suite::Timing => {
             plan.points = map_suite_points(suite, inputs.graph, episodes, seed)?;
         }
+        Suite::Quadrotor => plan.points = quadrotor_points(inputs.graph, episodes, seed)?,
     }
     Ok(plan)
 }
@@ -277,6 +329,8 @@ fn receptive_field_points(inputs: &SuiteInputs<'_>, episodes: usize, plan: &mut 
                     x_name: "K",
                     x: f64::from(k),
                     scenarios: scenarios.clone(),
+                    time: Time::Discrete,
+                    curve_every: 0.0,
                 });
             }
         }
@@ -355,6 +409,8 @@ fn diameter_points(
                     x_name: "diameter",
                     x: f64::from(*diameter),
                     scenarios: scenarios.clone(),
+                    time: Time::Discrete,
+                    curve_every: 0.0,
                 });
             }
         }
@@ -388,6 +444,8 @@ fn map_suite_points(
                     x_name: "robots",
                     x: robots as f64,
                     scenarios: scenarios.clone(),
+                    time: Time::Discrete,
+                    curve_every: 0.0,
                 });
             }
             if suite == Suite::Timing {
@@ -410,6 +468,8 @@ fn map_suite_points(
                     x_name: "robots",
                     x: robots as f64,
                     scenarios: scenarios.iter().take(episodes.min(2)).cloned().collect(),
+                    time: Time::Discrete,
+                    curve_every: 0.0,
                 });
             }
         }
@@ -417,28 +477,79 @@ fn map_suite_points(
     Ok(points)
 }
 
-/// Evaluates one point; `on_episode` is called after each episode (progress).
+/// The paper's quadrotor demonstration in continuous time ([`QUADROTOR_TIME`]): ten robots from nearby
+/// starts on the whole map (the 1266-waypoint one, half its waypoints of interest), coverage, greedy,
+/// greedy-claim, the shipped GNN and the receding-horizon expert, each a curve of the reward against time.
+fn quadrotor_points(graph: &WaypointGraph, episodes: usize, seed: u64) -> Result<Vec<PointSpec>, String> {
+    let task = Task::Coverage;
+    let scenarios = scenarios_on(graph, QUADROTOR_ROBOTS, episodes, seed, Suite::Quadrotor.name())
+        .map_err(|e| e.to_string())?;
+    let mut controllers = baseline_controllers(task);
+    controllers.push((
+        "expert".to_string(),
+        ControllerSpec { kind: ControllerKind::Expert, task, ..ControllerSpec::default() },
+    ));
+    Ok(controllers
+        .into_iter()
+        .map(|(label, controller)| PointSpec {
+            task,
+            label,
+            controller,
+            x_name: "seconds",
+            x: QUADROTOR_TIME.duration,
+            scenarios: scenarios.clone(),
+            time: Time::Continuous(QUADROTOR_TIME),
+            curve_every: QUADROTOR_EVERY,
+        })
+        .collect())
+}
+
+/// Evaluates one point, giving a row per x of [`PointSpec::xs`]; `on_episode` is called after each
+/// episode (progress).
 pub fn run_point(
     suite: Suite,
     point: &PointSpec,
     mut on_episode: impl FnMut(),
-) -> Result<PointResult, EvalError> {
+) -> Result<Vec<PointResult>, EvalError> {
     let mut controller = build_controller(&point.controller).map_err(|reason| {
         EvalError::Control(crate::control::ControlError::Internal { controller: point.label.clone(), reason })
     })?;
-    let report = evaluate(&point.scenarios, point.task, controller.as_mut(), 0, |_, _| on_episode())?;
+    let report =
+        evaluate_in(&point.scenarios, point.task, point.time, controller.as_mut(), 0, |_, _| on_episode())?;
     let decision_ms =
         report.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>() / report.episodes.max(1) as f64;
-    Ok(PointResult {
+    let row = |x: f64, summary: Summary| PointResult {
         suite: suite.name().to_string(),
         task: point.task.name().to_string(),
         controller: point.label.clone(),
         x_name: point.x_name.to_string(),
-        x: point.x,
+        x,
         episodes: report.episodes,
-        mean: report.mean,
-        std: report.std,
-        sem: report.sem,
+        mean: summary.mean,
+        std: summary.std,
+        sem: summary.sem,
         decision_ms,
+    };
+    Ok(match point.time {
+        Time::Discrete => {
+            vec![row(
+                point.x,
+                Summary { n: report.episodes, mean: report.mean, std: report.std, sem: report.sem },
+            )]
+        }
+        Time::Continuous(options) => point
+            .xs()
+            .into_iter()
+            .map(|x| {
+                // An episode that ended early (nothing left) keeps its final reward.
+                let tick = (x * options.decision_hz + 1e-9).floor() as usize;
+                let at: Vec<f64> = report
+                    .details
+                    .iter()
+                    .map(|d| f64::from(d.curve.get(tick).or(d.curve.last()).copied().unwrap_or(0)))
+                    .collect();
+                row(x, Summary::of(&at))
+            })
+            .collect(),
     })
 }

@@ -7,7 +7,10 @@ pub mod runner;
 pub mod stats;
 
 pub use crate::registry::{ControllerSpec, build_controller};
-pub use checker::{CheckError, CheckedEpisode, check_episode};
+pub use checker::{CheckError, CheckedContinuous, CheckedEpisode, check_continuous, check_episode};
 pub use plan_checker::{PlanError, check_plan};
-pub use runner::{EpisodeResult, EpisodeTrace, EvalError, EvalReport, evaluate, run_episode};
+pub use runner::{
+    ContinuousTrace, EpisodeResult, EpisodeTrace, EvalError, EvalReport, Time, evaluate, evaluate_in,
+    run_continuous_episode, run_episode,
+};
 pub use stats::Summary;

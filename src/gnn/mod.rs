@@ -397,6 +397,15 @@ impl Controller for GnnController {
         let decision = decide(&self.kernel, snapshot, &mut self.workspace);
         Ok(decision.targets.into_iter().map(|w| snapshot.id(w)).collect())
     }
+
+    fn next_waypoints_for(
+        &mut self,
+        snapshot: &Snapshot,
+        deciding: &[bool],
+    ) -> crate::control::Result<Vec<WaypointId>> {
+        let decision = decide_for(&self.kernel, snapshot, deciding, &mut self.workspace);
+        Ok(decision.targets.into_iter().map(|w| snapshot.id(w)).collect())
+    }
 }
 
 /// One step of the policy: every robot's candidates with their logits and probabilities, the

@@ -159,6 +159,10 @@ impl Controller for RecedingHorizonExpert {
         self.step = 0;
     }
 
+    fn elapsed(&mut self, moves: u32) {
+        self.step = moves;
+    }
+
     fn next_waypoints(&mut self, snapshot: &Snapshot) -> Result<Vec<WaypointId>> {
         let left = self.horizon.saturating_sub(self.step).max(1);
         let seed = derive_seed(self.options.seed, derive_seed(self.episode_seed, u64::from(self.step)));
