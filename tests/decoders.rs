@@ -27,6 +27,7 @@ fn seeds(decoder: &str) -> Vec<Vec<u8>> {
             .collect(),
         edges: vec![pb::Edge { a: 1, b: 2 }, pb::Edge { a: 2, b: 3 }],
         robots: vec![pb::Robot { id: 7, waypoint: 1, committed_to: None }],
+        ..Default::default()
     };
     let model = |name: &str| {
         let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models").join(name);

@@ -202,6 +202,15 @@ async fn grpc_messages_are_checked_before_they_are_decoded() {
     let status = raw_call(server.addr, "/covplan.v1.Planner/NextActions", message).await;
     assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
     assert!(status.message().contains("snapshot.waypoints"), "{}", status.message());
+    // The same in the columnar form: 100 000 packed ids, or 1 200 000 edge pairs (max_edges is 1 000 000 by default).
+    let ids = len_field(1, &[0x00].repeat(100_000));
+    let message = len_field(1, &len_field(4, &ids));
+    let status = raw_call(server.addr, "/covplan.v1.Planner/NextActions", message).await;
+    assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
+    assert!(status.message().contains("snapshot.waypoint_columns: 100000 entries"), "{}", status.message());
+    let message = len_field(1, &len_field(5, &[0x01].repeat(2_400_000)));
+    let status = raw_call(server.addr, "/covplan.v1.Planner/NextActions", message).await;
+    assert!(status.message().contains("snapshot.edge_pairs: 1200000 pairs"), "{}", status.message());
     // Corrupt protobuf is the client's error, not the server's.
     for corrupt in [vec![0x0a, 0x05, 0x01], vec![0x0f, 0x01], vec![0x12, 0xff, 0xff, 0xff, 0xff, 0xff]] {
         let status = raw_call(server.addr, "/covplan.v1.Planner/NextActions", corrupt.clone()).await;
@@ -297,6 +306,7 @@ fn small_site() -> pb::Snapshot {
             pb::Robot { id: 10, waypoint: 1, committed_to: None },
             pb::Robot { id: 11, waypoint: 2, committed_to: None },
         ],
+        ..Default::default()
     }
 }
 

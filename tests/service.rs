@@ -98,6 +98,65 @@ async fn next_actions_over_grpc_and_rest_agree_and_are_conflict_free() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_columnar_snapshot_form_gives_the_same_answer() {
+    let server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let http = reqwest::Client::new();
+    let snapshot = pb_snapshot(&sub_map(3));
+    let columns = covplan::service::messages::columnar_pb(
+        &covplan::service::messages::snapshot_input(Some(snapshot.clone())).unwrap(),
+    );
+    assert!(columns.waypoints.is_empty() && columns.edges.is_empty());
+    let by_messages = client.next_actions(request(&snapshot)).await.unwrap().into_inner();
+    let by_columns = client.next_actions(request(&columns)).await.unwrap().into_inner();
+    assert_eq!(by_columns.actions, by_messages.actions);
+    // Over REST, in the proto3 JSON mapping of the same message.
+    let body = serde_json::json!({ "snapshot": serde_json::to_value(&columns).unwrap() });
+    assert!(body["snapshot"]["waypointColumns"]["ids"].is_array(), "{body}");
+    let rest: serde_json::Value = http
+        .post(format!("http://{}/v1/next-actions", server.addr))
+        .json(&body)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let rest_next: Vec<String> = rest["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["nextWaypoint"].as_str().unwrap().into())
+        .collect();
+    let grpc_next: Vec<String> = by_columns.actions.iter().map(|a| a.next_waypoint.to_string()).collect();
+    assert_eq!(rest_next, grpc_next);
+    // Every column has an entry per id (flags may be left empty); one form of each, not both; pairs.
+    let mut cases: Vec<(pb::Snapshot, &str)> = Vec::new();
+    let mut short = columns.clone();
+    short.waypoint_columns.as_mut().unwrap().y.pop();
+    cases.push((short, "snapshot.waypoint_columns.y"));
+    let mut flags = columns.clone();
+    flags.waypoint_columns.as_mut().unwrap().interest.truncate(3);
+    cases.push((flags, "snapshot.waypoint_columns.interest"));
+    let both = pb::Snapshot { waypoints: snapshot.waypoints.clone(), ..columns.clone() };
+    cases.push((both, "snapshot.waypoint_columns"));
+    let both = pb::Snapshot { edges: snapshot.edges.clone(), ..columns.clone() };
+    cases.push((both, "snapshot.edge_pairs"));
+    let mut odd = columns.clone();
+    odd.edge_pairs.pop();
+    cases.push((odd, "snapshot.edge_pairs"));
+    for (bad, field) in cases {
+        let status = client.next_actions(request(&bad)).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
+        assert!(status.message().contains(field), "{field}: {}", status.message());
+    }
+    // No interest column: nothing needs a visit, which is valid.
+    let mut none = columns.clone();
+    none.waypoint_columns.as_mut().unwrap().interest.clear();
+    assert!(client.next_actions(request(&none)).await.is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_requests_are_rejected_naming_the_field() {
     let server = start(Limits { max_robots: 3, ..Limits::default() }).await;
     let mut client = grpc(server.addr).await;

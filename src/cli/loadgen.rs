@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::Args;
 use covplan::core::scenario::parse_scenarios;
 use covplan::core::{Simulator, Task};
+use covplan::service::SnapshotInput;
 use covplan::service::grpc::pb;
 use covplan::service::grpc::pb::planner_client::PlannerClient;
 
@@ -45,6 +46,10 @@ pub(crate) struct LoadgenCmd {
     /// saturated; prints both p99s and their ratio.
     #[arg(long)]
     saturate: bool,
+    /// Send the snapshot in the columnar form (`waypoint_columns`, `edge_pairs`), the faster one to
+    /// decode for large maps.
+    #[arg(long)]
+    columns: bool,
     /// Simulated missions the starvation benchmark starts.
     #[arg(long, default_value_t = 40)]
     missions: usize,
@@ -67,15 +72,20 @@ fn rss_kib(pid: u32) -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
-fn snapshot_of(path: &PathBuf) -> anyhow::Result<pb::Snapshot> {
+fn snapshot_of(path: &PathBuf, columns: bool) -> anyhow::Result<pb::Snapshot> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let first = text.lines().next().unwrap_or_default();
     let scenario = parse_scenarios(first, &path.display().to_string())?.remove(0);
-    Ok(pb::Snapshot::from(&Simulator::new(&scenario, Task::Coverage)?.snapshot()))
+    let snapshot = Simulator::new(&scenario, Task::Coverage)?.snapshot();
+    Ok(if columns {
+        covplan::service::messages::columnar_pb(&SnapshotInput::from(&snapshot))
+    } else {
+        pb::Snapshot::from(&snapshot)
+    })
 }
 
 pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
-    let snapshot = snapshot_of(&cmd.scenarios)?;
+    let snapshot = snapshot_of(&cmd.scenarios, cmd.columns)?;
     let auth: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>> = match &cmd.auth_token_file {
         None => None,
         Some(path) => {
@@ -153,7 +163,7 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
             pct(1.0),
             errors,
             snapshot.robots.len(),
-            snapshot.waypoints.len(),
+            snapshot.waypoints.len() + snapshot.waypoint_columns.as_ref().map_or(0, |c| c.ids.len()),
             cmd.concurrency,
             cmd.target.len(),
             missions.len()

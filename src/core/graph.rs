@@ -69,15 +69,34 @@ impl WaypointGraph {
             neighbours[fill[b as usize] as usize] = a;
             fill[b as usize] += 1;
         }
-        // Sort and dedup each row, then compact.
+        // Sort each row (rows are short: an insertion sort beats a call to the general sort, which took a
+        // large snapshot's validation a tenth of its time), then compact only if some row repeats itself.
+        let mut repeats = false;
+        for v in 0..n {
+            let row = &mut neighbours[offsets[v] as usize..offsets[v + 1] as usize];
+            if row.len() <= 16 {
+                for i in 1..row.len() {
+                    let mut j = i;
+                    while j > 0 && row[j - 1] > row[j] {
+                        row.swap(j - 1, j);
+                        j -= 1;
+                    }
+                }
+            } else {
+                row.sort_unstable();
+            }
+            repeats |= row.windows(2).any(|p| p[0] == p[1]);
+        }
+        if !repeats {
+            return Ok(Self { positions, offsets, neighbours });
+        }
         let mut compact = Vec::with_capacity(neighbours.len());
         let mut new_offsets = Vec::with_capacity(n + 1);
         new_offsets.push(0u32);
         for v in 0..n {
-            let row = &mut neighbours[offsets[v] as usize..offsets[v + 1] as usize];
-            row.sort_unstable();
+            let row = &neighbours[offsets[v] as usize..offsets[v + 1] as usize];
             let start = compact.len();
-            for &w in row.iter() {
+            for &w in row {
                 if compact.len() == start || *compact.last().unwrap_or(&u32::MAX) != w {
                     compact.push(w);
                 }
@@ -135,15 +154,23 @@ impl WaypointGraph {
 
     /// Median Euclidean edge length, or `None` for a graph without edges.
     pub fn median_edge_length(&self) -> Option<f64> {
-        let mut lengths: Vec<f64> =
-            self.edges().map(|(a, b)| distance(self.position(a), self.position(b))).collect();
-        if lengths.is_empty() {
+        // Squared lengths select the same edge (the square root is monotonic) without a square root per
+        // edge; every large snapshot's features need this.
+        let mut squares = Vec::with_capacity(self.num_edges());
+        for a in 0..self.len() {
+            let p = self.positions[a];
+            for &b in self.neighbours(a as u32).iter().filter(|&&b| b as usize > a) {
+                let q = self.positions[b as usize];
+                let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
+                squares.push(dx * dx + dy * dy);
+            }
+        }
+        if squares.is_empty() {
             return None;
         }
-        // The element a sort would put in the middle, without the sort (every large snapshot's features
-        // need it).
-        let middle = lengths.len() / 2;
-        Some(*lengths.select_nth_unstable_by(middle, f64::total_cmp).1)
+        // The element a sort would put in the middle, without the sort.
+        let middle = squares.len() / 2;
+        Some(squares.select_nth_unstable_by(middle, f64::total_cmp).1.sqrt())
     }
 
     /// Breadth-first hop distances from `source`, at most `max_hops` (None = unbounded).

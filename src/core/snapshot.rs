@@ -104,7 +104,10 @@ impl Snapshot {
             return Err(CoreError::invalid("waypoints", "at least one waypoint is needed"));
         }
         let mut order: Vec<usize> = (0..waypoints.len()).collect();
-        order.sort_by_key(|&i| waypoints[i].id);
+        // Most fleets send their waypoints in id order: then there is nothing to sort.
+        if !waypoints.windows(2).all(|p| p[0].id < p[1].id) {
+            order.sort_by_key(|&i| waypoints[i].id);
+        }
         for pair in order.windows(2) {
             if waypoints[pair[0]].id == waypoints[pair[1]].id {
                 let second = pair[0].max(pair[1]);

@@ -101,7 +101,13 @@ pub(super) async fn serve_connections(
         .timer(TokioTimer::new())
         .keep_alive_interval(Duration::from_secs(30))
         .keep_alive_timeout(Duration::from_secs(20))
-        .max_concurrent_streams(256);
+        .max_concurrent_streams(256)
+        // A large snapshot is megabytes: with hyper's 1 MiB windows and 16 KiB frames a client sends it in
+        // hundreds of frames and waits for a window update every megabyte. The windows only let a client
+        // send sooner what the request's size limit already admits.
+        .initial_stream_window_size(8 << 20)
+        .initial_connection_window_size(16 << 20)
+        .max_frame_size(1 << 20);
     let builder = Arc::new(builder);
     let slots = Arc::new(Semaphore::new(limits.max_connections.max(1)));
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();

@@ -67,6 +67,7 @@ impl Limits {
     /// The longest list any snapshot may hold: the largest of the three size limits. JSON parsing stops a
     /// longer list while reading it; each list is then checked against its own limit.
     pub fn max_list_len(&self) -> usize {
-        self.max_waypoints.max(self.max_edges).max(self.max_robots)
+        // `edge_pairs` lists two ids per edge.
+        self.max_waypoints.max(self.max_edges.saturating_mul(2)).max(self.max_robots)
     }
 }

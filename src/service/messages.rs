@@ -54,15 +54,42 @@ impl From<&SnapshotInput> for pb::Snapshot {
                 .iter()
                 .map(|r| pb::Robot { id: r.id, waypoint: r.waypoint, committed_to: r.committed_to })
                 .collect(),
+            ..pb::Snapshot::default()
         }
     }
 }
 
-/// A required message field: absent is "missing".
+/// A snapshot in the columnar form (`waypoint_columns`, `edge_pairs`), the faster one to decode for large
+/// maps.
+pub fn columnar_pb(input: &SnapshotInput) -> pb::Snapshot {
+    let w = &input.waypoints;
+    pb::Snapshot {
+        waypoint_columns: Some(pb::WaypointColumns {
+            ids: w.iter().map(|w| w.id).collect(),
+            x: w.iter().map(|w| w.position[0]).collect(),
+            y: w.iter().map(|w| w.position[1]).collect(),
+            interest: if w.iter().any(|w| w.interest) {
+                w.iter().map(|w| w.interest).collect()
+            } else {
+                vec![]
+            },
+            frontier: if w.iter().any(|w| w.frontier) {
+                w.iter().map(|w| w.frontier).collect()
+            } else {
+                vec![]
+            },
+        }),
+        edge_pairs: input.edges.iter().flat_map(|&(a, b)| [a, b]).collect(),
+        ..pb::Snapshot::from(&SnapshotInput { robots: input.robots.clone(), ..SnapshotInput::default() })
+    }
+}
+
+/// A required message field: absent is "missing". Either form of the waypoints and of the edges, not
+/// both.
 pub fn snapshot_input(snapshot: Option<pb::Snapshot>) -> Result<SnapshotInput, ServiceError> {
     let s = snapshot.ok_or_else(|| ServiceError::invalid("snapshot", "missing"))?;
-    Ok(SnapshotInput {
-        waypoints: s
+    let waypoints = match s.waypoint_columns {
+        None => s
             .waypoints
             .iter()
             .map(|w| WaypointState {
@@ -72,7 +99,62 @@ pub fn snapshot_input(snapshot: Option<pb::Snapshot>) -> Result<SnapshotInput, S
                 frontier: w.frontier,
             })
             .collect(),
-        edges: s.edges.iter().map(|e| (e.a, e.b)).collect(),
+        Some(_) if !s.waypoints.is_empty() => {
+            return Err(ServiceError::invalid(
+                "snapshot.waypoint_columns",
+                "send the waypoints as `waypoints` or as `waypoint_columns`, not both",
+            ));
+        }
+        Some(c) => {
+            let n = c.ids.len();
+            for (field, len, optional) in [
+                ("x", c.x.len(), false),
+                ("y", c.y.len(), false),
+                ("interest", c.interest.len(), true),
+                ("frontier", c.frontier.len(), true),
+            ] {
+                if len != n && !(optional && len == 0) {
+                    return Err(ServiceError::invalid(
+                        format!("snapshot.waypoint_columns.{field}"),
+                        format!(
+                            "{len} entries for {n} ids (one per id{})",
+                            if optional { ", or none" } else { "" }
+                        ),
+                    ));
+                }
+            }
+            let flag = |column: &[bool], i: usize| column.get(i).copied().unwrap_or(false);
+            c.ids
+                .iter()
+                .zip(c.x.iter().zip(&c.y))
+                .enumerate()
+                .map(|(i, (&id, (&x, &y)))| WaypointState {
+                    id,
+                    position: [x, y],
+                    interest: flag(&c.interest, i),
+                    frontier: flag(&c.frontier, i),
+                })
+                .collect()
+        }
+    };
+    let edges = if s.edge_pairs.is_empty() {
+        s.edges.iter().map(|e| (e.a, e.b)).collect()
+    } else if !s.edges.is_empty() {
+        return Err(ServiceError::invalid(
+            "snapshot.edge_pairs",
+            "send the edges as `edges` or as `edge_pairs`, not both",
+        ));
+    } else if s.edge_pairs.len() % 2 != 0 {
+        return Err(ServiceError::invalid(
+            "snapshot.edge_pairs",
+            format!("{} ids do not make pairs", s.edge_pairs.len()),
+        ));
+    } else {
+        s.edge_pairs.chunks_exact(2).map(|p| (p[0], p[1])).collect()
+    };
+    Ok(SnapshotInput {
+        waypoints,
+        edges,
         robots: s
             .robots
             .iter()

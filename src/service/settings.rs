@@ -301,11 +301,11 @@ settings! {
     /// lasts without renewal, in seconds; another replica takes over what a dead one held after this.
     store_lease ("store-lease"): Duration = "10";
     /// Most waypoints in a snapshot.
-    max_waypoints ("max-waypoints"): usize = "100000";
+    max_waypoints ("max-waypoints"): usize = "250000";
     /// Most robots in a snapshot.
     max_robots ("max-robots"): usize = "10000";
     /// Most edges in a snapshot.
-    max_edges ("max-edges"): usize = "400000";
+    max_edges ("max-edges"): usize = "1000000";
     /// Largest request body or gRPC message (a gRPC message also at most what the three size limits allow).
     max_request_bytes ("max-request-bytes"): Bytes = "32MiB";
     /// Requests computing or queued at once; more are refused at once (RESOURCE_EXHAUSTED / 429).
@@ -530,7 +530,7 @@ mod tests {
             assert!(info.flag.replace('-', "_") == info.name, "{}: flag {}", info.name, info.flag);
         }
         let limits = Limits::default();
-        assert_eq!((limits.max_waypoints, limits.max_plan_memory), (100_000, 4 << 30));
+        assert_eq!((limits.max_waypoints, limits.max_plan_memory), (250_000, 4 << 30));
         assert_eq!(limits.request_timeout, Duration::from_secs(75));
     }
 

@@ -69,6 +69,11 @@ fn varint(bytes: &[u8], at: &mut usize) -> Option<u64> {
     None
 }
 
+/// Entries of a packed varint field: bytes without the continuation bit.
+fn varints(packed: &[u8]) -> usize {
+    packed.iter().filter(|&&b| b & 0x80 == 0).count()
+}
+
 /// The fields of one protobuf message, as `(field number, payload of a length-delimited field)`; errors
 /// on malformed wire data. Only what the counts need is returned: other fields are skipped.
 fn for_each_field<'a>(
@@ -131,7 +136,7 @@ pub(super) fn check_request(
         if field == snapshot_field {
             snapshot = payload;
         } else if field == 4 && snapshot_field == 1 {
-            listed += payload.map_or(1, |p| p.iter().filter(|&&b| b & 0x80 == 0).count());
+            listed += payload.map_or(1, varints);
         }
         Ok(())
     })
@@ -144,24 +149,46 @@ pub(super) fn check_request(
     }
     let Some(snapshot) = snapshot else { return Ok(decoded_bytes(message.len(), [0; 3])) };
     let mut counts = [0usize; 3];
-    for_each_field(snapshot, |field, _| {
-        if (1..=3).contains(&field) {
-            counts[field as usize - 1] += 1;
+    // The columnar form: entries per column of `waypoint_columns` (a message field sent twice merges, so
+    // its columns add up), and the ids of `edge_pairs`.
+    let mut columns = [0usize; 5];
+    let mut pair_ids = 0usize;
+    for_each_field(snapshot, |field, payload| {
+        match field {
+            1..=3 => counts[field as usize - 1] += 1,
+            4 => {
+                for_each_field(payload.unwrap_or_default(), |column, packed| {
+                    if (1..=5).contains(&column) {
+                        columns[column as usize - 1] += match (column, packed) {
+                            (_, None) => 1,
+                            (2 | 3, Some(p)) => p.len() / 8,
+                            (_, Some(p)) => varints(p),
+                        };
+                    }
+                    Ok(())
+                })?;
+            }
+            5 => pair_ids += payload.map_or(1, varints),
+            _ => {}
         }
         Ok(())
     })
     .map_err(malformed)?;
+    let (column_rows, pairs) = (columns.into_iter().max().unwrap_or(0), pair_ids.div_ceil(2));
     let limits_of = [
-        ("snapshot.waypoints", limits.max_waypoints),
-        ("snapshot.edges", limits.max_edges),
-        ("snapshot.robots", limits.max_robots),
+        ("snapshot.waypoints", counts[0], limits.max_waypoints),
+        ("snapshot.waypoint_columns", column_rows, limits.max_waypoints),
+        ("snapshot.edges", counts[1], limits.max_edges),
+        ("snapshot.edge_pairs", pairs, limits.max_edges),
+        ("snapshot.robots", counts[2], limits.max_robots),
     ];
-    for ((field, max), n) in limits_of.into_iter().zip(counts) {
+    for (field, n, max) in limits_of {
         if n > max {
-            return Err(ServiceError::invalid(field, format!("{n} entries, the limit is {max}")));
+            let what = if field.ends_with("pairs") { "pairs" } else { "entries" };
+            return Err(ServiceError::invalid(field, format!("{n} {what}, the limit is {max}")));
         }
     }
-    Ok(decoded_bytes(message.len(), counts))
+    Ok(decoded_bytes(message.len(), [counts[0] + column_rows, counts[1] + pairs, counts[2]]))
 }
 
 /// Reads a unary request's body (at most one frame of [`max_message_bytes`]) and checks it before tonic
@@ -284,6 +311,7 @@ mod tests {
             waypoints: (0..n).map(|id| pb::Waypoint { id, ..Default::default() }).collect(),
             edges: vec![pb::Edge { a: 0, b: 1 }],
             robots: vec![pb::Robot { id: 7, waypoint: 0, committed_to: None }],
+            ..Default::default()
         };
         let ok = pb::NextActionsRequest {
             snapshot: Some(snapshot(3)),
