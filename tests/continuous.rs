@@ -41,6 +41,14 @@ fn lattice(w: usize, h: usize, seed: u64, unit: bool) -> WaypointGraph {
     WaypointGraph::new(positions, &edges).expect("lattice graph is valid")
 }
 
+/// The same lattice with metric edges: each edge 1 to 20 m long, whatever the distance.
+fn metric(graph: &WaypointGraph, seed: u64) -> WaypointGraph {
+    let mut next = common::xorshift(seed ^ 0x5eed);
+    let edges: Vec<(u32, u32)> = graph.edges().collect();
+    let lengths: Vec<f64> = edges.iter().map(|_| 1.0 + (next() % 1900) as f64 / 100.0).collect();
+    WaypointGraph::with_lengths(graph.positions().to_vec(), &edges, &lengths).expect("lengths are positive")
+}
+
 fn scenario(graph: WaypointGraph, robots: usize, horizon: u32, seed: u64) -> Option<Scenario> {
     let options = EpisodeOptions { robots, horizon, ..EpisodeOptions::default() };
     generate_scenario(&graph, &options, seed, "c".into(), "prop".into()).ok()
@@ -69,8 +77,11 @@ proptest! {
         hz in 0.5f64..12.0,
         duration in 2.0f64..40.0,
         exploration in any::<bool>(),
+        metric_edges in any::<bool>(),
     ) {
-        let Some(scenario) = scenario(lattice(w, h, seed, false), robots, 49, seed) else {
+        let graph = lattice(w, h, seed, false);
+        let graph = if metric_edges { metric(&graph, seed) } else { graph };
+        let Some(scenario) = scenario(graph, robots, 49, seed) else {
             return Ok(());
         };
         let task = if exploration { Task::Exploration { sensing_radius: 7.0 } } else { Task::Coverage };
@@ -115,6 +126,23 @@ proptest! {
             prop_assert_eq!(continuous.simulated_reward, discrete.simulated_reward);
         }
     }
+}
+
+#[test]
+fn a_long_edge_takes_longer() {
+    // Two waypoints 1 m apart joined by an edge of 10 m (a detour): at 1 m/s and 1 Hz, ten ticks.
+    let graph = WaypointGraph::with_lengths(vec![[0.0, 0.0], [1.0, 0.0]], &[(0, 1)], &[10.0]).unwrap();
+    let s = Scenario::new("m".into(), "t".into(), std::sync::Arc::new(graph), vec![0], vec![1], 5).unwrap();
+    let options = TimeOptions { speed: 1.0, duration: 20.0, decision_hz: 1.0 };
+    let trace = run_continuous_episode(&s, Task::Coverage, options, &mut Greedy::new(None), 0).unwrap();
+    assert_eq!(trace.rows.len(), 11, "departs at 0, arrives at tick 10, and then nothing is left");
+    assert_eq!(trace.rows[9], vec![(0, 1)]);
+    assert_eq!(trace.rows[10], vec![(1, 1)]);
+    let checked = check_continuous(&s, Task::Coverage, &options, &trace.rows).unwrap();
+    assert_eq!((checked.reward, checked.ticks), (1, 10));
+    // Arriving after 1 s, as the straight line would allow, is refused.
+    let early = vec![vec![(0, 0)], vec![(1, 1)]];
+    assert!(check_continuous(&s, Task::Coverage, &options, &early).is_err());
 }
 
 #[test]

@@ -25,7 +25,7 @@ fn seeds(decoder: &str) -> Vec<Vec<u8>> {
         waypoints: (1..=3)
             .map(|id| pb::Waypoint { id, x: id as f64, y: 0.0, interest: id == 3, frontier: false })
             .collect(),
-        edges: vec![pb::Edge { a: 1, b: 2 }, pb::Edge { a: 2, b: 3 }],
+        edges: vec![pb::Edge { a: 1, b: 2, length: None }, pb::Edge { a: 2, b: 3, length: None }],
         robots: vec![pb::Robot { id: 7, waypoint: 1, committed_to: None }],
         ..Default::default()
     };

@@ -301,7 +301,11 @@ fn small_site() -> pb::Snapshot {
         waypoints: (1..=4)
             .map(|id| pb::Waypoint { id, x: id as f64, y: 0.0, interest: true, frontier: false })
             .collect(),
-        edges: vec![pb::Edge { a: 1, b: 2 }, pb::Edge { a: 2, b: 3 }, pb::Edge { a: 3, b: 4 }],
+        edges: vec![
+            pb::Edge { a: 1, b: 2, length: None },
+            pb::Edge { a: 2, b: 3, length: None },
+            pb::Edge { a: 3, b: 4, length: None },
+        ],
         robots: vec![
             pb::Robot { id: 10, waypoint: 1, committed_to: None },
             pb::Robot { id: 11, waypoint: 2, committed_to: None },
@@ -396,7 +400,7 @@ async fn a_mission_interest_set_is_capped_and_missions_share_a_memory_budget() {
     let mut bigger = site.clone();
     for id in 5..=9 {
         bigger.waypoints.push(pb::Waypoint { id, x: id as f64, y: 0.0, interest: true, frontier: false });
-        bigger.edges.push(pb::Edge { a: id - 1, b: id });
+        bigger.edges.push(pb::Edge { a: id - 1, b: id, length: None });
     }
     let status = client
         .next_actions(pb::NextActionsRequest { mission_id: Some("grow".into()), ..request(&bigger) })

@@ -145,11 +145,38 @@ async fn the_columnar_snapshot_form_gives_the_same_answer() {
     let mut odd = columns.clone();
     odd.edge_pairs.pop();
     cases.push((odd, "snapshot.edge_pairs"));
+    // Metric edges: every edge a length or none, each finite and positive, one per pair.
+    let mut partly = snapshot.clone();
+    partly.edges[0].length = Some(5.0);
+    cases.push((partly, "snapshot.edges[1].length"));
+    let mut negative = snapshot.clone();
+    negative.edges.iter_mut().for_each(|e| e.length = Some(5.0));
+    negative.edges[2].length = Some(-1.0);
+    cases.push((negative, "snapshot.edges[2].length"));
+    let mut unpaired = columns.clone();
+    unpaired.edge_lengths = vec![5.0; 3];
+    cases.push((unpaired, "snapshot.edge_lengths"));
     for (bad, field) in cases {
         let status = client.next_actions(request(&bad)).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
         assert!(status.message().contains(field), "{field}: {}", status.message());
     }
+    // Metric edges, in both forms: the same answer; the model reads lengths over their median, so edges
+    // all as long as the distance between their waypoints give the Euclidean answer.
+    let mut metric = snapshot.clone();
+    for e in &mut metric.edges {
+        let at = |id: u64| snapshot.waypoints.iter().find(|w| w.id == id).unwrap();
+        let (a, b) = (at(e.a), at(e.b));
+        e.length = Some((a.x - b.x).hypot(a.y - b.y));
+    }
+    let by_metric = client.next_actions(request(&metric)).await.unwrap().into_inner();
+    assert_eq!(by_metric.actions, by_messages.actions);
+    let metric_columns = covplan::service::messages::columnar_pb(
+        &covplan::service::messages::snapshot_input(Some(metric.clone())).unwrap(),
+    );
+    assert_eq!(metric_columns.edge_lengths.len(), metric.edges.len());
+    let by_metric_columns = client.next_actions(request(&metric_columns)).await.unwrap().into_inner();
+    assert_eq!(by_metric_columns.actions, by_messages.actions);
     // No interest column: nothing needs a visit, which is valid.
     let mut none = columns.clone();
     none.waypoint_columns.as_mut().unwrap().interest.clear();
@@ -166,7 +193,7 @@ async fn bad_requests_are_rejected_naming_the_field() {
     let mut cases: Vec<(pb::NextActionsRequest, &str)> =
         vec![(pb::NextActionsRequest::default(), "snapshot")];
     let mut dangling = good.clone();
-    dangling.edges.push(pb::Edge { a: good.waypoints[0].id, b: 999_999 });
+    dangling.edges.push(pb::Edge { a: good.waypoints[0].id, b: 999_999, length: None });
     cases.push((request(&dangling), "snapshot.edges"));
     let mut duplicate = good.clone();
     duplicate.waypoints.push(duplicate.waypoints[3]);
@@ -1098,7 +1125,7 @@ fn corrupt(good: &pb::Snapshot, rng: &mut impl rand::Rng) -> pb::Snapshot {
         }
         2 => {
             let a = s.waypoints[rng.random_range(0..n)].id;
-            s.edges.push(pb::Edge { a, b: 2_000_000 + rng.random_range(0..1000) });
+            s.edges.push(pb::Edge { a, b: 2_000_000 + rng.random_range(0..1000), length: None });
         }
         3 => {
             s.waypoints[rng.random_range(0..n)].x =
@@ -1121,7 +1148,7 @@ fn corrupt(good: &pb::Snapshot, rng: &mut impl rand::Rng) -> pb::Snapshot {
         _ => {
             let i = rng.random_range(0..n);
             let a = s.waypoints[i].id;
-            s.edges.push(pb::Edge { a, b: a });
+            s.edges.push(pb::Edge { a, b: a, length: None });
         }
     }
     s

@@ -9,7 +9,8 @@
 //! in transit as robots that stay, so nobody commits to a held waypoint and no two robots swap.
 //!
 //! A robot crossing an edge of length `L` at speed `V` arrives `ceil(L · hz / V)` ticks after it left
-//! (at least one; the edge length is the Euclidean distance between its waypoints): it arrives at the end
+//! (at least one; an edge's length is its own on a metric graph, else the distance between its
+//! waypoints): it arrives at the end
 //! of the tick in which it would reach the waypoint and waits there for the next decision, as a robot
 //! does whose ground station asks at a fixed rate. Arriving visits the waypoint (the reward: interest
 //! waypoints visited within the duration). In exploration every robot senses at every tick from where it
@@ -21,7 +22,7 @@
 use std::sync::Arc;
 
 use super::error::{CoreError, Result};
-use super::graph::{WaypointGraph, distance};
+use super::graph::WaypointGraph;
 use super::scenario::Scenario;
 use super::sim::{Field, StepOutcome, Task, resolve_moves};
 use super::snapshot::{Snapshot, WaypointId};
@@ -253,7 +254,7 @@ impl ContinuousSimulator {
         let held_back = resolve_moves(&held, &mut dense);
         for (m, &t) in self.motions.iter_mut().zip(&dense) {
             if m.is_standing() && t != m.to {
-                let length = distance(self.field.graph.position(m.from), self.field.graph.position(t));
+                let length = self.field.graph.edge_length(m.from, t);
                 *m = Motion {
                     from: m.from,
                     to: t,

@@ -17,6 +17,9 @@ pub struct WaypointGraph {
     positions: Vec<[f64; 2]>,
     offsets: Vec<u32>,
     neighbours: Vec<u32>,
+    /// Metric edges: each neighbour entry's edge length (metres, or any traversal cost), beside
+    /// `neighbours`; empty when every edge is as long as the distance between its waypoints.
+    lengths: Vec<f64>,
 }
 
 impl WaypointGraph {
@@ -25,6 +28,28 @@ impl WaypointGraph {
     /// Duplicate edges (in either direction) are merged. Rejects non-finite positions, edges with an
     /// endpoint out of range and self-loops, naming the offending index.
     pub fn new(positions: Vec<[f64; 2]>, edges: &[(u32, u32)]) -> Result<Self> {
+        Self::build(positions, edges, None)
+    }
+
+    /// [`WaypointGraph::new`] with metric edges: `lengths[i]` is edge i's length (finite and positive:
+    /// metres, or a traversal time). Of an edge given twice, the shorter length counts.
+    pub fn with_lengths(positions: Vec<[f64; 2]>, edges: &[(u32, u32)], lengths: &[f64]) -> Result<Self> {
+        if lengths.len() != edges.len() {
+            return Err(CoreError::invalid(
+                "edge_lengths",
+                format!("{} lengths for {} edges", lengths.len(), edges.len()),
+            ));
+        }
+        if let Some(i) = lengths.iter().position(|l| !(l.is_finite() && *l > 0.0)) {
+            return Err(CoreError::invalid(
+                format!("edges[{i}].length"),
+                format!("must be finite and positive, got {}", lengths[i]),
+            ));
+        }
+        Self::build(positions, edges, Some(lengths))
+    }
+
+    fn build(positions: Vec<[f64; 2]>, edges: &[(u32, u32)], lengths: Option<&[f64]>) -> Result<Self> {
         for (idx, p) in positions.iter().enumerate() {
             if !p[0].is_finite() || !p[1].is_finite() {
                 return Err(CoreError::invalid(
@@ -62,48 +87,66 @@ impl WaypointGraph {
             offsets.push(offsets.last().copied().unwrap_or(0) + d);
         }
         let mut fill: Vec<u32> = offsets[..n].to_vec();
-        let mut neighbours = vec![0u32; *offsets.last().unwrap_or(&0) as usize];
-        for &(a, b) in edges {
-            neighbours[fill[a as usize] as usize] = b;
-            fill[a as usize] += 1;
-            neighbours[fill[b as usize] as usize] = a;
-            fill[b as usize] += 1;
+        let entries = *offsets.last().unwrap_or(&0) as usize;
+        let mut neighbours = vec![0u32; entries];
+        let mut metric = if lengths.is_some() { vec![0.0f64; entries] } else { Vec::new() };
+        for (i, &(a, b)) in edges.iter().enumerate() {
+            for (from, to) in [(a, b), (b, a)] {
+                let at = fill[from as usize] as usize;
+                neighbours[at] = to;
+                if let Some(l) = lengths {
+                    metric[at] = l[i];
+                }
+                fill[from as usize] += 1;
+            }
         }
         // Sort each row (rows are short: an insertion sort beats a call to the general sort, which took a
         // large snapshot's validation a tenth of its time), then compact only if some row repeats itself.
         let mut repeats = false;
         for v in 0..n {
-            let row = &mut neighbours[offsets[v] as usize..offsets[v + 1] as usize];
-            if row.len() <= 16 {
-                for i in 1..row.len() {
+            let range = offsets[v] as usize..offsets[v + 1] as usize;
+            if metric.is_empty() && range.len() > 16 {
+                neighbours[range.clone()].sort_unstable();
+            } else {
+                // Metric rows move their lengths along; rows of any length stay correct.
+                for i in range.start + 1..range.end {
                     let mut j = i;
-                    while j > 0 && row[j - 1] > row[j] {
-                        row.swap(j - 1, j);
+                    while j > range.start && neighbours[j - 1] > neighbours[j] {
+                        neighbours.swap(j - 1, j);
+                        if !metric.is_empty() {
+                            metric.swap(j - 1, j);
+                        }
                         j -= 1;
                     }
                 }
-            } else {
-                row.sort_unstable();
             }
-            repeats |= row.windows(2).any(|p| p[0] == p[1]);
+            repeats |= neighbours[range].windows(2).any(|p| p[0] == p[1]);
         }
         if !repeats {
-            return Ok(Self { positions, offsets, neighbours });
+            return Ok(Self { positions, offsets, neighbours, lengths: metric });
         }
         let mut compact = Vec::with_capacity(neighbours.len());
+        let mut compact_lengths = Vec::with_capacity(metric.len());
         let mut new_offsets = Vec::with_capacity(n + 1);
         new_offsets.push(0u32);
         for v in 0..n {
-            let row = &neighbours[offsets[v] as usize..offsets[v + 1] as usize];
             let start = compact.len();
-            for &w in row {
-                if compact.len() == start || *compact.last().unwrap_or(&u32::MAX) != w {
-                    compact.push(w);
+            let range = offsets[v] as usize..offsets[v + 1] as usize;
+            for (at, &w) in range.clone().zip(&neighbours[range]) {
+                if compact.len() > start && compact.last() == Some(&w) {
+                    if let (Some(last), Some(&l)) = (compact_lengths.last_mut(), metric.get(at)) {
+                        *last = f64::min(*last, l);
+                    }
+                    continue;
+                }
+                compact.push(w);
+                if let Some(&l) = metric.get(at) {
+                    compact_lengths.push(l);
                 }
             }
             new_offsets.push(compact.len() as u32);
         }
-        Ok(Self { positions, offsets: new_offsets, neighbours: compact })
+        Ok(Self { positions, offsets: new_offsets, neighbours: compact, lengths: compact_lengths })
     }
 
     /// Number of waypoints.
@@ -146,6 +189,25 @@ impl WaypointGraph {
         self.neighbours(a).binary_search(&b).is_ok()
     }
 
+    /// True when edges carry their own lengths ([`WaypointGraph::with_lengths`]).
+    pub fn is_metric(&self) -> bool {
+        !self.lengths.is_empty()
+    }
+
+    /// The length of edge `a - b` (which must exist; 0 from a waypoint to itself): its own, or the
+    /// distance between its waypoints.
+    pub fn edge_length(&self, a: u32, b: u32) -> f64 {
+        if a == b {
+            return 0.0;
+        }
+        if self.lengths.is_empty() {
+            return distance(self.position(a), self.position(b));
+        }
+        let row = self.neighbours(a);
+        let at = row.binary_search(&b).unwrap_or(0);
+        self.lengths[self.offsets[a as usize] as usize + at]
+    }
+
     /// Undirected edges as `(a, b)` with `a < b`, sorted.
     pub fn edges(&self) -> impl Iterator<Item = (u32, u32)> + '_ {
         (0..self.len() as u32)
@@ -156,6 +218,11 @@ impl WaypointGraph {
     pub fn median_edge_length(&self) -> Option<f64> {
         // Squared lengths select the same edge (the square root is monotonic) without a square root per
         // edge; every large snapshot's features need this.
+        if self.is_metric() {
+            let mut lengths: Vec<f64> = self.edges().map(|(a, b)| self.edge_length(a, b)).collect();
+            let middle = lengths.len() / 2;
+            return (!lengths.is_empty()).then(|| *lengths.select_nth_unstable_by(middle, f64::total_cmp).1);
+        }
         let mut squares = Vec::with_capacity(self.num_edges());
         for a in 0..self.len() {
             let p = self.positions[a];
@@ -271,14 +338,21 @@ impl WaypointGraph {
         let mut offsets = Vec::with_capacity(keep.len() + 1);
         offsets.push(0u32);
         let mut neighbours = Vec::new();
+        let mut lengths = Vec::new();
         for &v in keep {
             // Rows stay sorted because `keep` is ascending and re-indexing preserves order.
-            neighbours.extend(
-                self.neighbours(v).iter().map(|&w| new_index[w as usize]).filter(|&w| w != UNREACHABLE),
-            );
+            let start = self.offsets[v as usize] as usize;
+            for (k, &w) in self.neighbours(v).iter().enumerate() {
+                if new_index[w as usize] != UNREACHABLE {
+                    neighbours.push(new_index[w as usize]);
+                    if self.is_metric() {
+                        lengths.push(self.lengths[start + k]);
+                    }
+                }
+            }
             offsets.push(neighbours.len() as u32);
         }
-        WaypointGraph { positions, offsets, neighbours }
+        WaypointGraph { positions, offsets, neighbours, lengths }
     }
 
     /// The largest connected component as a graph of its own, with the original index of each waypoint.
@@ -569,6 +643,38 @@ mod tests {
         assert_eq!(g.edges().collect::<Vec<_>>(), vec![(0, 1), (0, 2), (0, 3)]);
         assert!(g.has_edge(3, 0));
         assert!(!g.has_edge(1, 2));
+    }
+
+    #[test]
+    fn metric_edges_keep_their_lengths() {
+        // Edges given out of order and one twice: lengths follow the sorted rows, the shorter one counts.
+        let positions = vec![[0.0, 0.0], [3.0, 4.0], [6.0, 8.0], [0.0, 1.0]];
+        let g = WaypointGraph::with_lengths(
+            positions.clone(),
+            &[(2, 0), (0, 1), (1, 0), (3, 0)],
+            &[7.0, 9.0, 2.5, 1.5],
+        )
+        .unwrap();
+        assert!(g.is_metric());
+        assert_eq!(g.neighbours(0), &[1, 2, 3]);
+        assert_eq!((g.edge_length(0, 1), g.edge_length(1, 0)), (2.5, 2.5));
+        assert_eq!((g.edge_length(0, 2), g.edge_length(2, 0), g.edge_length(3, 0)), (7.0, 7.0, 1.5));
+        assert_eq!(g.edge_length(2, 2), 0.0);
+        assert_eq!(g.median_edge_length(), Some(2.5));
+        let sub = g.induced_subgraph(&[0, 2, 3]);
+        assert_eq!((sub.edge_length(0, 1), sub.edge_length(2, 0)), (7.0, 1.5));
+        // Without lengths, an edge is as long as the distance between its waypoints.
+        let plain = WaypointGraph::new(positions.clone(), &[(0, 1)]).unwrap();
+        assert!(!plain.is_metric());
+        assert_eq!(plain.edge_length(1, 0), 5.0);
+        for (lengths, field) in [
+            (&[1.0][..], "edge_lengths"),
+            (&[0.0, 1.0][..], "edges[0].length"),
+            (&[1.0, f64::NAN][..], "edges[1].length"),
+        ] {
+            let e = WaypointGraph::with_lengths(positions.clone(), &[(0, 1), (1, 2)], lengths).unwrap_err();
+            assert!(e.to_string().contains(field), "{e}");
+        }
     }
 
     #[test]

@@ -100,6 +100,17 @@ impl Snapshot {
         edges: &[(WaypointId, WaypointId)],
         robots: &[RobotState],
     ) -> Result<Self> {
+        Self::with_lengths(waypoints, edges, &[], robots)
+    }
+
+    /// [`Snapshot::new`] with metric edges: `lengths[i]` is edge i's length (empty: every edge is as long
+    /// as the distance between its waypoints).
+    pub fn with_lengths(
+        waypoints: &[WaypointState],
+        edges: &[(WaypointId, WaypointId)],
+        lengths: &[f64],
+        robots: &[RobotState],
+    ) -> Result<Self> {
         if waypoints.is_empty() {
             return Err(CoreError::invalid("waypoints", "at least one waypoint is needed"));
         }
@@ -152,7 +163,11 @@ impl Snapshot {
             dense_edges.push((da, db));
         }
         let positions = order.iter().map(|&i| waypoints[i].position).collect();
-        let graph = WaypointGraph::new(positions, &dense_edges)?;
+        let graph = if lengths.is_empty() {
+            WaypointGraph::new(positions, &dense_edges)?
+        } else {
+            WaypointGraph::with_lengths(positions, &dense_edges, lengths)?
+        };
         let interest = order.iter().map(|&i| waypoints[i].interest).collect();
         let frontier = order.iter().map(|&i| waypoints[i].frontier).collect();
         let mut robot_ids = Vec::with_capacity(robots.len());

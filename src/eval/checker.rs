@@ -139,7 +139,8 @@ pub struct CheckedContinuous {
 ///
 /// The rules, recomputed here from the scenario and `options` alone: a robot leaves only a waypoint it
 /// stands on, for a neighbour that is discovered at that tick; it keeps its course and arrives exactly
-/// `ceil(L · hz / V)` ticks after it left (at least one), with `L` the Euclidean edge length; at every tick
+/// `ceil(L · hz / V)` ticks after it left (at least one), with `L` the edge's length (its own, or the
+/// distance between its waypoints); at every tick
 /// no two robots stand on or head for one waypoint and no two cross an edge in opposite directions, nor
 /// swap along one within a tick. Exploration senses every waypoint within the radius of each robot's
 /// interpolated position at every tick, by brute force.
@@ -167,7 +168,7 @@ pub fn check_continuous(
     let edges: HashSet<(u32, u32)> = scenario.graph().edges().flat_map(|(a, b)| [(a, b), (b, a)]).collect();
     let positions = scenario.graph().positions();
     let needed = |a: u32, b: u32| {
-        let length = distance(positions[a as usize], positions[b as usize]);
+        let length = scenario.graph().edge_length(a, b);
         ((length * options.decision_hz / options.speed - 1e-9).ceil() as usize).max(1)
     };
     let robots = first.len();

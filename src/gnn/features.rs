@@ -6,7 +6,6 @@
 //! candidate -> robot and one robot -> candidate. The edge feature is the length divided by the median
 //! motion-edge length, so maps of other scales look alike. Candidate counts vary; nothing is padded.
 
-use crate::core::graph::distance;
 use crate::core::snapshot::Snapshot;
 
 /// Node feature width.
@@ -126,7 +125,7 @@ impl ObsGraph {
                 if let Some(to) = node(w) {
                     senders.push(from);
                     receivers.push(to);
-                    edge_features.push((distance(graph.position(u), graph.position(w)) / scale) as f32);
+                    edge_features.push((graph.edge_length(u, w) / scale) as f32);
                 }
             }
         }
@@ -138,7 +137,7 @@ impl ObsGraph {
             let at = snapshot.robot_waypoints()[robot];
             for c in snapshot.candidates(robot) {
                 let cn = node(c).expect("a robot's candidates are kept");
-                let length = (distance(graph.position(at), graph.position(c)) / scale) as f32;
+                let length = (graph.edge_length(at, c) / scale) as f32;
                 candidate_edges.push(senders.len() as u32);
                 candidate_waypoints.push(c);
                 senders.push(cn);

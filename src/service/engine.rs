@@ -29,6 +29,9 @@ pub struct SnapshotInput {
     pub waypoints: Vec<WaypointState>,
     /// Undirected edges by waypoint id.
     pub edges: Vec<(WaypointId, WaypointId)>,
+    /// Metric edges: each edge's length, beside `edges`; empty when every edge is as long as the
+    /// distance between its waypoints.
+    pub edge_lengths: Vec<f64>,
     /// Robots.
     pub robots: Vec<RobotState>,
 }
@@ -44,6 +47,7 @@ impl From<&SnapshotInput> for StoredSnapshot {
             edges: s.edges.clone(),
             robots: s.robots.iter().map(|r| (r.id, r.waypoint)).collect(),
             transit: s.robots.iter().filter_map(|r| r.committed_to.map(|to| (r.id, to))).collect(),
+            edge_lengths: s.edge_lengths.clone(),
         }
     }
 }
@@ -62,6 +66,7 @@ impl From<StoredSnapshot> for SnapshotInput {
                 })
                 .collect(),
             edges: s.edges,
+            edge_lengths: s.edge_lengths,
             robots: s
                 .robots
                 .into_iter()
@@ -81,6 +86,11 @@ impl From<&Snapshot> for SnapshotInput {
         Self {
             waypoints: snap.waypoint_states().collect(),
             edges: snap.graph().edges().map(|(a, b)| (snap.id(a), snap.id(b))).collect(),
+            edge_lengths: if snap.graph().is_metric() {
+                snap.graph().edges().map(|(a, b)| snap.graph().edge_length(a, b)).collect()
+            } else {
+                Vec::new()
+            },
             robots: snap
                 .robot_ids()
                 .iter()
@@ -108,11 +118,13 @@ impl SnapshotInput {
                 return Err(ServiceError::invalid(field, format!("{len} entries, the limit is {max}")));
             }
         }
-        Snapshot::new(&self.waypoints, &self.edges, &self.robots).map_err(|e| match e {
-            CoreError::Invalid { field, reason } => {
-                ServiceError::invalid(format!("snapshot.{field}"), reason)
+        Snapshot::with_lengths(&self.waypoints, &self.edges, &self.edge_lengths, &self.robots).map_err(|e| {
+            match e {
+                CoreError::Invalid { field, reason } => {
+                    ServiceError::invalid(format!("snapshot.{field}"), reason)
+                }
+                other => ServiceError::invalid("snapshot", other.to_string()),
             }
-            other => ServiceError::invalid("snapshot", other.to_string()),
         })
     }
 }

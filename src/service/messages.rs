@@ -48,7 +48,12 @@ impl From<&SnapshotInput> for pb::Snapshot {
                     frontier: w.frontier,
                 })
                 .collect(),
-            edges: input.edges.iter().map(|&(a, b)| pb::Edge { a, b }).collect(),
+            edges: input
+                .edges
+                .iter()
+                .enumerate()
+                .map(|(i, &(a, b))| pb::Edge { a, b, length: input.edge_lengths.get(i).copied() })
+                .collect(),
             robots: input
                 .robots
                 .iter()
@@ -80,6 +85,7 @@ pub fn columnar_pb(input: &SnapshotInput) -> pb::Snapshot {
             },
         }),
         edge_pairs: input.edges.iter().flat_map(|&(a, b)| [a, b]).collect(),
+        edge_lengths: input.edge_lengths.clone(),
         ..pb::Snapshot::from(&SnapshotInput { robots: input.robots.clone(), ..SnapshotInput::default() })
     }
 }
@@ -137,8 +143,18 @@ pub fn snapshot_input(snapshot: Option<pb::Snapshot>) -> Result<SnapshotInput, S
                 .collect()
         }
     };
-    let edges = if s.edge_pairs.is_empty() {
-        s.edges.iter().map(|e| (e.a, e.b)).collect()
+    let (edges, edge_lengths) = if s.edge_pairs.is_empty() {
+        let metric = s.edges.iter().filter(|e| e.length.is_some()).count();
+        if metric != 0 && metric != s.edges.len() {
+            let i = s.edges.iter().position(|e| e.length.is_none()).unwrap_or(0);
+            return Err(ServiceError::invalid(
+                format!("snapshot.edges[{i}].length"),
+                "missing: give every edge a length, or none",
+            ));
+        }
+        let lengths =
+            if metric == 0 { Vec::new() } else { s.edges.iter().filter_map(|e| e.length).collect() };
+        (s.edges.iter().map(|e| (e.a, e.b)).collect(), lengths)
     } else if !s.edges.is_empty() {
         return Err(ServiceError::invalid(
             "snapshot.edge_pairs",
@@ -149,12 +165,22 @@ pub fn snapshot_input(snapshot: Option<pb::Snapshot>) -> Result<SnapshotInput, S
             "snapshot.edge_pairs",
             format!("{} ids do not make pairs", s.edge_pairs.len()),
         ));
+    } else if !s.edge_lengths.is_empty() && s.edge_lengths.len() * 2 != s.edge_pairs.len() {
+        return Err(ServiceError::invalid(
+            "snapshot.edge_lengths",
+            format!(
+                "{} lengths for {} pairs (one per pair, or none)",
+                s.edge_lengths.len(),
+                s.edge_pairs.len() / 2
+            ),
+        ));
     } else {
-        s.edge_pairs.chunks_exact(2).map(|p| (p[0], p[1])).collect()
+        (s.edge_pairs.chunks_exact(2).map(|p| (p[0], p[1])).collect(), s.edge_lengths)
     };
     Ok(SnapshotInput {
         waypoints,
         edges,
+        edge_lengths,
         robots: s
             .robots
             .iter()

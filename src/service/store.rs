@@ -267,6 +267,9 @@ pub(crate) struct StoredSnapshot {
     /// `(robot id, committed_to)` of the robots in transit.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub(crate) transit: Vec<(u64, u64)>,
+    /// Metric edges: each edge's length, beside `edges` (empty: Euclidean).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub(crate) edge_lengths: Vec<f64>,
 }
 
 /// `value` as stored JSON.

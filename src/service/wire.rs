@@ -30,9 +30,10 @@ pub(super) fn is_grpc(request: &Request) -> bool {
 }
 
 /// Protobuf bytes of one waypoint at most (tag and length, a 10-byte varint id, two doubles, two bools),
-/// one edge or one robot (tag and length, two 10-byte varints): the decode limit follows from the counts.
+/// one edge (tag and length, two 10-byte varints, a length) or one robot (three varints): the decode limit
+/// follows from the counts.
 const WAYPOINT_BYTES: usize = 2 + 11 + 9 + 9 + 2 + 2 + 4;
-const PAIR_BYTES: usize = 2 + 11 + 11 + 2;
+const PAIR_BYTES: usize = 2 + 11 + 11 + 11 + 2;
 /// Room for the strings and scalars beside the snapshot (model and mission names, ids, options).
 const OTHER_BYTES: usize = 64 * 1024;
 
@@ -152,7 +153,7 @@ pub(super) fn check_request(
     // The columnar form: entries per column of `waypoint_columns` (a message field sent twice merges, so
     // its columns add up), and the ids of `edge_pairs`.
     let mut columns = [0usize; 5];
-    let mut pair_ids = 0usize;
+    let (mut pair_ids, mut lengths) = (0usize, 0usize);
     for_each_field(snapshot, |field, payload| {
         match field {
             1..=3 => counts[field as usize - 1] += 1,
@@ -169,6 +170,7 @@ pub(super) fn check_request(
                 })?;
             }
             5 => pair_ids += payload.map_or(1, varints),
+            6 => lengths += payload.map_or(1, |p| p.len() / 8),
             _ => {}
         }
         Ok(())
@@ -180,6 +182,7 @@ pub(super) fn check_request(
         ("snapshot.waypoint_columns", column_rows, limits.max_waypoints),
         ("snapshot.edges", counts[1], limits.max_edges),
         ("snapshot.edge_pairs", pairs, limits.max_edges),
+        ("snapshot.edge_lengths", lengths, limits.max_edges),
         ("snapshot.robots", counts[2], limits.max_robots),
     ];
     for (field, n, max) in limits_of {
@@ -309,7 +312,7 @@ mod tests {
         let limits = Limits { max_waypoints: 3, ..Limits::default() };
         let snapshot = |n: u64| pb::Snapshot {
             waypoints: (0..n).map(|id| pb::Waypoint { id, ..Default::default() }).collect(),
-            edges: vec![pb::Edge { a: 0, b: 1 }],
+            edges: vec![pb::Edge { a: 0, b: 1, length: None }],
             robots: vec![pb::Robot { id: 7, waypoint: 0, committed_to: None }],
             ..Default::default()
         };
