@@ -158,6 +158,8 @@ async fn concurrent_solves_share_one_plan_memory_budget() {
                 seed: 1,
                 max_iterations: None,
                 request_id: None,
+                duration_s: None,
+                speed: None,
             })
             .await
     });
@@ -184,6 +186,8 @@ async fn concurrent_solves_share_one_plan_memory_budget() {
             seed: 2,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await;
     assert!(ok.is_ok(), "{ok:?}");
@@ -450,6 +454,8 @@ async fn finished_jobs_make_room_deleted_jobs_are_gone_and_429_says_when_to_retr
         seed: 1,
         max_iterations: None,
         request_id: None,
+        duration_s: None,
+        speed: None,
     };
     let mut ids = Vec::new();
     for _ in 0..3 {
@@ -556,6 +562,8 @@ async fn shutdown_answers_running_solves_fails_readiness_first_and_ends_streams_
                     seed,
                     max_iterations: None,
                     request_id: None,
+                    duration_s: None,
+                    speed: None,
                 })
                 .await
         }));

@@ -8,9 +8,10 @@ use covplan::clock::Deadline;
 use covplan::control::Greedy;
 use covplan::core::sim::{EpisodeOptions, generate_scenario};
 use covplan::core::{RobotState, Scenario, Simulator, Snapshot, Task, WaypointState};
-use covplan::eval::{check_episode, check_plan, run_episode};
+use covplan::eval::{check_episode, check_plan, check_timed_plan, run_episode};
 use covplan::routing::{
-    CancelToken, OpenLoopExpert, RecedingHorizonExpert, SolveStatus, SolverOptions, Unlimited, solve,
+    CancelToken, OpenLoopExpert, RecedingHorizonExpert, SolveStatus, SolverOptions, TimeBudget, Unlimited,
+    solve, solve_timed,
 };
 use proptest::prelude::*;
 
@@ -42,6 +43,100 @@ proptest! {
             prop_assert_eq!(covered, plan.covered);
             prop_assert!(plan.covered <= plan.upper_bound);
         }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 32, ..ProptestConfig::default() })]
+
+    /// A plan by time fits the duration along the edges' lengths (metric or Euclidean), for the checker,
+    /// and covers what it says.
+    #[test]
+    fn timed_plans_fit_their_duration(
+        w in 2u32..9, h in 2u32..9, robots in 1usize..5, seconds in 1.0f64..120.0, speed in 0.2f64..6.0,
+        seed in any::<u64>(), metric in any::<bool>(),
+    ) {
+        let plain = grid_graph(w, h, |a, b| (a * 7 + b * 13) % 5 == 0);
+        let graph = if metric {
+            let edges: Vec<(u32, u32)> = plain.edges().collect();
+            let lengths: Vec<f64> = edges.iter().enumerate().map(|(i, _)| 0.5 + ((seed >> (i % 40)) % 17) as f64).collect();
+            covplan::core::graph::WaypointGraph::with_lengths(plain.positions().to_vec(), &edges, &lengths).unwrap()
+        } else {
+            plain
+        };
+        let opts = EpisodeOptions { robots, ..EpisodeOptions::default() };
+        let Ok(scenario) = generate_scenario(&graph, &opts, seed, "t".into(), "prop".into()) else { return Ok(()) };
+        let snapshot = snapshot_of(&scenario);
+        let budget = TimeBudget { seconds, speed };
+        let plan = solve_timed(&snapshot, budget, &options(seed, 1, 300), &Unlimited, &|_| {}).unwrap();
+        let covered = check_timed_plan(&snapshot, seconds, speed, &plan.walks).unwrap();
+        prop_assert_eq!(covered, plan.covered);
+        prop_assert!(plan.covered <= plan.upper_bound);
+    }
+}
+
+#[test]
+fn a_plan_by_time_takes_the_quick_way() {
+    // From waypoint 0, interest at 1 (a 100 m edge) and at 2 and 3 (two 5 m edges the other way). In one
+    // move the hop plan takes either; in 20 s at 1 m/s only the short side fits, and both of its waypoints.
+    let positions = vec![[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [-2.0, 0.0]];
+    let graph = covplan::core::graph::WaypointGraph::with_lengths(
+        positions,
+        &[(0, 1), (0, 2), (2, 3)],
+        &[100.0, 5.0, 5.0],
+    )
+    .unwrap();
+    let snapshot = Snapshot::from_parts(
+        vec![0, 1, 2, 3],
+        std::sync::Arc::new(graph),
+        vec![false, true, true, true],
+        vec![false; 4],
+        vec![7],
+        vec![0],
+    )
+    .unwrap();
+    let plan = solve_timed(
+        &snapshot,
+        TimeBudget { seconds: 20.0, speed: 1.0 },
+        &options(1, 1, 200),
+        &Unlimited,
+        &|_| {},
+    )
+    .unwrap();
+    assert_eq!(plan.walks, vec![vec![0, 2, 3]]);
+    assert_eq!(plan.covered, 2);
+    // 105 s reach the far one or the near two, not all three: that takes 5 + 5 + 5 + 5 + 100 = 120 s.
+    let plan = solve_timed(
+        &snapshot,
+        TimeBudget { seconds: 105.0, speed: 1.0 },
+        &options(1, 1, 200),
+        &Unlimited,
+        &|_| {},
+    )
+    .unwrap();
+    assert_eq!(plan.covered, 2);
+    check_timed_plan(&snapshot, 105.0, 1.0, &plan.walks).unwrap();
+    let plan = solve_timed(
+        &snapshot,
+        TimeBudget { seconds: 121.0, speed: 1.0 },
+        &options(1, 1, 200),
+        &Unlimited,
+        &|_| {},
+    )
+    .unwrap();
+    assert_eq!(plan.covered, 3);
+    assert_eq!(
+        check_timed_plan(&snapshot, 100.0, 1.0, &plan.walks).unwrap_err().robot,
+        0,
+        "too long for 100 s"
+    );
+    for (budget, field) in [
+        (TimeBudget { seconds: 0.0, speed: 1.0 }, "duration_s"),
+        (TimeBudget { seconds: 10.0, speed: f64::NAN }, "speed"),
+    ] {
+        let e =
+            solve_timed(&snapshot, budget, &options(1, 1, 10), &Unlimited, &|_| {}).unwrap_err().to_string();
+        assert!(e.contains(field), "{e}");
     }
 }
 

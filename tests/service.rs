@@ -316,6 +316,55 @@ async fn health_readiness_reflection_and_models() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn plans_by_time_fit_their_duration() {
+    let server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let scenario = sub_map(4);
+    let snapshot = pb_snapshot(&scenario);
+    let by_time = |duration_s: Option<f64>, speed: Option<f64>, horizon: u32| pb::PlanRoutesRequest {
+        snapshot: Some(snapshot.clone()),
+        horizon,
+        max_iterations: Some(500),
+        duration_s,
+        speed,
+        ..Default::default()
+    };
+    // 60 s at 0.5 m/s on 5 m edges: six moves a robot.
+    let plan = client.plan_routes(by_time(Some(60.0), Some(0.5), 0)).await.unwrap().into_inner();
+    let domain = Simulator::new(&scenario, Task::Coverage).unwrap().snapshot();
+    let walks: Vec<Vec<u64>> = plan.walks.iter().map(|w| w.waypoints.clone()).collect();
+    let covered = covplan::eval::check_timed_plan(&domain, 60.0, 0.5, &walks).unwrap();
+    assert_eq!(covered, plan.covered as usize);
+    assert!(walks.iter().any(|w| w.len() == 7), "some robot makes all six moves: {walks:?}");
+    // The same plan by moves covers the same: every edge here takes the same time.
+    let moves = client.plan_routes(by_time(None, None, 6)).await.unwrap().into_inner();
+    assert_eq!(moves.covered, plan.covered);
+    for (bad, field) in [
+        (by_time(Some(60.0), None, 49), "horizon"),
+        (by_time(None, Some(2.0), 49), "speed"),
+        (by_time(Some(0.0), None, 0), "duration_s"),
+        (by_time(Some(60.0), Some(-1.0), 0), "speed"),
+    ] {
+        let status = client.plan_routes(bad).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
+        assert!(status.message().contains(field), "{field}: {}", status.message());
+    }
+    // Over REST, in the JSON mapping's spelling.
+    let rest: serde_json::Value = reqwest::Client::new()
+        .post(format!("http://{}/v1/plans", server.addr))
+        .json(&serde_json::json!({
+            "snapshot": json_snapshot(&snapshot), "durationS": 60.0, "speed": 0.5, "maxIterations": "500",
+        }))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(rest["covered"], serde_json::json!(plan.covered), "{rest}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn plan_routes_and_the_in_flight_bound() {
     let server = start(Limits { max_plans_in_flight: 1, ..Limits::default() }).await;
     let mut client = grpc(server.addr).await;
@@ -328,6 +377,8 @@ async fn plan_routes_and_the_in_flight_bound() {
             seed: 1,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await
         .unwrap()
@@ -350,6 +401,8 @@ async fn plan_routes_and_the_in_flight_bound() {
             seed: 0,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await
         .unwrap_err();
@@ -369,6 +422,8 @@ async fn plan_routes_and_the_in_flight_bound() {
             seed: 2,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await
     });
@@ -414,6 +469,8 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
             seed: 4,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await
         .unwrap()
@@ -455,6 +512,8 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
                 seed: 4,
                 max_iterations: None,
                 request_id: None,
+                duration_s: None,
+                speed: None,
             })
             .await
             .unwrap()
@@ -474,6 +533,8 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
             seed: 1,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await
         .unwrap()
@@ -525,6 +586,8 @@ async fn plan_jobs_stream_to_their_result_and_cancel() {
             seed: 0,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await
         .unwrap_err();
@@ -992,6 +1055,8 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
         seed: 0,
         max_iterations: None,
         request_id: None,
+        duration_s: None,
+        speed: None,
     });
     req.set_timeout(Duration::from_secs(1));
     let started = Instant::now();
@@ -1070,6 +1135,8 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
             seed: 0,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await
         .unwrap_err();
@@ -1089,6 +1156,8 @@ async fn shutdown_cancels_jobs_with_a_final_event_and_returns_in_time() {
             seed: 0,
             max_iterations: None,
             request_id: None,
+            duration_s: None,
+            speed: None,
         })
         .await
         .unwrap()

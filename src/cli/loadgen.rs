@@ -293,7 +293,7 @@ async fn saturated(
                     snapshot: Some(grid.clone()),
                     horizon: 49,
                     time_limit_ms: Some(15_000),
-                    seed, max_iterations: None, request_id: None,
+                    seed, ..Default::default()
                 });
                 if let Some(v) = &auth {
                     call.metadata_mut().insert("authorization", v.clone());
@@ -316,8 +316,7 @@ async fn saturated(
             horizon: 49,
             time_limit_ms: Some(600_000),
             seed,
-            max_iterations: None,
-            request_id: None,
+            ..Default::default()
         };
         jobs.push(
             client.create_plan_job(authed(&auth, job)).await.context("creating a plan job")?.into_inner().id,

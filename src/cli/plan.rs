@@ -6,8 +6,8 @@ use std::time::{Duration, Instant};
 use clap::Args;
 use covplan::clock::Deadline;
 use covplan::core::{Simulator, Task};
-use covplan::eval::{Summary, check_plan};
-use covplan::routing::{CancelToken, SolveStatus, SolverOptions, solve};
+use covplan::eval::{Summary, check_plan, check_timed_plan};
+use covplan::routing::{CancelToken, SolveStatus, SolverOptions, TimeBudget, solve, solve_timed};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
@@ -36,8 +36,14 @@ pub(crate) struct PlanCmd {
     #[arg(long)]
     until_time_limit: bool,
     /// Moves per robot (default: each scenario's horizon).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "duration")]
     horizon: Option<u32>,
+    /// Plan by time instead: each walk takes at most this many seconds at --speed along the edges.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// With --duration: every robot's speed in m/s.
+    #[arg(long, default_value_t = 1.0, requires = "duration")]
+    speed: f64,
     /// Cancel each solve from another thread after this many milliseconds and report how long the solver
     /// took to return after the cancellation (its `cancel_latency_ms`).
     #[arg(long)]
@@ -114,7 +120,13 @@ pub(crate) fn run(cmd: PlanCmd) -> anyhow::Result<()> {
                     Instant::now()
                 })
             });
-            let plan = solve(&snapshot, horizon, &options, &deadline, &|_| {})?;
+            let plan = match cmd.duration {
+                None => solve(&snapshot, horizon, &options, &deadline, &|_| {})?,
+                Some(seconds) => {
+                    let budget = TimeBudget { seconds, speed: cmd.speed };
+                    solve_timed(&snapshot, budget, &options, &deadline, &|_| {})?
+                }
+            };
             let returned = Instant::now();
             // A solve that ended before the cancellation fired has no latency to report.
             let latency = canceller
@@ -124,7 +136,11 @@ pub(crate) fn run(cmd: PlanCmd) -> anyhow::Result<()> {
             Ok((plan, latency))
         })?;
         let solve_ms = deadline.elapsed().as_secs_f64() * 1e3;
-        let planned = check_plan(&snapshot, horizon, &plan.walks).map_err(|e| {
+        let checked = match cmd.duration {
+            None => check_plan(&snapshot, horizon, &plan.walks),
+            Some(seconds) => check_timed_plan(&snapshot, seconds, cmd.speed, &plan.walks),
+        };
+        let planned = checked.map_err(|e| {
             anyhow::anyhow!("scenario {}: the planner produced an invalid plan: {e}", scenario.name())
         })?;
         anyhow::ensure!(

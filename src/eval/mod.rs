@@ -8,7 +8,7 @@ pub mod stats;
 
 pub use crate::registry::{ControllerSpec, build_controller};
 pub use checker::{CheckError, CheckedContinuous, CheckedEpisode, check_continuous, check_episode};
-pub use plan_checker::{PlanError, check_plan};
+pub use plan_checker::{PlanError, check_plan, check_timed_plan};
 pub use runner::{
     ContinuousTrace, EpisodeResult, EpisodeTrace, EvalError, EvalReport, Time, evaluate, evaluate_in,
     run_continuous_episode, run_episode,

@@ -1,4 +1,5 @@
-//! The routing instance: key waypoints (robot starts, interest), their hop distances and neighbour lists.
+//! The routing instance: key waypoints (robot starts, interest), their distances (in hops, or in time
+//! units of edge costs) and neighbour lists.
 
 use super::Quota;
 use crate::core::snapshot::Snapshot;
@@ -24,14 +25,26 @@ pub(crate) struct Instance {
     /// Per key, the nearest interest keys (and robot starts) within the horizon, nearest first.
     pub(crate) near: Vec<Vec<u32>>,
     n_waypoints: usize,
+    /// Planning by time: each edge's cost in time units, per neighbour entry of the snapshot's graph
+    /// (beside its CSR rows, `row_start`); `None` when every move costs one (hops).
+    pub(crate) costs: Option<Vec<u16>>,
+    /// Per waypoint, where its entries start in `costs`.
+    row_start: Vec<u32>,
 }
 
 /// How many nearest keys each key remembers: the granularity of insertion and removal.
 pub(crate) const NEAR: usize = 40;
 
 impl Instance {
-    /// Builds the instance; `None` when the quota stopped the distance computation.
-    pub(crate) fn build(snapshot: &Snapshot, horizon: u16, quota: &dyn Quota) -> Option<Self> {
+    /// Builds the instance; `None` when the quota stopped the distance computation. With `costs` (per
+    /// neighbour entry, in the graph's row order), distances are sums of costs and `horizon` is in the
+    /// same units.
+    pub(crate) fn build(
+        snapshot: &Snapshot,
+        horizon: u16,
+        costs: Option<Vec<u16>>,
+        quota: &dyn Quota,
+    ) -> Option<Self> {
         let graph = snapshot.graph();
         let robots = snapshot.num_robots();
         let mut keys: Vec<u32> = snapshot.robot_waypoints().to_vec();
@@ -48,13 +61,28 @@ impl Instance {
         let mut rows: Vec<u16> = Vec::with_capacity(k * n);
         let mut dist: Vec<u16> = Vec::with_capacity(k * k);
         let mut queue = Vec::with_capacity(n);
+        let mut row_start = Vec::with_capacity(if costs.is_some() { n + 1 } else { 0 });
+        if costs.is_some() {
+            let mut at = 0u32;
+            for v in 0..n as u32 {
+                row_start.push(at);
+                at += graph.degree(v) as u32;
+            }
+            row_start.push(at);
+        }
+        let mut heap = std::collections::BinaryHeap::new();
         for (ki, &src) in keys.iter().enumerate() {
             if quota.stop_reason().is_some() {
                 return None;
             }
             rows.extend(std::iter::repeat_n(FAR, n));
             let row = &mut rows[ki * n..(ki + 1) * n];
-            graph.bfs_fill(src, u32::from(horizon), row, &mut queue);
+            match &costs {
+                None => {
+                    graph.bfs_fill(src, u32::from(horizon), row, &mut queue);
+                }
+                Some(c) => dijkstra_fill(snapshot, c, &row_start, src, horizon, row, &mut heap),
+            }
             dist.extend(keys.iter().map(|&key| row[key as usize]));
         }
         let mut near = Vec::with_capacity(k);
@@ -73,7 +101,16 @@ impl Instance {
             order.sort_unstable_by_key(|&b| (dist[a * k + b as usize], b));
             near.push(order.clone());
         }
-        Some(Self { robots, horizon, keys, rows, dist, near, n_waypoints: n })
+        Some(Self { robots, horizon, keys, rows, dist, near, n_waypoints: n, costs, row_start })
+    }
+
+    /// The cost of the move from `u` to its `k`-th neighbour: 1, or its time units.
+    #[inline]
+    pub(crate) fn cost(&self, u: u32, k: usize) -> u16 {
+        match &self.costs {
+            None => 1,
+            Some(c) => c[self.row_start[u as usize] as usize + k],
+        }
     }
 
     /// Number of keys (starts plus interest).
@@ -92,8 +129,37 @@ impl Instance {
         self.dist[a as usize * self.keys.len() + b as usize]
     }
 
-    /// Hop distances from key `a` to every snapshot waypoint.
+    /// Distances from key `a` to every snapshot waypoint.
     pub(crate) fn row(&self, a: u32) -> &[u16] {
         &self.rows[a as usize * self.n_waypoints..(a as usize + 1) * self.n_waypoints]
+    }
+}
+
+/// Shortest distances by edge cost from `src`, at most `horizon` (further ones stay [`FAR`]).
+fn dijkstra_fill(
+    snapshot: &Snapshot,
+    costs: &[u16],
+    row_start: &[u32],
+    src: u32,
+    horizon: u16,
+    row: &mut [u16],
+    heap: &mut std::collections::BinaryHeap<std::cmp::Reverse<(u16, u32)>>,
+) {
+    let graph = snapshot.graph();
+    heap.clear();
+    row[src as usize] = 0;
+    heap.push(std::cmp::Reverse((0, src)));
+    while let Some(std::cmp::Reverse((d, u))) = heap.pop() {
+        if d > row[u as usize] {
+            continue;
+        }
+        let start = row_start[u as usize] as usize;
+        for (k, &w) in graph.neighbours(u).iter().enumerate() {
+            let next = u32::from(d) + u32::from(costs[start + k]);
+            if next <= u32::from(horizon) && (next as u16) < row[w as usize] {
+                row[w as usize] = next as u16;
+                heap.push(std::cmp::Reverse((next as u16, w)));
+            }
+        }
     }
 }

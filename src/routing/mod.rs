@@ -200,6 +200,75 @@ pub fn solve(
             reason: format!("at most {} moves", instance::MAX_HORIZON),
         });
     }
+    solve_in(snapshot, horizon as u16, None, horizon as usize, options, quota, progress)
+}
+
+/// A plan's budget in time rather than moves: every robot moves at `speed` along edges as long as their
+/// lengths (metric edges, or the distances between their waypoints), for `seconds`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimeBudget {
+    /// The mission's duration in seconds.
+    pub seconds: f64,
+    /// Every robot's speed, metres per second.
+    pub speed: f64,
+}
+
+/// At most this many time units in a plan by time.
+pub const TIME_UNITS: u16 = instance::MAX_HORIZON;
+
+/// [`solve`] by time: each robot's walk takes at most `budget.seconds` at `budget.speed` along the
+/// edges' lengths. Time is counted in units of a whole fraction of the quickest edge's crossing, as fine
+/// as [`TIME_UNITS`] units in the duration allow, and every edge costs the units its crossing takes,
+/// rounded up, so the walks always fit. On edges of one length that is exact (as many moves as fit in
+/// the duration); otherwise the rounding can only make a plan shorter than the duration allows, by less
+/// than a unit per edge.
+pub fn solve_timed(
+    snapshot: &Snapshot,
+    budget: TimeBudget,
+    options: &SolverOptions,
+    quota: &dyn Quota,
+    progress: &(dyn Fn(&Progress) + Sync),
+) -> Result<Plan> {
+    for (field, value) in [("duration_s", budget.seconds), ("speed", budget.speed)] {
+        if !(value.is_finite() && value > 0.0) {
+            return Err(RoutingError::InvalidInput {
+                field: field.into(),
+                reason: format!("must be finite and positive, got {value}"),
+            });
+        }
+    }
+    let graph = snapshot.graph();
+    let quickest =
+        graph.edges().map(|(a, b)| graph.edge_length(a, b)).fold(f64::INFINITY, f64::min) / budget.speed;
+    if !quickest.is_finite() {
+        // No edges: nobody can move.
+        return solve(snapshot, 1, options, quota, progress);
+    }
+    let per_quickest = (f64::from(TIME_UNITS) * quickest / budget.seconds).floor().max(1.0);
+    let unit = quickest / per_quickest;
+    let horizon = (budget.seconds / unit + 1e-9).floor().min(f64::from(TIME_UNITS)) as u16;
+    let mut costs = Vec::with_capacity(graph.num_edges() * 2);
+    for u in 0..graph.len() as u32 {
+        for &w in graph.neighbours(u) {
+            let units = (graph.edge_length(u, w) / budget.speed / unit - 1e-9).ceil();
+            costs.push(units.clamp(1.0, f64::from(u16::MAX - 1)) as u16);
+        }
+    }
+    let most_moves = usize::from(horizon) / per_quickest as usize;
+    solve_in(snapshot, horizon, Some(costs), most_moves, options, quota, progress)
+}
+
+/// The one solve: `horizon` in moves (`costs` absent) or in the units of `costs` (per neighbour entry,
+/// in the graph's row order); `most_moves` bounds the moves of a walk, for the upper bound.
+fn solve_in(
+    snapshot: &Snapshot,
+    horizon: u16,
+    costs: Option<Vec<u16>>,
+    most_moves: usize,
+    options: &SolverOptions,
+    quota: &dyn Quota,
+    progress: &(dyn Fn(&Progress) + Sync),
+) -> Result<Plan> {
     if options.threads == 0 {
         return Err(RoutingError::InvalidInput {
             field: "threads".into(),
@@ -208,8 +277,8 @@ pub fn solve(
     }
     let n_interest = snapshot.interest_flags().iter().filter(|&&f| f).count();
     let on_interest = snapshot.robot_waypoints().iter().filter(|&&w| snapshot.is_interest(w)).count();
-    let upper_bound = n_interest.min(snapshot.num_robots() * horizon as usize + on_interest);
-    let Some(inst) = instance::Instance::build(snapshot, horizon as u16, quota) else {
+    let upper_bound = n_interest.min(snapshot.num_robots().saturating_mul(most_moves) + on_interest);
+    let Some(inst) = instance::Instance::build(snapshot, horizon, costs, quota) else {
         // Stopped while computing distances: every robot stays.
         let walks = snapshot.robot_waypoints().iter().map(|&w| vec![snapshot.id(w)]).collect();
         let status = status_of(quota.stop_reason());

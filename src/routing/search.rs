@@ -472,7 +472,7 @@ mod tests {
 
     fn instance(side: u64, robots: u64, horizon: u16) -> Instance {
         let snapshot = Snapshot::lattice(side, robots).unwrap();
-        Instance::build(&snapshot, horizon, &Unlimited).unwrap()
+        Instance::build(&snapshot, horizon, None, &Unlimited).unwrap()
     }
 
     /// Routes, lengths and indices agree with each other and with the totals.

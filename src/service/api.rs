@@ -314,7 +314,7 @@ impl Planner {
     pub async fn plan_routes(&self, spec: PlanSpec, deadline: Instant) -> Result<RoutePlan, ServiceError> {
         let limits = self.engine.limits();
         let request = self.engine.plan_request(
-            spec.horizon,
+            (spec.horizon, spec.time),
             spec.time_limit,
             spec.max_iterations,
             spec.seed,

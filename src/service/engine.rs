@@ -327,7 +327,12 @@ pub struct PlanSpec {
     pub seed: u64,
     /// A plan job's client key: a second job with it is the first (PlanRoutes ignores it).
     pub request_id: Option<String>,
+    /// Plan by time instead of moves (`horizon` is then 0).
+    pub time: Option<routing::TimeBudget>,
 }
+
+/// The longest mission a plan by time may be asked for: a day.
+pub const MAX_PLAN_DURATION_S: f64 = 86_400.0;
 
 /// What an expert solve may spend: moves per robot, wall time and search iterations.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -343,6 +348,8 @@ pub struct PlanRequest {
     pub until_time_limit: bool,
     /// Seed of the search.
     pub seed: u64,
+    /// Plan by time instead of moves.
+    pub time: Option<routing::TimeBudget>,
 }
 
 /// How a client's iteration budget is read when it gives none.
@@ -694,17 +701,35 @@ impl Engine {
         })
     }
 
-    /// Checks a plan request against the limits: `horizon` 1 to `max_horizon`; `time_limit` (`None`:
-    /// `default`) at least 1 ms and at most `max`; `max_iterations` at least 1 (`None`: `budget`).
+    /// Checks a plan request against the limits: `horizon` 1 to `max_horizon`, or 0 with a `time`
+    /// budget (a duration up to [`MAX_PLAN_DURATION_S`] and a speed, both positive); `time_limit`
+    /// (`None`: `default`) at least 1 ms and at most `max`; `max_iterations` at least 1 (`None`:
+    /// `budget`).
     pub fn plan_request(
         &self,
-        horizon: u32,
+        (horizon, time): (u32, Option<routing::TimeBudget>),
         time_limit: Option<Duration>,
         max_iterations: Option<u64>,
         seed: u64,
         (default, max, budget): (Duration, Duration, DefaultBudget),
     ) -> Result<PlanRequest, ServiceError> {
-        if horizon == 0 || horizon > self.limits.max_horizon {
+        if let Some(t) = time {
+            if horizon != 0 {
+                return Err(ServiceError::invalid(
+                    "horizon",
+                    format!("{horizon} moves beside duration_s; plan by moves or by time, not both"),
+                ));
+            }
+            if !(t.seconds.is_finite() && t.seconds > 0.0 && t.seconds <= MAX_PLAN_DURATION_S) {
+                return Err(ServiceError::invalid(
+                    "duration_s",
+                    format!("{} s; must be above 0 and at most {MAX_PLAN_DURATION_S}", t.seconds),
+                ));
+            }
+            if !(t.speed.is_finite() && t.speed > 0.0) {
+                return Err(ServiceError::invalid("speed", format!("{} m/s; must be above 0", t.speed)));
+            }
+        } else if horizon == 0 || horizon > self.limits.max_horizon {
             return Err(ServiceError::invalid(
                 "horizon",
                 format!("{horizon} moves; must be 1 to {}", self.limits.max_horizon),
@@ -721,7 +746,7 @@ impl Engine {
             return Err(ServiceError::invalid("max_iterations", "0; must be at least 1 (or absent)"));
         }
         let until_time_limit = max_iterations.is_none() && budget == DefaultBudget::UntilTimeLimit;
-        Ok(PlanRequest { horizon, time_limit, max_iterations, until_time_limit, seed })
+        Ok(PlanRequest { horizon, time_limit, max_iterations, until_time_limit, seed, time })
     }
 
     /// The plan memory a solve of `snapshot` needs; refuses one that alone needs more than the whole
@@ -788,8 +813,11 @@ impl Engine {
         if let Some(cancel) = cancel {
             quota = quota.with_cancel(cancel);
         }
-        let plan = routing::solve(snapshot, request.horizon, &options, &quota, progress)
-            .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let plan = match request.time {
+            None => routing::solve(snapshot, request.horizon, &options, &quota, progress),
+            Some(budget) => routing::solve_timed(snapshot, budget, &options, &quota, progress),
+        }
+        .map_err(|e| ServiceError::Internal(e.to_string()))?;
         Ok(RoutePlan {
             walks: snapshot.robot_ids().iter().copied().zip(plan.walks).collect(),
             covered: plan.covered,

@@ -105,6 +105,9 @@ struct StoredSpec {
     time_limit_ms: Option<u64>,
     max_iterations: Option<u64>,
     seed: u64,
+    /// A plan by time: `(seconds, speed)`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    time: Option<(f64, f64)>,
 }
 
 /// A job's state as stored.
@@ -323,7 +326,7 @@ impl JobRegistry {
             }
         }
         let request = engine.plan_request(
-            spec.horizon,
+            (spec.horizon, spec.time),
             spec.time_limit,
             spec.max_iterations,
             spec.seed,
@@ -332,6 +335,7 @@ impl JobRegistry {
         let (durable, limits, input) = (engine.store().is_durable(), engine.limits().clone(), spec.snapshot);
         let (horizon, time_limit_ms, max_iterations, seed) =
             (spec.horizon, spec.time_limit.map(millis), spec.max_iterations, spec.seed);
+        let time = spec.time.map(|t| (t.seconds, t.speed));
         // The stored request is encoded beside the validation, on the worker pool: both grow with the
         // snapshot.
         let (snapshot, stored_spec) = engine
@@ -339,7 +343,7 @@ impl JobRegistry {
                 let snapshot = input.validate(&limits)?;
                 let stored = durable.then(|| {
                     let snapshot = StoredSnapshot::from(&input);
-                    encode(&StoredSpec { snapshot, horizon, time_limit_ms, max_iterations, seed })
+                    encode(&StoredSpec { snapshot, horizon, time_limit_ms, max_iterations, seed, time })
                 });
                 Ok((snapshot, stored))
             })
@@ -628,8 +632,9 @@ impl JobRegistry {
         let spec: StoredSpec = decode("plan job request", &row.spec)?;
         let engine = &self.engine;
         let checked = async {
+            let time = spec.time.map(|(seconds, speed)| crate::routing::TimeBudget { seconds, speed });
             let request = engine.plan_request(
-                spec.horizon,
+                (spec.horizon, time),
                 spec.time_limit_ms.map(Duration::from_millis),
                 spec.max_iterations,
                 spec.seed,

@@ -272,6 +272,9 @@ pub fn next_actions_spec(req: pb::NextActionsRequest) -> Result<NextActionsSpec,
 
 /// A PlanRoutes or CreatePlanJob request in the API's terms.
 pub fn plan_spec(req: pb::PlanRoutesRequest) -> Result<PlanSpec, ServiceError> {
+    if req.speed.is_some() && req.duration_s.is_none() {
+        return Err(ServiceError::invalid("speed", "applies to a plan by time only: give duration_s too"));
+    }
     Ok(PlanSpec {
         snapshot: snapshot_input(req.snapshot)?,
         horizon: req.horizon,
@@ -279,6 +282,9 @@ pub fn plan_spec(req: pb::PlanRoutesRequest) -> Result<PlanSpec, ServiceError> {
         max_iterations: req.max_iterations,
         seed: req.seed,
         request_id: req.request_id,
+        time: req
+            .duration_s
+            .map(|seconds| crate::routing::TimeBudget { seconds, speed: req.speed.unwrap_or(1.0) }),
     })
 }
 
