@@ -423,7 +423,7 @@ async fn a_mission_interest_set_is_capped_and_missions_share_a_memory_budget() {
     let sim = |id: &str| pb::CreateMissionRequest {
         id: Some(id.into()),
         snapshot: Some(start_snapshot.clone()),
-        simulate: Some(pb::Simulate { tick_hz: 1.0, horizon: Some(10) }),
+        simulate: Some(pb::Simulate { tick_hz: 1.0, horizon: Some(10), speed: None, decision_hz: None }),
         ..Default::default()
     };
     let mut created = 0;

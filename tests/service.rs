@@ -316,6 +316,84 @@ async fn health_readiness_reflection_and_models() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn continuous_time_missions_stream_positions_along_edges() {
+    let server = start(Limits::default()).await;
+    let mut client = grpc(server.addr).await;
+    let scenario = sub_map(5);
+    let snapshot = pb_snapshot(&scenario);
+    // 2 m/s on 5 m edges at 4 decisions a second: an edge takes 10 ticks; 60 ticks are 15 s.
+    let simulate =
+        pb::Simulate { tick_hz: 100.0, horizon: Some(60), speed: Some(2.0), decision_hz: Some(4.0) };
+    let create = pb::CreateMissionRequest {
+        id: Some("glide".into()),
+        snapshot: Some(snapshot.clone()),
+        controller: pb::Controller::Greedy.into(),
+        simulate: Some(simulate),
+        ..Default::default()
+    };
+    client.create_mission(create.clone()).await.unwrap();
+    let mut watch = client
+        .watch_mission(pb::WatchMissionRequest { id: "glide".into(), after_event_id: Some(0) })
+        .await
+        .unwrap()
+        .into_inner();
+    let position = |id: u64| {
+        let w = snapshot.waypoints.iter().find(|w| w.id == id).unwrap();
+        (w.x, w.y)
+    };
+    let (mut in_transit, mut last) = (0, None);
+    while let Some(event) = watch.message().await.unwrap() {
+        for r in event.robots.iter().filter(|_| event.step > 0) {
+            let (x, y) = (r.x.expect("a position"), r.y.expect("a position"));
+            let (ax, ay) = position(r.waypoint);
+            match r.committed_to {
+                // In transit: on the segment from the waypoint it left to the one it heads for.
+                Some(to) => {
+                    in_transit += 1;
+                    let (bx, by) = position(to);
+                    let along = ((x - ax) * (bx - ax) + (y - ay) * (by - ay))
+                        / ((bx - ax).powi(2) + (by - ay).powi(2));
+                    assert!(along > 0.0 && along < 1.0, "{r:?}");
+                    let off = (ax + along * (bx - ax) - x).hypot(ay + along * (by - ay) - y);
+                    assert!(off < 1e-6, "{r:?}");
+                }
+                None => assert!((x - ax).abs() < 1e-9 && (y - ay).abs() < 1e-9, "{r:?}"),
+            }
+        }
+        if event.status() != pb::MissionStatus::Active {
+            last = Some(event);
+            break;
+        }
+    }
+    let last = last.unwrap();
+    assert_eq!((last.status(), last.step), (pb::MissionStatus::Completed, 60));
+    assert!(in_transit > 0);
+    // Greedy in our own continuous-time simulator visits as many waypoints in the same 15 s.
+    let options = covplan::core::continuous::TimeOptions { speed: 2.0, duration: 15.0, decision_hz: 4.0 };
+    let mut greedy = covplan::control::Greedy::new(None);
+    let own =
+        covplan::eval::run_continuous_episode(&scenario, Task::Coverage, options, &mut greedy, 0).unwrap();
+    assert_eq!(u64::from(last.visited), u64::from(own.simulated_reward));
+    // decision_hz needs a speed; a speed must be positive.
+    for (simulate, field) in [
+        (
+            pb::Simulate { tick_hz: 10.0, decision_hz: Some(4.0), ..Default::default() },
+            "simulate.decision_hz",
+        ),
+        (pb::Simulate { tick_hz: 10.0, speed: Some(0.0), ..Default::default() }, "simulate.speed"),
+        (
+            pb::Simulate { tick_hz: 10.0, speed: Some(1.0), decision_hz: Some(1000.0), ..Default::default() },
+            "simulate.decision_hz",
+        ),
+    ] {
+        let bad = pb::CreateMissionRequest { id: None, simulate: Some(simulate), ..create.clone() };
+        let status = client.create_mission(bad).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
+        assert!(status.message().contains(field), "{field}: {}", status.message());
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn plans_by_time_fit_their_duration() {
     let server = start(Limits::default()).await;
     let mut client = grpc(server.addr).await;
@@ -675,7 +753,12 @@ async fn missions_follow_next_actions_and_stream_every_step() {
         (pb::CreateMissionRequest { model: Some("nope".into()), ..base.clone() }, "model"),
         (
             pb::CreateMissionRequest {
-                simulate: Some(pb::Simulate { tick_hz: 0.0, horizon: Some(10) }),
+                simulate: Some(pb::Simulate {
+                    tick_hz: 0.0,
+                    horizon: Some(10),
+                    speed: None,
+                    decision_hz: None,
+                }),
                 ..base.clone()
             },
             "simulate.tick_hz",
@@ -899,7 +982,7 @@ async fn asynchronous_next_actions_decide_for_the_robots_that_arrived() {
     let status = client
         .create_mission(pb::CreateMissionRequest {
             snapshot: Some(on_the_way),
-            simulate: Some(pb::Simulate { tick_hz: 10.0, horizon: Some(5) }),
+            simulate: Some(pb::Simulate { tick_hz: 10.0, horizon: Some(5), speed: None, decision_hz: None }),
             ..Default::default()
         })
         .await

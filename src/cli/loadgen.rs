@@ -327,7 +327,12 @@ async fn saturated(
         let mission = pb::CreateMissionRequest {
             id: Some(format!("starve-{m}-{}", std::process::id())),
             snapshot: Some(snapshot.clone()),
-            simulate: Some(pb::Simulate { tick_hz: 100.0, horizon: Some(10_000) }),
+            simulate: Some(pb::Simulate {
+                tick_hz: 100.0,
+                horizon: Some(10_000),
+                speed: None,
+                decision_hz: None,
+            }),
             ..Default::default()
         };
         ids.push(

@@ -296,7 +296,20 @@ pub fn mission_spec(req: pb::CreateMissionRequest) -> Result<MissionSpec, Servic
         controller: controller_of(req.controller)?,
         snapshot: snapshot_input(req.snapshot)?,
         model: req.model,
-        simulate: req.simulate.map(|s| SimulateSpec { tick_hz: s.tick_hz, horizon: s.horizon }),
+        simulate: match req.simulate {
+            Some(s) if s.decision_hz.is_some() && s.speed.is_none() => {
+                return Err(ServiceError::invalid(
+                    "simulate.decision_hz",
+                    "applies to continuous time only: give simulate.speed too",
+                ));
+            }
+            Some(s) => Some(SimulateSpec {
+                tick_hz: s.tick_hz,
+                horizon: s.horizon,
+                continuous: s.speed.map(|v| (v, s.decision_hz.unwrap_or(10.0))),
+            }),
+            None => None,
+        },
         repeat: false,
     })
 }
@@ -384,7 +397,21 @@ pub fn event_pb(e: MissionEvent) -> pb::MissionEvent {
         visited: e.visited as u32,
         remaining: e.remaining as u32,
         coverage: e.coverage,
-        robots: e.robots.into_iter().map(|(robot, waypoint)| pb::RobotPosition { robot, waypoint }).collect(),
+        robots: e
+            .robots
+            .into_iter()
+            .enumerate()
+            .map(|(i, (robot, waypoint))| {
+                let m = e.motion.get(i);
+                pb::RobotPosition {
+                    robot,
+                    waypoint,
+                    x: m.map(|m| m.position[0]),
+                    y: m.map(|m| m.position[1]),
+                    committed_to: m.and_then(|m| m.committed_to),
+                }
+            })
+            .collect(),
         newly_visited: e.newly_visited,
         newly_discovered: e.newly_discovered,
         status: mission_status_pb(e.status).into(),

@@ -35,6 +35,7 @@ use super::error::{ServiceError, check_name, quoted};
 use super::limits::Limits;
 use super::store::{Change, MissionRow, Store, StoredSnapshot, decode, encode};
 use crate::control::{Controller, ControllerKind};
+use crate::core::continuous::{ContinuousSimulator, TimeOptions};
 use crate::core::{Scenario, Simulator, Snapshot, Task, TaskKind};
 use crate::registry::{ControllerSpec, build_controller};
 
@@ -89,6 +90,20 @@ pub struct MissionEvent {
     /// Its number in the mission's event log (1 at creation, one more per event).
     #[serde(default)]
     pub event_id: u64,
+    /// Continuous-time simulated missions: each robot's motion, beside `robots` (whose waypoint is then
+    /// the one it stands on or last left); empty otherwise.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub motion: Vec<RobotMotion>,
+}
+
+/// Where a robot of a continuous-time mission is: its position, interpolated along the edge it crosses,
+/// and the waypoint it is committed to while it does.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RobotMotion {
+    /// Position in metres.
+    pub position: [f64; 2],
+    /// In transit: the waypoint id it heads for.
+    pub committed_to: Option<u64>,
 }
 
 impl MissionEvent {
@@ -126,6 +141,20 @@ pub struct SimulateSpec {
     pub tick_hz: f64,
     /// Steps to run (`None`: [`DEFAULT_SIM_STEPS`]).
     pub horizon: Option<u32>,
+    /// Continuous time: `(speed in m/s, decisions per simulated second)`; a step is then one tick of
+    /// the decision loop, and the simulation runs `tick_hz / decision_hz` times real time.
+    pub continuous: Option<(f64, f64)>,
+}
+
+/// The most decisions per simulated second a continuous-time mission may ask for.
+pub const MAX_DECISION_HZ: f64 = 100.0;
+
+/// A simulated mission's checked plan: steps, steps per second, and continuous time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SimPlan {
+    steps: u32,
+    tick_hz: f64,
+    continuous: Option<(f64, f64)>,
 }
 
 /// A mission as clients see it.
@@ -223,6 +252,9 @@ struct StoredSpec {
     simulate: Option<(u32, f64)>,
     repeat: bool,
     snapshot: Option<StoredSnapshot>,
+    /// Continuous time: `(speed, decision_hz)`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    continuous: Option<(f64, f64)>,
 }
 
 fn sorted(set: &HashSet<u64>) -> Vec<u64> {
@@ -250,6 +282,7 @@ impl Tracker {
             robots,
             newly_visited: Vec::new(),
             newly_discovered: Vec::new(),
+            motion: Vec::new(),
             status: if interest.is_empty() { MissionStatus::Completed } else { MissionStatus::Active },
             event_id: 1,
         };
@@ -346,7 +379,7 @@ impl Tracker {
         &mut self,
         robots: Vec<(u64, u64)>,
         known: Option<&Snapshot>,
-        discovered: Vec<u64>,
+        (discovered, motion): (Vec<u64>, Vec<RobotMotion>),
         out_of_steps: bool,
     ) -> (MissionEvent, Undo) {
         let mut newly = Vec::new();
@@ -397,6 +430,7 @@ impl Tracker {
             newly_discovered: discovered,
             status,
             event_id: before.event_id + 1,
+            motion,
         };
         self.updated = Instant::now();
         (self.last.clone(), Undo { last: before, added_interest })
@@ -466,6 +500,7 @@ impl Mission {
                 robots: Vec::new(),
                 newly_visited: Vec::new(),
                 newly_discovered: Vec::new(),
+                motion: Vec::new(),
                 mission_id: t.last.mission_id.clone(),
                 ..t.last
             }
@@ -539,7 +574,8 @@ impl Mission {
             if t.last.status != MissionStatus::Active {
                 return Ok(());
             }
-            let (event, undo) = t.step(robot_positions(snapshot), Some(snapshot), Vec::new(), false);
+            let (event, undo) =
+                t.step(robot_positions(snapshot), Some(snapshot), (Vec::new(), Vec::new()), false);
             if let Err(e) = self.persist(&t) {
                 t.undo(undo);
                 return Err(e.into());
@@ -573,7 +609,8 @@ impl Mission {
             if t.last.status != MissionStatus::Active {
                 return None;
             }
-            let (event, undo) = t.step(robot_positions(snapshot), Some(snapshot), Vec::new(), false);
+            let (event, undo) =
+                t.step(robot_positions(snapshot), Some(snapshot), (Vec::new(), Vec::new()), false);
             let row = (t.progress_json(), event.event_id, encode(&event));
             stepped = Some((event, undo));
             Some(row)
@@ -630,42 +667,105 @@ impl Mission {
     }
 }
 
+/// A simulated mission's episode: in lock-step moves, or in continuous time.
+enum Episode {
+    Steps(Simulator),
+    Continuous(ContinuousSimulator),
+}
+
+impl Episode {
+    fn new(scenario: &Scenario, task: Task, time: Option<TimeOptions>) -> Result<Self, String> {
+        Ok(match time {
+            None => Self::Steps(Simulator::new(scenario, task).map_err(|e| e.to_string())?),
+            Some(t) => {
+                Self::Continuous(ContinuousSimulator::new(scenario, task, t).map_err(|e| e.to_string())?)
+            }
+        })
+    }
+}
+
 /// The server-side episode of a simulated mission; lives on a worker thread while it steps.
 struct SimState {
     scenario: Scenario,
     task: Task,
-    sim: Simulator,
+    time: Option<TimeOptions>,
+    sim: Episode,
     controller: Box<dyn Controller>,
     /// The mission's starting snapshot: its waypoint and robot ids, and what to start over from.
     initial: Arc<Snapshot>,
 }
 
+/// One simulated step: every robot's waypoint (user ids), in continuous time each robot's motion, and
+/// whether the episode's steps are used up.
+type SimStep = (Vec<(u64, u64)>, Vec<RobotMotion>, bool);
+
 impl SimState {
-    /// One step; returns where the robots are (user ids) and whether the horizon is reached.
-    fn step(&mut self) -> Result<(Vec<(u64, u64)>, bool), String> {
-        let snap = self.sim.snapshot();
-        let targets = self.controller.next_waypoints(&snap).map_err(|e| e.to_string())?;
-        self.sim.step(&targets).map_err(|e| e.to_string())?;
+    /// One step (in continuous time, one tick of the decision loop).
+    fn step(&mut self) -> Result<SimStep, String> {
         // The simulator's dense indices are the starting snapshot's, so its ids map them back.
-        let robots = self
-            .initial
-            .robot_ids()
-            .iter()
-            .zip(self.sim.positions())
-            .map(|(&r, &p)| (r, self.initial.id(p)))
-            .collect();
-        Ok((robots, self.sim.steps_taken() >= self.sim.horizon()))
+        let ids = self.initial.clone();
+        let with_ids = |at: &mut dyn Iterator<Item = u32>| -> Vec<(u64, u64)> {
+            ids.robot_ids().iter().zip(at).map(|(&r, p)| (r, ids.id(p))).collect()
+        };
+        match &mut self.sim {
+            Episode::Steps(sim) => {
+                let targets = self.controller.next_waypoints(&sim.snapshot()).map_err(|e| e.to_string())?;
+                sim.step(&targets).map_err(|e| e.to_string())?;
+                let robots = with_ids(&mut sim.positions().iter().copied());
+                Ok((robots, Vec::new(), sim.steps_taken() >= sim.horizon()))
+            }
+            Episode::Continuous(sim) => {
+                let deciding = sim.deciding();
+                let mut targets: Vec<u64> = sim.motions().iter().map(|m| u64::from(m.to)).collect();
+                if deciding.iter().any(|&d| d) {
+                    let edge = self.scenario.graph().median_edge_length().unwrap_or(1.0);
+                    self.controller.elapsed(sim.options().moves_in(sim.time(), edge));
+                    let asked = self
+                        .controller
+                        .next_waypoints_for(&sim.snapshot(), &deciding)
+                        .map_err(|e| e.to_string())?;
+                    for (i, t) in asked.into_iter().enumerate().filter(|&(i, _)| deciding[i]) {
+                        targets[i] = t;
+                    }
+                }
+                sim.step(&targets).map_err(|e| e.to_string())?;
+                let robots = with_ids(&mut sim.motions().iter().map(|m| m.from));
+                let motion = (0..sim.motions().len())
+                    .map(|i| {
+                        let m = sim.motions()[i];
+                        RobotMotion {
+                            position: sim.position(i),
+                            committed_to: (!m.is_standing()).then(|| ids.id(m.to)),
+                        }
+                    })
+                    .collect();
+                Ok((robots, motion, sim.tick() >= sim.ticks()))
+            }
+        }
     }
 
     /// The waypoints (user ids) the episode's start or its last step discovered.
     fn discovered(&self) -> Vec<u64> {
-        self.sim.newly_discovered().iter().map(|&v| self.initial.id(v)).collect()
+        let fresh = match &self.sim {
+            Episode::Steps(sim) => sim.newly_discovered(),
+            Episode::Continuous(sim) => sim.newly_discovered(),
+        };
+        fresh.iter().map(|&v| self.initial.id(v)).collect()
     }
 
     fn restart(&mut self) -> Result<(), String> {
-        self.sim = Simulator::new(&self.scenario, self.task).map_err(|e| e.to_string())?;
-        self.controller.reset(0, self.scenario.horizon());
+        self.sim = Episode::new(&self.scenario, self.task, self.time)?;
+        self.controller.reset(0, moves_of(&self.scenario, self.time));
         Ok(())
+    }
+}
+
+/// An episode's horizon in moves, as controllers are reset with it: its steps, or in continuous time the
+/// moves along median edges that fit in its duration.
+fn moves_of(scenario: &Scenario, time: Option<TimeOptions>) -> u32 {
+    match time {
+        None => scenario.horizon(),
+        Some(t) => t.moves_in(t.duration, scenario.graph().median_edge_length().unwrap_or(1.0)),
     }
 }
 
@@ -673,8 +773,8 @@ fn check_id(id: &str) -> Result<(), ServiceError> {
     check_name("id", id, &['-', '_'])
 }
 
-/// A mission spec's model name and model, and its simulated steps and tick rate.
-type CheckedSpec = (String, Arc<LoadedModel>, Option<(u32, f64)>);
+/// A mission spec's model name and model, and its simulation.
+type CheckedSpec = (String, Arc<LoadedModel>, Option<SimPlan>);
 
 /// A mission ready to be stored: checked, priced and, when simulated, its episode built.
 struct Prepared {
@@ -835,7 +935,23 @@ impl MissionRegistry {
                         format!("{steps} steps; must be 1 to {}", self.limits.max_sim_steps),
                     ));
                 }
-                Some((steps, s.tick_hz))
+                if let Some((speed, hz)) = s.continuous {
+                    if !(speed.is_finite() && speed > 0.0) {
+                        return Err(ServiceError::invalid(
+                            "simulate.speed",
+                            format!("{speed} m/s; must be above 0"),
+                        ));
+                    }
+                    if !(hz.is_finite() && hz > 0.0 && hz <= MAX_DECISION_HZ) {
+                        return Err(ServiceError::invalid(
+                            "simulate.decision_hz",
+                            format!(
+                                "{hz} decisions per second; must be above 0 and at most {MAX_DECISION_HZ}"
+                            ),
+                        ));
+                    }
+                }
+                Some(SimPlan { steps, tick_hz: s.tick_hz, continuous: s.continuous })
             }
         };
         Ok((model, loaded, sim))
@@ -900,9 +1016,10 @@ impl MissionRegistry {
                 task: spec.task.name().into(),
                 controller: controller.name().into(),
                 model: prepared.model.clone(),
-                simulate: sim_steps,
+                simulate: sim_steps.map(|s| (s.steps, s.tick_hz)),
                 repeat: spec.repeat,
                 snapshot: None,
+                continuous: sim_steps.and_then(|s| s.continuous),
             };
             let (site, store, id) = (prepared.site.clone(), store.clone(), id.clone());
             // The row grows with the snapshot: encoded on the blocking thread that writes it, and the
@@ -1025,7 +1142,8 @@ impl MissionRegistry {
             (Some(_), None) => {
                 return Err(ServiceError::Internal("stored simulated mission without its snapshot".into()));
             }
-            (Some(sim_steps), Some(snapshot)) => {
+            (Some((steps, tick_hz)), Some(snapshot)) => {
+                let sim_steps = SimPlan { steps, tick_hz, continuous: spec.continuous };
                 let replay_to = if status == MissionStatus::Active { progress.last.step } else { 0 };
                 let (limits, model) = (self.limits.clone(), spec.model.clone());
                 let prepared = self
@@ -1514,7 +1632,7 @@ fn prepare(
     controller: ControllerKind,
     kernel: Option<crate::gnn::Kernel>,
     model: String,
-    sim_steps: Option<(u32, f64)>,
+    sim_steps: Option<SimPlan>,
 ) -> Result<Prepared, ServiceError> {
     let snapshot = Arc::new(input.validate(limits)?);
     let site = Arc::new(SnapshotInput::from(&*snapshot));
@@ -1545,7 +1663,7 @@ fn prepare(
     let count = interest.len();
     let sim = match sim_steps {
         None => None,
-        Some((steps, tick_hz)) => {
+        Some(SimPlan { steps, tick_hz, continuous }) => {
             let scenario = Scenario::new(
                 "mission".into(),
                 "service".into(),
@@ -1555,8 +1673,14 @@ fn prepare(
                 steps,
             )
             .map_err(|e| ServiceError::invalid("snapshot", e.to_string()))?;
-            let sim = Simulator::new(&scenario, task)
-                .map_err(|e| ServiceError::invalid("snapshot", e.to_string()))?;
+            // Continuous time: a step is one tick of the decision loop.
+            let time = continuous.map(|(speed, decision_hz)| TimeOptions {
+                speed,
+                duration: f64::from(steps) / decision_hz,
+                decision_hz,
+            });
+            let sim =
+                Episode::new(&scenario, task, time).map_err(|e| ServiceError::invalid("snapshot", e))?;
             // The simulation owns its controller, its copy of the weights and its workspace.
             let spec = ControllerSpec {
                 kind: controller,
@@ -1566,8 +1690,11 @@ fn prepare(
                 ..Default::default()
             };
             let mut ctrl = build_controller(&spec).map_err(ServiceError::Internal)?;
-            ctrl.reset(0, steps);
-            Some((SimState { scenario, task, sim, controller: ctrl, initial: snapshot.clone() }, tick_hz))
+            ctrl.reset(0, moves_of(&scenario, time));
+            Some((
+                SimState { scenario, task, time, sim, controller: ctrl, initial: snapshot.clone() },
+                tick_hz,
+            ))
         }
     };
     Ok(Prepared { task, model, snapshot, site, interest: count, sim })
@@ -1588,7 +1715,8 @@ async fn simulate(engine: Arc<Engine>, mission: Arc<Mission>, state: SimState, t
         let outcome = engine
             .run_sim(move || {
                 let mut s = st.lock().unwrap_or_else(PoisonError::into_inner);
-                s.step().map(|(robots, out_of_steps)| (robots, s.discovered(), out_of_steps))
+                s.step()
+                    .map(|(robots, motion, out_of_steps)| (robots, (s.discovered(), motion), out_of_steps))
             })
             .await
             .unwrap_or_else(|e| Err(e.to_string()));
@@ -1683,7 +1811,7 @@ pub fn demo_spec(city: &SnapshotInput, tick_hz: f64) -> MissionSpec {
         task: TaskKind::Coverage,
         controller: ControllerKind::Gnn,
         model: None,
-        simulate: Some(SimulateSpec { tick_hz, horizon: Some(200) }),
+        simulate: Some(SimulateSpec { tick_hz, horizon: Some(200), continuous: None }),
         repeat: true,
     }
 }

@@ -229,7 +229,8 @@ class SiteView {
     });
     const pad = 12, W = canvas.width, H = canvas.height;
     const scale = Math.min((W - 2 * pad) / Math.max(maxX - minX, 1e-9), (H - 2 * pad) / Math.max(maxY - minY, 1e-9));
-    this.xy = ws.map((w) => [pad + ((w.x || 0) - minX) * scale, H - pad - ((w.y || 0) - minY) * scale]);
+    this.project = (x, y) => [pad + (x - minX) * scale, H - pad - (y - minY) * scale];
+    this.xy = ws.map((w) => this.project(w.x || 0, w.y || 0));
     this.radius = Math.max(1.2, Math.min(4, scale * 0.35 * Math.sqrt((maxX - minX) * (maxY - minY) / Math.max(ws.length, 1))));
     this.base = document.createElement("canvas");
     this.base.width = W;
@@ -334,7 +335,7 @@ async function openMission(id) {
   live.model = mission.model;
   live.decisions = null;
   live.series = [];
-  live.from = new Map(); live.to = new Map();
+  live.from = new Map(); live.to = new Map(); live.fromXY = null; live.toXY = null;
   $("interest").textContent = String((site.waypoints || []).filter((w) => w.interest).length);
   const controller = new AbortController();
   state.watch = controller;
@@ -371,6 +372,9 @@ function onStep(e) {
   live.from = live.to;
   live.to = new Map((e.robots || []).map((r) => [String(r.robot), String(r.waypoint)]));
   if (live.from.size === 0) live.from = live.to;
+  // Continuous-time missions send each robot's position along its edge: glide between those instead.
+  live.fromXY = live.toXY;
+  live.toXY = new Map((e.robots || []).filter((r) => r.x !== undefined && r.y !== undefined).map((r) => [String(r.robot), [r.x, r.y]]));
   const found = (e.newlyDiscovered || []).map(String);
   const first = live.first;
   live.first = false;
@@ -399,8 +403,10 @@ function robotPoints() {
   const t = Math.min(1, (performance.now() - live.at) / live.gap);
   const out = [];
   for (const [robot, w] of live.to) {
-    const b = live.view.point(w);
-    const a = live.view.point(live.from.get(robot) || w) || b;
+    const xy = live.toXY && live.toXY.get(robot);
+    const b = xy ? live.view.project(xy[0], xy[1]) : live.view.point(w);
+    const before = xy && live.fromXY && live.fromXY.get(robot);
+    const a = before ? live.view.project(before[0], before[1]) : (live.view.point(live.from.get(robot) || w) || b);
     if (b) out.push([a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, robot, w]);
   }
   return out;
@@ -507,6 +513,8 @@ $("create-form").addEventListener("submit", async (e) => {
       controller: $("create-controller").value,
       simulate: { tickHz: Number($("create-hz").value), horizon: Number($("create-steps").value) },
     };
+    // Continuous time: robots glide along edges at this speed, deciding at 10 Hz of simulated time.
+    if ($("create-speed").value) body.simulate.speed = Number($("create-speed").value);
     if ($("create-model").value) body.model = $("create-model").value;
     const m = await api("POST", "/v1/missions", body);
     $("create-result").textContent = "created " + m.id;
