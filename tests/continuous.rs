@@ -17,28 +17,11 @@ mod common;
 /// A lattice with some edges removed: jittered positions (edges of unequal length) or exact unit
 /// spacing (every edge 1 m).
 fn lattice(w: usize, h: usize, seed: u64, unit: bool) -> WaypointGraph {
-    let mut next = common::xorshift(seed);
-    let mut positions = Vec::new();
-    for y in 0..h {
-        for x in 0..w {
-            let jitter = if unit { 0.0 } else { (next() % 100) as f64 / 50.0 };
-            let scale = if unit { 1.0 } else { 5.0 };
-            positions.push([x as f64 * scale + jitter, y as f64 * scale - jitter]);
-        }
+    if unit {
+        common::random_lattice(w, h, seed, 1.0, 0.0, 6)
+    } else {
+        common::random_lattice(w, h, seed, 5.0, 2.0, 6)
     }
-    let mut edges = Vec::new();
-    for y in 0..h {
-        for x in 0..w {
-            let v = (y * w + x) as u32;
-            if x + 1 < w && !next().is_multiple_of(6) {
-                edges.push((v, v + 1));
-            }
-            if y + 1 < h && !next().is_multiple_of(6) {
-                edges.push((v, v + w as u32));
-            }
-        }
-    }
-    WaypointGraph::new(positions, &edges).expect("lattice graph is valid")
 }
 
 /// The same lattice with metric edges: each edge 1 to 20 m long, whatever the distance.

@@ -15,29 +15,8 @@ mod common;
 /// A random planar-ish graph: points on a jittered lattice, edges between close lattice neighbours,
 /// some removed at random.
 fn arb_graph() -> impl Strategy<Value = WaypointGraph> {
-    (3usize..12, 3usize..12, any::<u64>()).prop_map(|(w, h, seed)| {
-        let mut next = common::xorshift(seed);
-        let mut positions = Vec::new();
-        for y in 0..h {
-            for x in 0..w {
-                let jitter = (next() % 100) as f64 / 100.0;
-                positions.push([x as f64 * 5.0 + jitter, y as f64 * 5.0 - jitter]);
-            }
-        }
-        let mut edges = Vec::new();
-        for y in 0..h {
-            for x in 0..w {
-                let v = (y * w + x) as u32;
-                if x + 1 < w && !next().is_multiple_of(5) {
-                    edges.push((v, v + 1));
-                }
-                if y + 1 < h && !next().is_multiple_of(5) {
-                    edges.push((v, v + w as u32));
-                }
-            }
-        }
-        WaypointGraph::new(positions, &edges).expect("lattice graph is valid")
-    })
+    (3usize..12, 3usize..12, any::<u64>())
+        .prop_map(|(w, h, seed)| common::random_lattice(w, h, seed, 5.0, 1.0, 5))
 }
 
 fn arb_episode() -> impl Strategy<Value = (Scenario, u64)> {

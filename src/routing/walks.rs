@@ -125,22 +125,27 @@ impl Scratch {
                         continue;
                     }
                     let candidate = self.score[u as usize] + gain(w, taken);
-                    if self.stamp[w as usize] != self.epoch {
+                    let first = self.stamp[w as usize] != self.epoch;
+                    if first {
                         self.stamp[w as usize] = self.epoch;
-                        self.score[w as usize] = candidate;
-                        self.parent[w as usize] = u;
                         self.next.push(w);
-                    } else if candidate > self.score[w as usize]
-                        || (candidate == self.score[w as usize] && u < self.parent[w as usize])
-                    {
-                        self.score[w as usize] = candidate;
-                        self.parent[w as usize] = u;
                     }
+                    self.relax(u, w, candidate, first);
                 }
             }
             std::mem::swap(&mut self.layer, &mut self.next);
         }
         self.append_path(walk, src, dst, taken);
+    }
+
+    /// Takes `u` as `w`'s predecessor on the best path so far when `w` has none yet (`first`), or when
+    /// `u` gains more (the lower `u` on ties).
+    fn relax(&mut self, u: u32, w: u32, candidate: u32, first: bool) {
+        let (score, parent) = (self.score[w as usize], self.parent[w as usize]);
+        if first || candidate > score || (candidate == score && u < parent) {
+            self.score[w as usize] = candidate;
+            self.parent[w as usize] = u;
+        }
     }
 
     /// [`Scratch::best_path`] by edge costs: among the cheapest paths from key `a` to key `b`, the one
@@ -197,14 +202,8 @@ impl Scratch {
                     continue;
                 }
                 let candidate = self.score[u as usize] + gain(w, taken);
-                let p = self.parent[w as usize];
-                if p == u32::MAX
-                    || candidate > self.score[w as usize]
-                    || (candidate == self.score[w as usize] && u < p)
-                {
-                    self.score[w as usize] = candidate;
-                    self.parent[w as usize] = u;
-                }
+                let first = self.parent[w as usize] == u32::MAX;
+                self.relax(u, w, candidate, first);
             }
         }
         self.append_path(walk, src, dst, taken);

@@ -66,3 +66,36 @@ pub(crate) fn grid_graph(w: u32, h: u32, cut: impl Fn(u32, u32) -> bool) -> Wayp
     }
     WaypointGraph::new(positions, &edges).unwrap()
 }
+
+/// A `w x h` lattice `spacing` metres apart, each position moved by up to `jitter` metres (x up, y down),
+/// with each lattice edge left out once in `cut_one_in` at random: a planar-ish random graph from `seed`.
+pub(crate) fn random_lattice(
+    w: usize,
+    h: usize,
+    seed: u64,
+    spacing: f64,
+    jitter: f64,
+    cut_one_in: u64,
+) -> WaypointGraph {
+    let mut next = xorshift(seed);
+    let mut positions = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let moved = (next() % 100) as f64 / 100.0 * jitter;
+            positions.push([x as f64 * spacing + moved, y as f64 * spacing - moved]);
+        }
+    }
+    let mut edges = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let v = (y * w + x) as u32;
+            if x + 1 < w && !next().is_multiple_of(cut_one_in) {
+                edges.push((v, v + 1));
+            }
+            if y + 1 < h && !next().is_multiple_of(cut_one_in) {
+                edges.push((v, v + w as u32));
+            }
+        }
+    }
+    WaypointGraph::new(positions, &edges).expect("lattice graph is valid")
+}
