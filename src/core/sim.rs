@@ -274,7 +274,12 @@ impl Field {
         let robot_ids: Vec<u64> = (0..robot_at.len() as u64).collect();
         let n = self.graph.len();
         let flags = |v: usize| self.is_interest[v] && !self.visited[v];
-        let (snapshot, dense) = match self.task {
+        // A scenario waypoint's dense index among `ids` (exploration's discovered waypoints; robots always
+        // stand on, head for or have left discovered ones), or itself when every waypoint is known.
+        let dense = |ids: Option<&[u64]>, p: u32| {
+            ids.map_or(p, |ids| ids.binary_search(&u64::from(p)).unwrap_or(0) as u32)
+        };
+        let (snapshot, known) = match self.task {
             Task::Coverage => {
                 let ids = (0..n as u64).collect();
                 let interest = (0..n).map(flags).collect();
@@ -302,9 +307,7 @@ impl Field {
                     .iter()
                     .map(|&v| self.graph.neighbours(v as u32).iter().any(|&w| !self.discovered[w as usize]))
                     .collect();
-                // Robots always stand on (or head for) discovered waypoints, so their dense index exists.
-                let dense = |p: u32| ids.binary_search(&u64::from(p)).unwrap_or(0) as u32;
-                let robot_at = robot_at.iter().map(|&p| dense(p)).collect();
+                let robot_at = robot_at.iter().map(|&p| dense(Some(ids), p)).collect();
                 let snapshot =
                     Snapshot::from_parts(ids.clone(), sub.clone(), interest, frontier, robot_ids, robot_at);
                 (snapshot, Some(ids))
@@ -315,15 +318,7 @@ impl Field {
         if robot_left.iter().all(Option::is_none) {
             return snapshot;
         }
-        let left = robot_left
-            .iter()
-            .map(|l| {
-                l.map(|v| match dense {
-                    Some(ids) => ids.binary_search(&u64::from(v)).unwrap_or(0) as u32,
-                    None => v,
-                })
-            })
-            .collect();
+        let left = robot_left.iter().map(|l| l.map(|v| dense(known.map(Vec::as_slice), v))).collect();
         snapshot.with_transit(left).expect("a robot in transit left a neighbour of its target")
     }
 
