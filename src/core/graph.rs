@@ -179,6 +179,12 @@ impl WaypointGraph {
         &self.neighbours[self.offsets[v as usize] as usize..self.offsets[v as usize + 1] as usize]
     }
 
+    /// Where waypoint `v`'s neighbours start in the graph's one list of neighbour entries (all rows
+    /// back to back, in waypoint order): for data kept beside each entry.
+    pub fn row_start(&self, v: u32) -> usize {
+        self.offsets[v as usize] as usize
+    }
+
     /// Degree of waypoint `v`.
     pub fn degree(&self, v: u32) -> usize {
         self.neighbours(v).len()

@@ -2,6 +2,7 @@
 //! units of edge costs) and neighbour lists.
 
 use super::Quota;
+use crate::core::graph::WaypointGraph;
 use crate::core::snapshot::Snapshot;
 
 /// Longest horizon a plan may have (hop distances are stored in 16 bits).
@@ -26,10 +27,8 @@ pub(crate) struct Instance {
     pub(crate) near: Vec<Vec<u32>>,
     n_waypoints: usize,
     /// Planning by time: each edge's cost in time units, per neighbour entry of the snapshot's graph
-    /// (beside its CSR rows, `row_start`); `None` when every move costs one (hops).
+    /// (beside its rows: [`WaypointGraph::row_start`]); `None` when every move costs one (hops).
     pub(crate) costs: Option<Vec<u16>>,
-    /// Per waypoint, where its entries start in `costs`.
-    row_start: Vec<u32>,
 }
 
 /// How many nearest keys each key remembers: the granularity of insertion and removal.
@@ -61,15 +60,6 @@ impl Instance {
         let mut rows: Vec<u16> = Vec::with_capacity(k * n);
         let mut dist: Vec<u16> = Vec::with_capacity(k * k);
         let mut queue = Vec::with_capacity(n);
-        let mut row_start = Vec::with_capacity(if costs.is_some() { n + 1 } else { 0 });
-        if costs.is_some() {
-            let mut at = 0u32;
-            for v in 0..n as u32 {
-                row_start.push(at);
-                at += graph.degree(v) as u32;
-            }
-            row_start.push(at);
-        }
         let mut heap = std::collections::BinaryHeap::new();
         for (ki, &src) in keys.iter().enumerate() {
             if quota.stop_reason().is_some() {
@@ -81,7 +71,7 @@ impl Instance {
                 None => {
                     graph.bfs_fill(src, u32::from(horizon), row, &mut queue);
                 }
-                Some(c) => dijkstra_fill(snapshot, c, &row_start, src, horizon, row, &mut heap),
+                Some(c) => dijkstra_fill(graph, c, src, horizon, row, &mut heap),
             }
             dist.extend(keys.iter().map(|&key| row[key as usize]));
         }
@@ -101,15 +91,16 @@ impl Instance {
             order.sort_unstable_by_key(|&b| (dist[a * k + b as usize], b));
             near.push(order.clone());
         }
-        Some(Self { robots, horizon, keys, rows, dist, near, n_waypoints: n, costs, row_start })
+        Some(Self { robots, horizon, keys, rows, dist, near, n_waypoints: n, costs })
     }
 
-    /// The cost of the move from `u` to its `k`-th neighbour: 1, or its time units.
+    /// The cost of the move from `u` to its `k`-th neighbour in `graph` (the snapshot's): 1, or its time
+    /// units.
     #[inline]
-    pub(crate) fn cost(&self, u: u32, k: usize) -> u16 {
+    pub(crate) fn cost(&self, graph: &WaypointGraph, u: u32, k: usize) -> u16 {
         match &self.costs {
             None => 1,
-            Some(c) => c[self.row_start[u as usize] as usize + k],
+            Some(c) => c[graph.row_start(u) + k],
         }
     }
 
@@ -137,15 +128,13 @@ impl Instance {
 
 /// Shortest distances by edge cost from `src`, at most `horizon` (further ones stay [`FAR`]).
 fn dijkstra_fill(
-    snapshot: &Snapshot,
+    graph: &WaypointGraph,
     costs: &[u16],
-    row_start: &[u32],
     src: u32,
     horizon: u16,
     row: &mut [u16],
     heap: &mut std::collections::BinaryHeap<std::cmp::Reverse<(u16, u32)>>,
 ) {
-    let graph = snapshot.graph();
     heap.clear();
     row[src as usize] = 0;
     heap.push(std::cmp::Reverse((0, src)));
@@ -153,7 +142,7 @@ fn dijkstra_fill(
         if d > row[u as usize] {
             continue;
         }
-        let start = row_start[u as usize] as usize;
+        let start = graph.row_start(u);
         for (k, &w) in graph.neighbours(u).iter().enumerate() {
             let next = u32::from(d) + u32::from(costs[start + k]);
             if next <= u32::from(horizon) && (next as u16) < row[w as usize] {

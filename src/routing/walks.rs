@@ -63,7 +63,7 @@ fn walk_cost(inst: &Instance, snapshot: &Snapshot, walk: &[u32]) -> usize {
     let graph = snapshot.graph();
     walk.windows(2)
         .map(|p| match graph.neighbours(p[0]).binary_search(&p[1]) {
-            Ok(k) => usize::from(inst.cost(p[0], k)),
+            Ok(k) => usize::from(inst.cost(graph, p[0], k)),
             Err(_) => 0,
         })
         .sum()
@@ -169,7 +169,8 @@ impl Scratch {
         let tight = |u: u32, k: usize, w: u32| {
             row_a[w as usize] != FAR
                 && row_b[w as usize] != FAR
-                && u32::from(row_a[u as usize]) + u32::from(inst.cost(u, k)) == u32::from(row_a[w as usize])
+                && u32::from(row_a[u as usize]) + u32::from(inst.cost(graph, u, k))
+                    == u32::from(row_a[w as usize])
                 && u32::from(row_a[w as usize]) + u32::from(row_b[w as usize]) == total
         };
         self.epoch += 1;
@@ -236,7 +237,7 @@ impl Scratch {
                 break;
             }
             for (k, &w) in graph.neighbours(u).iter().enumerate() {
-                let next = d + u32::from(inst.cost(u, k));
+                let next = d + u32::from(inst.cost(graph, u, k));
                 let better = self.stamp[w as usize] != self.epoch || next < self.score[w as usize];
                 if next as usize <= slack && better {
                     self.stamp[w as usize] = self.epoch;
