@@ -689,6 +689,9 @@ struct SimState {
     scenario: Scenario,
     task: Task,
     time: Option<TimeOptions>,
+    /// The median edge length, the length of a move for controllers that count moves (continuous time);
+    /// fixed with the graph, so found once.
+    edge: f64,
     sim: Episode,
     controller: Box<dyn Controller>,
     /// The mission's starting snapshot: its waypoint and robot ids, and what to start over from.
@@ -718,8 +721,7 @@ impl SimState {
                 let deciding = sim.deciding();
                 let mut targets: Vec<u64> = sim.motions().iter().map(|m| u64::from(m.to)).collect();
                 if deciding.iter().any(|&d| d) {
-                    let edge = self.scenario.graph().median_edge_length().unwrap_or(1.0);
-                    self.controller.elapsed(sim.options().moves_in(sim.time(), edge));
+                    self.controller.elapsed(sim.options().moves_in(sim.time(), self.edge));
                     let asked = self
                         .controller
                         .next_waypoints_for(&sim.snapshot(), &deciding)
@@ -755,17 +757,17 @@ impl SimState {
 
     fn restart(&mut self) -> Result<(), String> {
         self.sim = Episode::new(&self.scenario, self.task, self.time)?;
-        self.controller.reset(0, moves_of(&self.scenario, self.time));
+        self.controller.reset(0, self.horizon_moves());
         Ok(())
     }
-}
 
-/// An episode's horizon in moves, as controllers are reset with it: its steps, or in continuous time the
-/// moves along median edges that fit in its duration.
-fn moves_of(scenario: &Scenario, time: Option<TimeOptions>) -> u32 {
-    match time {
-        None => scenario.horizon(),
-        Some(t) => t.moves_in(t.duration, scenario.graph().median_edge_length().unwrap_or(1.0)),
+    /// The episode's horizon in moves, as controllers are reset with it: its steps, or in continuous
+    /// time the moves along median edges that fit in its duration.
+    fn horizon_moves(&self) -> u32 {
+        match self.time {
+            None => self.scenario.horizon(),
+            Some(t) => t.moves_in(t.duration, self.edge),
+        }
     }
 }
 
@@ -1689,12 +1691,12 @@ fn prepare(
                 task,
                 ..Default::default()
             };
-            let mut ctrl = build_controller(&spec).map_err(ServiceError::Internal)?;
-            ctrl.reset(0, moves_of(&scenario, time));
-            Some((
-                SimState { scenario, task, time, sim, controller: ctrl, initial: snapshot.clone() },
-                tick_hz,
-            ))
+            let controller = build_controller(&spec).map_err(ServiceError::Internal)?;
+            let edge = scenario.graph().median_edge_length().unwrap_or(1.0);
+            let mut state =
+                SimState { scenario, task, time, edge, sim, controller, initial: snapshot.clone() };
+            state.controller.reset(0, state.horizon_moves());
+            Some((state, tick_hz))
         }
     };
     Ok(Prepared { task, model, snapshot, site, interest: count, sim })
