@@ -54,39 +54,39 @@ impl From<&SnapshotInput> for pb::Snapshot {
                 .enumerate()
                 .map(|(i, &(a, b))| pb::Edge { a, b, length: input.edge_lengths.get(i).copied() })
                 .collect(),
-            robots: input
-                .robots
-                .iter()
-                .map(|r| pb::Robot { id: r.id, waypoint: r.waypoint, committed_to: r.committed_to })
-                .collect(),
+            robots: robots_pb(&input.robots),
             ..pb::Snapshot::default()
         }
     }
+}
+
+fn robots_pb(robots: &[RobotState]) -> Vec<pb::Robot> {
+    robots
+        .iter()
+        .map(|r| pb::Robot { id: r.id, waypoint: r.waypoint, committed_to: r.committed_to })
+        .collect()
 }
 
 /// A snapshot in the columnar form (`waypoint_columns`, `edge_pairs`), the faster one to decode for large
 /// maps.
 pub fn columnar_pb(input: &SnapshotInput) -> pb::Snapshot {
     let w = &input.waypoints;
+    // A flag column is left empty when no waypoint has the flag.
+    let flags = |flag: fn(&WaypointState) -> bool| {
+        if w.iter().any(flag) { w.iter().map(flag).collect() } else { Vec::new() }
+    };
     pb::Snapshot {
         waypoint_columns: Some(pb::WaypointColumns {
             ids: w.iter().map(|w| w.id).collect(),
             x: w.iter().map(|w| w.position[0]).collect(),
             y: w.iter().map(|w| w.position[1]).collect(),
-            interest: if w.iter().any(|w| w.interest) {
-                w.iter().map(|w| w.interest).collect()
-            } else {
-                vec![]
-            },
-            frontier: if w.iter().any(|w| w.frontier) {
-                w.iter().map(|w| w.frontier).collect()
-            } else {
-                vec![]
-            },
+            interest: flags(|w| w.interest),
+            frontier: flags(|w| w.frontier),
         }),
         edge_pairs: input.edges.iter().flat_map(|&(a, b)| [a, b]).collect(),
         edge_lengths: input.edge_lengths.clone(),
-        ..pb::Snapshot::from(&SnapshotInput { robots: input.robots.clone(), ..SnapshotInput::default() })
+        robots: robots_pb(&input.robots),
+        ..pb::Snapshot::default()
     }
 }
 
