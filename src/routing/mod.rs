@@ -174,7 +174,10 @@ pub fn memory_estimate(snapshot: &Snapshot) -> usize {
     let near = keys.saturating_mul(instance::NEAR * 4 + 64);
     // The BFS queue, walk expansion and search state, a few words per waypoint and key.
     let work = n.saturating_mul(32).saturating_add(keys.saturating_mul(64));
-    tables.saturating_add(near).saturating_add(work)
+    // A plan by time: a 2-byte cost per neighbour entry and a Dijkstra heap of up to one 8-byte entry per
+    // entry (counted for every plan: it is small beside the tables).
+    let timed = snapshot.graph().num_edges().saturating_mul(2 * (2 + 8));
+    tables.saturating_add(near).saturating_add(work).saturating_add(timed)
 }
 
 /// Plans walks of at most `horizon` moves for every robot of `snapshot`.
