@@ -50,6 +50,11 @@ pub(crate) struct LoadgenCmd {
     /// decode for large maps.
     #[arg(long)]
     columns: bool,
+    /// Encode each task's request once and send its bytes on every call: measures the server and the
+    /// transport without the client's protobuf encoding (which, for a 200 000-waypoint snapshot, costs
+    /// prost about as much as the server's decoding).
+    #[arg(long)]
+    pre_encoded: bool,
     /// Simulated missions the starvation benchmark starts.
     #[arg(long, default_value_t = 40)]
     missions: usize,
@@ -126,7 +131,8 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
         }
         let request = pb::NextActionsRequest { snapshot: Some(snapshot.clone()), ..Default::default() };
         let load = |seconds: u64| {
-            measure(&targets, &missions, &request, auth.clone(), cmd.concurrency, cmd.rate, seconds)
+            let pace = Pace { concurrency: cmd.concurrency, rate: cmd.rate, pre_encoded: cmd.pre_encoded };
+            measure(&targets, &missions, &request, auth.clone(), pace, seconds)
         };
         if cmd.saturate {
             return saturated(&cmd, &channels, &snapshot, auth.clone(), load).await;
@@ -188,6 +194,43 @@ pub(crate) fn run(cmd: LoadgenCmd) -> anyhow::Result<()> {
     })
 }
 
+/// How [`measure`] sends: tasks, the rate over all of them, and whether each task encodes its request once.
+#[derive(Debug, Clone, Copy)]
+struct Pace {
+    concurrency: usize,
+    rate: u64,
+    pre_encoded: bool,
+}
+
+/// Sends bytes already encoded as a message, and decodes the answer with prost.
+#[derive(Debug, Clone, Copy, Default)]
+struct PreEncoded;
+
+impl tonic::codec::Codec for PreEncoded {
+    type Encode = prost::bytes::Bytes;
+    type Decode = pb::NextActionsResponse;
+    type Encoder = PreEncoded;
+    type Decoder = tonic_prost::ProstDecoder<pb::NextActionsResponse>;
+
+    fn encoder(&mut self) -> Self::Encoder {
+        PreEncoded
+    }
+
+    fn decoder(&mut self) -> Self::Decoder {
+        tonic_prost::ProstDecoder::default()
+    }
+}
+
+impl tonic::codec::Encoder for PreEncoded {
+    type Item = prost::bytes::Bytes;
+    type Error = tonic::Status;
+
+    fn encode(&mut self, item: Self::Item, buf: &mut tonic::codec::EncodeBuf<'_>) -> Result<(), Self::Error> {
+        prost::bytes::BufMut::put_slice(buf, &item);
+        Ok(())
+    }
+}
+
 /// Starts `concurrency` tasks sending `request` for `seconds` (at `rate` per second over all, 0: as fast
 /// as answers come), each task's calls going to the targets in turn and, with `missions`, updating
 /// mission `t % missions.len()`; resolves to the sorted latencies and the error count.
@@ -196,8 +239,7 @@ fn measure(
     missions: &[String],
     request: &pb::NextActionsRequest,
     auth: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
-    concurrency: usize,
-    rate: u64,
+    Pace { concurrency, rate, pre_encoded }: Pace,
     seconds: u64,
 ) -> tokio::task::JoinHandle<Measured> {
     let deadline = Instant::now() + Duration::from_secs(seconds);
@@ -217,6 +259,15 @@ fn measure(
             request.mission_id = Some(missions[t % missions.len()].clone());
         }
         let auth = auth.clone();
+        let encoded = pre_encoded.then(|| prost::bytes::Bytes::from(prost::Message::encode_to_vec(&request)));
+        let mut raw: Vec<_> = targets
+            .iter()
+            .map(|channels| {
+                tonic::client::Grpc::new(channels[t % channels.len()].clone())
+                    .max_decoding_message_size(64 << 20)
+                    .max_encoding_message_size(64 << 20)
+            })
+            .collect();
         tasks.push(tokio::spawn(async move {
             let (mut latencies, mut errors) = (Vec::new(), 0u64);
             let mut next = Instant::now();
@@ -230,12 +281,27 @@ fn measure(
                     next += gap;
                 }
                 let started = Instant::now();
-                let mut call = tonic::Request::new(request.clone());
-                if let Some(value) = &auth {
-                    call.metadata_mut().insert("authorization", value.clone());
-                }
-                match client.next_actions(call).await {
-                    Ok(_) => latencies.push(started.elapsed()),
+                let answer = match &encoded {
+                    None => client.next_actions(authed(&auth, request.clone())).await.map(drop),
+                    Some(bytes) => {
+                        let grpc = &mut raw[turn % n];
+                        match grpc.ready().await {
+                            Err(e) => Err(tonic::Status::unavailable(e.to_string())),
+                            Ok(()) => grpc
+                                .unary(
+                                    authed(&auth, bytes.clone()),
+                                    tonic::codegen::http::uri::PathAndQuery::from_static(
+                                        "/covplan.v1.Planner/NextActions",
+                                    ),
+                                    PreEncoded,
+                                )
+                                .await
+                                .map(drop),
+                        }
+                    }
+                };
+                match answer {
+                    Ok(()) => latencies.push(started.elapsed()),
                     Err(status) => {
                         if errors == 0 {
                             eprintln!("first error: {status}");

@@ -90,14 +90,29 @@ impl WaypointGraph {
         let entries = *offsets.last().unwrap_or(&0) as usize;
         let mut neighbours = vec![0u32; entries];
         let mut metric = if lengths.is_some() { vec![0.0f64; entries] } else { Vec::new() };
-        for (i, &(a, b)) in edges.iter().enumerate() {
-            for (from, to) in [(a, b), (b, a)] {
-                let at = fill[from as usize] as usize;
-                neighbours[at] = to;
-                if let Some(l) = lengths {
-                    metric[at] = l[i];
+        // Each end's next free slot, advanced as its entries are placed. Separate loops for metric and
+        // plain edges keep the plain one (the common case) free of a branch per entry.
+        let mut place = |from: u32| {
+            let slot = &mut fill[from as usize];
+            let at = *slot as usize;
+            *slot += 1;
+            at
+        };
+        match lengths {
+            None => {
+                for &(a, b) in edges {
+                    neighbours[place(a)] = b;
+                    neighbours[place(b)] = a;
                 }
-                fill[from as usize] += 1;
+            }
+            Some(l) => {
+                for (&(a, b), &length) in edges.iter().zip(l) {
+                    for (from, to) in [(a, b), (b, a)] {
+                        let at = place(from);
+                        neighbours[at] = to;
+                        metric[at] = length;
+                    }
+                }
             }
         }
         // Sort each row (rows are short: an insertion sort beats a call to the general sort, which took a
@@ -229,21 +244,17 @@ impl WaypointGraph {
             let middle = lengths.len() / 2;
             return (!lengths.is_empty()).then(|| *lengths.select_nth_unstable_by(middle, f64::total_cmp).1);
         }
-        let mut squares = Vec::with_capacity(self.num_edges());
-        for a in 0..self.len() {
+        // As bit patterns: squares of finite numbers are never negative nor NaN, and non-negative
+        // doubles order as their bits do, which compare faster than `f64::total_cmp`.
+        let squares = (0..self.len()).flat_map(|a| {
             let p = self.positions[a];
-            for &b in self.neighbours(a as u32).iter().filter(|&&b| b as usize > a) {
+            self.neighbours(a as u32).iter().filter(move |&&b| b as usize > a).map(move |&b| {
                 let q = self.positions[b as usize];
                 let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
-                squares.push(dx * dx + dy * dy);
-            }
-        }
-        if squares.is_empty() {
-            return None;
-        }
-        // The element a sort would put in the middle, without the sort.
-        let middle = squares.len() / 2;
-        Some(squares.select_nth_unstable_by(middle, f64::total_cmp).1.sqrt())
+                (dx * dx + dy * dy).to_bits()
+            })
+        });
+        median_of(squares).map(|square| f64::from_bits(square).sqrt())
     }
 
     /// Breadth-first hop distances from `source`, at most `max_hops` (None = unbounded).
@@ -534,6 +545,55 @@ impl Search<'_> {
     }
 }
 
+/// The element a sort of `values` would put at index `len / 2`, or `None` for none. A graph built from
+/// a grid has one or two edge lengths: those are counted, in one pass and without holding every value;
+/// past four distinct values they are selected from a vector.
+fn median_of(values: impl Iterator<Item = u64>) -> Option<u64> {
+    let mut distinct: Vec<(u64, usize)> = Vec::with_capacity(4);
+    let mut many: Vec<u64> = Vec::new();
+    // Runs of one value are counted in a register first: a count in memory bumped once per value was
+    // a chain of dependent stores, half of this function's time.
+    let mut run: Option<(u64, usize)> = None;
+    let flush = |(v, count): (u64, usize), distinct: &mut Vec<(u64, usize)>, many: &mut Vec<u64>| {
+        if !many.is_empty() {
+            many.extend(std::iter::repeat_n(v, count));
+        } else if let Some(entry) = distinct.iter_mut().find(|e| e.0 == v) {
+            entry.1 += count;
+        } else if distinct.len() < 4 {
+            distinct.push((v, count));
+        } else {
+            many.extend(distinct.iter().flat_map(|&(v, count)| std::iter::repeat_n(v, count)));
+            many.extend(std::iter::repeat_n(v, count));
+        }
+    };
+    for v in values {
+        match &mut run {
+            Some((last, count)) if *last == v => *count += 1,
+            _ => {
+                if let Some(done) = run.replace((v, 1)) {
+                    flush(done, &mut distinct, &mut many);
+                }
+            }
+        }
+    }
+    if let Some(done) = run {
+        flush(done, &mut distinct, &mut many);
+    }
+    if !many.is_empty() {
+        let middle = many.len() / 2;
+        return Some(*many.select_nth_unstable(middle).1);
+    }
+    distinct.sort_unstable();
+    let mut middle = distinct.iter().map(|e| e.1).sum::<usize>() / 2;
+    for (v, count) in distinct {
+        if middle < count {
+            return Some(v);
+        }
+        middle -= count;
+    }
+    None
+}
+
 /// Euclidean distance between two points.
 pub fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
@@ -721,6 +781,25 @@ mod tests {
             .map(|s| g.hop_distances(s, None).into_iter().filter(|&d| d != UNREACHABLE).max().unwrap_or(0))
             .max()
             .unwrap_or(0)
+    }
+
+    #[test]
+    fn median_of_is_what_a_sort_puts_in_the_middle() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for case in 0..2000 {
+            // Few distinct values (the counted path) and many (the selected one).
+            let spread = if case % 2 == 0 { 1 + case % 6 } else { 1000 };
+            let values: Vec<u64> =
+                (0..rng.random_range(0..40)).map(|_| rng.random_range(0..spread as u64)).collect();
+            let mut sorted = values.clone();
+            sorted.sort_unstable();
+            assert_eq!(
+                median_of(values.iter().copied()),
+                sorted.get(sorted.len() / 2).copied(),
+                "{values:?}"
+            );
+        }
     }
 
     #[test]

@@ -114,29 +114,51 @@ impl Snapshot {
         if waypoints.is_empty() {
             return Err(CoreError::invalid("waypoints", "at least one waypoint is needed"));
         }
-        let mut order: Vec<usize> = (0..waypoints.len()).collect();
-        // Most fleets send their waypoints in id order: then there is nothing to sort.
-        if !waypoints.windows(2).all(|p| p[0].id < p[1].id) {
+        // Most fleets send their waypoints in id order: then there is nothing to sort, and no order to
+        // gather through.
+        let order: Option<Vec<usize>> = if waypoints.windows(2).all(|p| p[0].id < p[1].id) {
+            None
+        } else {
+            let mut order: Vec<usize> = (0..waypoints.len()).collect();
             order.sort_by_key(|&i| waypoints[i].id);
+            for pair in order.windows(2) {
+                if waypoints[pair[0]].id == waypoints[pair[1]].id {
+                    let second = pair[0].max(pair[1]);
+                    return Err(CoreError::invalid(
+                        format!("waypoints[{second}].id"),
+                        format!("id {} is used twice", waypoints[second].id),
+                    ));
+                }
+            }
+            Some(order)
+        };
+        // The columns in id order, each gathered by one tight loop (several columns per loop, or the
+        // flags through an index vector, was a tenth of a large snapshot's decode-to-decision time).
+        // Named in the order sent: the first bad waypoint of the request.
+        if let Some(i) =
+            waypoints.iter().position(|w| !(w.position[0].is_finite() && w.position[1].is_finite()))
+        {
+            let p = waypoints[i].position;
+            return Err(CoreError::invalid(
+                format!("waypoints[{i}].position"),
+                format!("coordinates must be finite, got [{}, {}]", p[0], p[1]),
+            ));
         }
-        for pair in order.windows(2) {
-            if waypoints[pair[0]].id == waypoints[pair[1]].id {
-                let second = pair[0].max(pair[1]);
-                return Err(CoreError::invalid(
-                    format!("waypoints[{second}].id"),
-                    format!("id {} is used twice", waypoints[second].id),
-                ));
+        fn column<T>(
+            waypoints: &[WaypointState],
+            order: Option<&[usize]>,
+            field: impl Fn(&WaypointState) -> T,
+        ) -> Vec<T> {
+            match order {
+                None => waypoints.iter().map(field).collect(),
+                Some(order) => order.iter().map(|&i| field(&waypoints[i])).collect(),
             }
         }
-        for (i, w) in waypoints.iter().enumerate() {
-            if !(w.position[0].is_finite() && w.position[1].is_finite()) {
-                return Err(CoreError::invalid(
-                    format!("waypoints[{i}].position"),
-                    format!("coordinates must be finite, got [{}, {}]", w.position[0], w.position[1]),
-                ));
-            }
-        }
-        let ids: Vec<WaypointId> = order.iter().map(|&i| waypoints[i].id).collect();
+        let order = order.as_deref();
+        let ids: Vec<WaypointId> = column(waypoints, order, |w| w.id);
+        let positions = column(waypoints, order, |w| w.position);
+        let interest = column(waypoints, order, |w| w.interest);
+        let frontier = column(waypoints, order, |w| w.frontier);
         // Ids numbered without gaps (as most fleets number them) index directly; others by search, which
         // cost a fifth of a large snapshot's decode-to-decision time.
         let first = ids[0];
@@ -148,28 +170,48 @@ impl Snapshot {
                 ids.binary_search(&id).ok().map(|v| v as u32)
             }
         };
-        let mut dense_edges = Vec::with_capacity(edges.len());
-        for (i, &(a, b)) in edges.iter().enumerate() {
-            let (Some(da), Some(db)) = (lookup(a), lookup(b)) else {
-                let missing = if lookup(a).is_none() { a } else { b };
-                return Err(CoreError::invalid(
-                    format!("edges[{i}]"),
-                    format!("waypoint {missing} is not in the snapshot"),
-                ));
-            };
-            if da == db {
-                return Err(CoreError::invalid(format!("edges[{i}]"), format!("self-loop on waypoint {a}")));
+        // Each lookup monomorphised into its own loop: the direct one is the common case, and a test of
+        // `contiguous` per end in it was a tenth of a large snapshot's validation.
+        fn densify(
+            edges: &[(WaypointId, WaypointId)],
+            dense: impl Fn(WaypointId) -> Option<u32>,
+        ) -> std::result::Result<Vec<(u32, u32)>, usize> {
+            let mut out = Vec::with_capacity(edges.len());
+            for (i, &(a, b)) in edges.iter().enumerate() {
+                match (dense(a), dense(b)) {
+                    (Some(da), Some(db)) if da != db => out.push((da, db)),
+                    _ => return Err(i),
+                }
             }
-            dense_edges.push((da, db));
+            Ok(out)
         }
-        let positions = order.iter().map(|&i| waypoints[i].position).collect();
+        let n = ids.len() as WaypointId;
+        let dense_edges = if contiguous {
+            densify(edges, |id| {
+                let v = id.wrapping_sub(first);
+                (v < n).then_some(v as u32)
+            })
+        } else {
+            densify(edges, |id| ids.binary_search(&id).ok().map(|v| v as u32))
+        };
+        let dense_edges = match dense_edges {
+            Ok(dense) => dense,
+            Err(i) => {
+                let (a, b) = edges[i];
+                return Err(match [a, b].into_iter().find(|&id| lookup(id).is_none()) {
+                    Some(missing) => CoreError::invalid(
+                        format!("edges[{i}]"),
+                        format!("waypoint {missing} is not in the snapshot"),
+                    ),
+                    None => CoreError::invalid(format!("edges[{i}]"), format!("self-loop on waypoint {a}")),
+                });
+            }
+        };
         let graph = if lengths.is_empty() {
             WaypointGraph::new(positions, &dense_edges)?
         } else {
             WaypointGraph::with_lengths(positions, &dense_edges, lengths)?
         };
-        let interest = order.iter().map(|&i| waypoints[i].interest).collect();
-        let frontier = order.iter().map(|&i| waypoints[i].frontier).collect();
         let mut robot_ids = Vec::with_capacity(robots.len());
         let mut robot_at = Vec::with_capacity(robots.len());
         let mut robot_left = Vec::new();

@@ -240,7 +240,7 @@ impl pb::planner_server::Planner for GrpcPlanner {
 /// does before any work: for the fuzz target of the protobuf decoder.
 pub fn decode_next_actions(message: &[u8], limits: &Limits) -> Result<Snapshot, ServiceError> {
     let _ = super::wire::check_request(message, 1, limits)?;
-    let req = <pb::NextActionsRequest as prost::Message>::decode(message)
+    let req = super::decode::decode_message::<pb::NextActionsRequest>(message)
         .map_err(|e| ServiceError::invalid("message", format!("malformed protobuf: {e}")))?;
     m::snapshot_input(req.snapshot)?.validate(limits)
 }

@@ -4,6 +4,7 @@
 pub mod api;
 pub mod budget;
 mod conn;
+mod decode;
 pub mod engine;
 pub mod error;
 pub mod grpc;

@@ -17,6 +17,7 @@ use tonic::Status;
 use tonic::codec::{BufferSettings, Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 
 use super::api::Planner;
+use super::decode::{self, Value, packed_varints};
 use super::error::ServiceError;
 use super::limits::Limits;
 
@@ -56,62 +57,15 @@ fn snapshot_field(path: &str) -> Option<u32> {
     }
 }
 
-/// Reads a varint at `*at`; `None` when the bytes end or it runs past 10 bytes.
-fn varint(bytes: &[u8], at: &mut usize) -> Option<u64> {
-    let mut value = 0u64;
-    for shift in (0..70).step_by(7) {
-        let b = *bytes.get(*at)?;
-        *at += 1;
-        value |= u64::from(b & 0x7f) << shift;
-        if b & 0x80 == 0 {
-            return Some(value);
-        }
-    }
-    None
-}
-
-/// Entries of a packed varint field: bytes without the continuation bit.
-fn varints(packed: &[u8]) -> usize {
-    packed.iter().filter(|&&b| b & 0x80 == 0).count()
-}
-
 /// The fields of one protobuf message, as `(field number, payload of a length-delimited field)`; errors
-/// on malformed wire data. Only what the counts need is returned: other fields are skipped.
+/// on malformed wire data.
 fn for_each_field<'a>(
     bytes: &'a [u8],
     mut f: impl FnMut(u32, Option<&'a [u8]>) -> Result<(), String>,
 ) -> Result<(), String> {
-    let mut at = 0;
-    while at < bytes.len() {
-        let key = varint(bytes, &mut at).ok_or("a truncated field key")?;
-        let (field, wire) = ((key >> 3) as u32, key & 7);
-        if field == 0 {
-            return Err("field number 0".into());
-        }
-        match wire {
-            0 => {
-                varint(bytes, &mut at).ok_or("a truncated varint")?;
-                f(field, None)?;
-            }
-            1 | 5 => {
-                at += if wire == 1 { 8 } else { 4 };
-                if at > bytes.len() {
-                    return Err("a truncated fixed-width value".into());
-                }
-                f(field, None)?;
-            }
-            2 => {
-                let len = varint(bytes, &mut at).ok_or("a truncated length")?;
-                let end =
-                    usize::try_from(len).ok().and_then(|l| at.checked_add(l)).filter(|&e| e <= bytes.len());
-                let end = end.ok_or("a length past the end of the message")?;
-                f(field, Some(&bytes[at..end]))?;
-                at = end;
-            }
-            _ => return Err(format!("unsupported wire type {wire}")),
-        }
-    }
-    Ok(())
+    decode::for_each_field(bytes, |field| {
+        f(field.number, if let Value::Bytes(payload) = field.value { Some(payload) } else { None })
+    })
 }
 
 /// Bytes a request holds while it is served, from its message size and counts: the message, its prost
@@ -137,7 +91,7 @@ pub(super) fn check_request(
         if field == snapshot_field {
             snapshot = payload;
         } else if field == 4 && snapshot_field == 1 {
-            listed += payload.map_or(1, varints);
+            listed += payload.map_or(1, packed_varints);
         }
         Ok(())
     })
@@ -163,13 +117,13 @@ pub(super) fn check_request(
                         columns[column as usize - 1] += match (column, packed) {
                             (_, None) => 1,
                             (2 | 3, Some(p)) => p.len() / 8,
-                            (_, Some(p)) => varints(p),
+                            (_, Some(p)) => packed_varints(p),
                         };
                     }
                     Ok(())
                 })?;
             }
-            5 => pair_ids += payload.map_or(1, varints),
+            5 => pair_ids += payload.map_or(1, packed_varints),
             6 => lengths += payload.map_or(1, |p| p.len() / 8),
             _ => {}
         }
@@ -283,16 +237,16 @@ impl<T: Message> Encoder for CheckedEncoder<T> {
     }
 }
 
-impl<U: Message + Default> Decoder for CheckedDecoder<U> {
+impl<U: Message + Default + 'static> Decoder for CheckedDecoder<U> {
     type Item = U;
     type Error = Status;
 
     fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
-        // One contiguous slice (taking the frame's bytes, without a copy): prost's varint fast path reads
-        // it directly, where through `DecodeBuf` every field went through `chunk` and `advance`. That
-        // was a third of a 175 000-waypoint NextActions call.
+        // One contiguous slice (taking the frame's bytes, without a copy): the decoders read it directly,
+        // where through `DecodeBuf` every field went through `chunk` and `advance`. That was a third of
+        // a 175 000-waypoint NextActions call.
         let bytes = buf.copy_to_bytes(buf.remaining());
-        U::decode(bytes.as_ref())
+        decode::decode_message(bytes.as_ref())
             .map(Some)
             .map_err(|e| Status::invalid_argument(format!("invalid message: malformed protobuf: {e}")))
     }
