@@ -543,3 +543,43 @@ fn print_config_shows_every_setting_with_where_it_came_from() {
         assert!(!line(key).is_empty(), "{key} missing from\n{text}");
     }
 }
+
+#[test]
+fn loadgen_is_answered_in_every_snapshot_form() {
+    // The service's own snapshot decoder over a real connection: messages, columns, and columns sent as
+    // bytes encoded once; every call answered.
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().to_string();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_covplan"))
+        .args(["serve", "--addr", &addr, "--store", "memory"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let ready = (0..100).any(|_| {
+        let up = covplan(&["healthcheck", "--addr", &addr, "--timeout", "1"]).status.success();
+        if !up {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        up
+    });
+    let target = format!("http://{addr}");
+    let scenarios = shared().join("bench/scenarios/arl-sub-4r.jsonl");
+    let scenarios = scenarios.to_str().unwrap();
+    let runs: Vec<_> = [&[][..], &["--columns"], &["--columns", "--pre-encoded"]]
+        .iter()
+        .map(|form| {
+            let mut args = vec!["loadgen", "--target", &target, "--scenarios", scenarios];
+            args.extend(["--concurrency", "2", "--seconds", "1"]);
+            args.extend(form.iter().copied());
+            covplan(&args)
+        })
+        .collect();
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(ready, "the server never became ready");
+    for out in runs {
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+        let answered: u64 = text.split_whitespace().next().and_then(|n| n.parse().ok()).unwrap_or(0);
+        assert!(answered > 0 && text.contains(" 0 errors"), "{text}");
+    }
+}
