@@ -583,3 +583,77 @@ fn loadgen_is_answered_in_every_snapshot_form() {
         assert!(answered > 0 && text.contains(" 0 errors"), "{text}");
     }
 }
+
+#[test]
+fn fit_records_trains_packages_and_compares_on_a_users_map_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = small_ros_map(dir.path());
+    let out = dir.path().join("fit");
+    let args = [
+        "fit",
+        "--source",
+        path_str(&map),
+        "--robots",
+        "2",
+        "--horizon",
+        "6",
+        "--episodes",
+        "4",
+        "--eval-episodes",
+        "3",
+        "--k",
+        "2",
+        "--epochs",
+        "1",
+        "--dagger",
+        "1",
+        "--dagger-epochs",
+        "1",
+        "--expert-iterations",
+        "50",
+        "--out",
+        path_str(&out),
+    ];
+    let first = covplan(&args);
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    let report: Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let names: Vec<&str> =
+        report["controllers"].as_array().unwrap().iter().map(|c| c["controller"].as_str().unwrap()).collect();
+    assert_eq!(names, ["greedy", "greedy-claim", "expert-open-loop", "gnn (fitted)"]);
+    for c in report["controllers"].as_array().unwrap() {
+        assert_eq!(c["per_episode"].as_array().unwrap().len(), 3, "{c}");
+    }
+    // The model directory serves as any model does, with its manifest, and the held-out episodes are not
+    // among the training ones.
+    let manifest: Value =
+        serde_json::from_slice(&std::fs::read(out.join("model/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["task"], "coverage");
+    covplan::gnn::load_model_dir(&out.join("model")).unwrap();
+    // Episodes as drawn (robot starts and interest waypoints), without their names.
+    let drawn = |v: &Value| format!("{} {}", v["robots"], v["interest"]);
+    let lines = |file: &str| -> Vec<Value> {
+        let text = std::fs::read_to_string(out.join(file)).unwrap();
+        text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    };
+    let held_out: Vec<String> = lines("held-out.jsonl").iter().map(drawn).collect();
+    let trained: Vec<String> = lines("demos.jsonl").iter().map(|d| drawn(&d["scenario"])).collect();
+    assert_eq!((held_out.len(), trained.len()), (3, 4));
+    assert!(held_out.iter().all(|h| !trained.contains(h)), "{held_out:?} {trained:?}");
+    // Run again: every stage finds its work done and the comparison comes out the same.
+    let again = covplan(&args);
+    assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
+    let second: Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    // (Rewards, not timings.)
+    let rewards = |r: &Value| -> Vec<String> {
+        r["controllers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| format!("{} {}", c["controller"], c["per_episode"]))
+            .collect()
+    };
+    assert_eq!(rewards(&second), rewards(&report));
+    // A map that cannot be read stops it before any stage, naming the file.
+    let err = failure(&["fit", "--source", "/nonexistent/site.yaml", "--out", path_str(&out)]);
+    assert!(err.contains("/nonexistent/site.yaml"), "{err}");
+}

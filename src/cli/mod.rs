@@ -3,6 +3,7 @@
 mod episodes;
 mod eval;
 mod experiment;
+mod fit;
 mod loadgen;
 mod map;
 mod map_source;
@@ -38,6 +39,9 @@ enum Command {
     Train(train::TrainCmd),
     /// Package a finished training run as a model directory with its manifest (evaluated, hashed).
     Package(package::PackageCmd),
+    /// Fit a model to one map in one command: record, train with DAgger, package, and compare with the
+    /// baselines on held-out episodes (resumable).
+    Fit(fit::FitCmd),
     /// Run a named experiment suite (resumable) and write its CSV, Markdown table and SVG plots.
     Experiment(experiment::ExperimentCmd),
     /// Generate scenarios on a map and write them as JSON Lines.
@@ -80,6 +84,7 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Record(cmd) => record::run(cmd),
         Command::Train(cmd) => train::run(cmd),
         Command::Package(cmd) => package::run(cmd),
+        Command::Fit(cmd) => fit::run(cmd),
         Command::Experiment(cmd) => experiment::run(cmd),
         Command::Scenarios(cmd) => scenarios::run(cmd),
         Command::Serve(cmd) => serve::run(cmd),

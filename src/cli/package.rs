@@ -19,26 +19,26 @@ use serde_json::json;
 pub(crate) struct PackageCmd {
     /// The `--out` directory of a finished `covplan train` run (its `best/` model is packaged).
     #[arg(long)]
-    run: PathBuf,
+    pub(super) run: PathBuf,
     /// The dataset files the run trained on (hashed and counted into the manifest).
     #[arg(long, num_args = 1.., required = true)]
-    data: Vec<PathBuf>,
+    pub(super) data: Vec<PathBuf>,
     /// How the datasets were recorded (the `covplan record` command), for the manifest.
     #[arg(long)]
-    recorded_with: String,
+    pub(super) recorded_with: String,
     /// Scenario sets to evaluate the model on (JSON Lines), each in the task given by --eval-task. None
     /// for models an experiment suite evaluates (the manifest then lists no evaluation).
     #[arg(long, num_args = 0..)]
-    eval: Vec<PathBuf>,
+    pub(super) eval: Vec<PathBuf>,
     /// Task of the evaluations: coverage or exploration (22 m sensing).
     #[arg(long, default_value = "coverage", value_parser = super::parse_task)]
-    eval_task: covplan::core::TaskKind,
+    pub(super) eval_task: covplan::core::TaskKind,
     /// Task the model is meant for, recorded in the manifest.
     #[arg(long)]
-    task: String,
+    pub(super) task: String,
     /// Model directory to write (e.g. `models/coverage-nl19`).
     #[arg(long)]
-    out: PathBuf,
+    pub(super) out: PathBuf,
 }
 
 fn git_commit() -> String {

@@ -19,25 +19,25 @@ use super::episodes::{ScenarioSource, TaskArgs};
 #[derive(Debug, Args)]
 pub(crate) struct RecordCmd {
     #[command(flatten)]
-    task: TaskArgs,
+    pub(super) task: TaskArgs,
     /// The expert: expert-open-loop (default for coverage) or expert (default for exploration).
     #[arg(long, value_parser = super::parse_controller)]
-    expert: Option<ControllerKind>,
+    pub(super) expert: Option<ControllerKind>,
     /// Expert lookahead for `expert`.
     #[arg(long, default_value_t = 19)]
-    lookahead: u32,
+    pub(super) lookahead: u32,
     /// Ruin-and-recreate iterations per solve (default: scaled to the instance).
     #[arg(long)]
-    expert_iterations: Option<u64>,
+    pub(super) expert_iterations: Option<u64>,
     /// Exploration: the expert sees the whole map and every interest waypoint (a privileged teacher; the
     /// recorded observations are still the explorer's).
     #[arg(long)]
-    privileged: bool,
+    pub(super) privileged: bool,
     #[command(flatten)]
-    source: ScenarioSource,
+    pub(super) source: ScenarioSource,
     /// Dataset file (JSON Lines). Episodes already in it are kept and not recorded again.
     #[arg(long)]
-    out: PathBuf,
+    pub(super) out: PathBuf,
 }
 
 pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {

@@ -13,48 +13,48 @@ use indicatif::{ProgressBar, ProgressStyle};
 pub(crate) struct TrainCmd {
     /// Dataset files written by `covplan record`.
     #[arg(long, required = true, num_args = 1..)]
-    data: Vec<PathBuf>,
+    pub(super) data: Vec<PathBuf>,
     /// Architecture: linear or non-linear.
     #[arg(long, default_value = "non-linear", value_parser = super::parse_architecture)]
-    arch: Architecture,
+    pub(super) arch: Architecture,
     /// Receptive field (message-passing steps).
     #[arg(long, default_value_t = 19)]
-    k: usize,
+    pub(super) k: usize,
     /// Epochs.
     #[arg(long, default_value_t = 100)]
-    epochs: usize,
+    pub(super) epochs: usize,
     /// Graphs per batch.
     #[arg(long, default_value_t = 32)]
-    batch: usize,
+    pub(super) batch: usize,
     /// Initial learning rate (decays by 0.95 every 200 updates).
     #[arg(long, default_value_t = 1e-3)]
-    lr: f64,
+    pub(super) lr: f64,
     /// Seed of the weights and the batch order.
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub(super) seed: u64,
     /// Use candle's autograd instead of the hand-written backward pass (same gradients, several times
     /// slower; kept as the reference).
     #[arg(long)]
-    autograd: bool,
+    pub(super) autograd: bool,
     /// DAgger rounds after behaviour cloning: the policy drives on training episodes, the receding-horizon
     /// expert labels the states it visits, and training continues on the aggregate.
     #[arg(long, default_value_t = 0)]
-    dagger: usize,
+    pub(super) dagger: usize,
     /// Epochs after each DAgger round.
     #[arg(long, default_value_t = 4)]
-    dagger_epochs: usize,
+    pub(super) dagger_epochs: usize,
     /// Training episodes rolled out per DAgger round (0: all).
     #[arg(long, default_value_t = 200)]
-    dagger_episodes: usize,
+    pub(super) dagger_episodes: usize,
     /// DAgger's expert sees the whole map (exploration; see `covplan record --privileged`).
     #[arg(long)]
-    privileged: bool,
+    pub(super) privileged: bool,
     /// Use only the first N episodes of the data.
     #[arg(long)]
-    limit: Option<usize>,
+    pub(super) limit: Option<usize>,
     /// Output directory: `checkpoint/` (resumed when present) and `best/` (the model to ship).
     #[arg(long)]
-    out: PathBuf,
+    pub(super) out: PathBuf,
 }
 
 pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
