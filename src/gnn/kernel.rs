@@ -22,7 +22,9 @@ use super::{FlatParams, GnnError};
 pub const KERNEL_LATENTS: &[usize] = &[4, 8, 16, 32, 64];
 
 /// Rows of work below which a step runs on one thread (spawning costs more than it saves).
-const PARALLEL_ROWS: usize = 1500;
+const PARALLEL_ROWS: usize = 384;
+/// Fewest candidate edges whose taps (a decoder MLP each, several times a core row's work) are split.
+const PARALLEL_TAPS: usize = 256;
 
 /// One dense layer, weights input-major: `w[i * out + o]`.
 #[derive(Debug, Clone)]
@@ -482,6 +484,13 @@ impl Kernel {
     /// The one forward pass, for inference and (with `KEEP`) for the gradient pass, which reads the kept
     /// rows back for its backward pass: fills `ws.logits`.
     pub(super) fn forward<const L: usize, const KEEP: bool>(&self, g: &ObsGraph, ws: &mut Workspace) {
+        if self.threads > 1 && g.n_edges() >= PARALLEL_ROWS && rayon::current_thread_index().is_none() {
+            // Called from outside a pool, each of the pass's parallel regions (three per step) would hand
+            // its work to rayon's pool and sleep until it is done: two thread wake-ups per region, which
+            // ate the second thread's gain. Run the whole pass on a worker: one hand-off per pass.
+            rayon::scope(|_| self.forward::<L, KEEP>(g, ws));
+            return;
+        }
         let k = self.cfg.k;
         ws.cone.build(g, k);
         let slots = if KEEP { k + 1 } else { 1 };
@@ -596,10 +605,25 @@ impl Kernel {
             }
             None => &mut [],
         };
-        for (c, &q) in ws.cone.candidates.iter().enumerate() {
-            let rows = &mut cache[c * kept..(c + 1) * kept];
-            ws.logits[c] +=
-                row::tap::<L>(&self.decoder_edge, e.state::<L>(q as usize), w, record::<L, KEEP>(rows));
+        let candidates = &ws.cone.candidates;
+        let one = |c: usize, logit: &mut f32, rows: &mut [f32]| {
+            let q = candidates[c] as usize;
+            *logit += row::tap::<L>(&self.decoder_edge, e.state::<L>(q), w, record::<L, KEEP>(rows));
+        };
+        // The taps were an eighth of a 100-robot pass, all on one thread while the other waited: split
+        // too, when there are enough of them (each is a whole decoder MLP).
+        if self.threads > 1 && candidates.len() >= PARALLEL_TAPS {
+            let logits = ws.logits.par_iter_mut().with_min_len(64).enumerate();
+            if kept == 0 {
+                logits.for_each(|(c, logit)| one(c, logit, &mut []));
+            } else {
+                let cache = cache.par_chunks_mut(kept).with_min_len(64);
+                logits.zip(cache).for_each(|((c, logit), rows)| one(c, logit, rows));
+            }
+        } else {
+            for (c, logit) in ws.logits.iter_mut().enumerate() {
+                one(c, logit, &mut cache[c * kept..(c + 1) * kept]);
+            }
         }
     }
 }
@@ -702,7 +726,7 @@ fn par_rows(data: &mut [f32], stride: usize, threads: usize, f: impl Fn(usize, &
         }
         return;
     }
-    let per = rows.div_ceil(threads * 4).max(64);
+    let per = rows.div_ceil(threads * 2).max(64);
     data.par_chunks_mut(per * stride).enumerate().for_each(|(c, chunk)| {
         for (i, row) in chunk.chunks_exact_mut(stride).enumerate() {
             f(c * per + i, row);
@@ -727,7 +751,7 @@ fn proj_rows<const L: usize>(
         }
         return;
     }
-    let per = rows.div_ceil(threads * 4).max(64);
+    let per = rows.div_ceil(threads * 2).max(64);
     data.par_chunks_mut(per * 2 * L).enumerate().for_each(|(c, chunk)| {
         for (i, row) in chunk.chunks_exact_mut(2 * L).enumerate() {
             body(c * per + i, row);
