@@ -221,9 +221,10 @@ fn the_kernel_matches_the_candle_model() {
 fn the_kernel_gives_the_same_logits_on_two_threads() {
     use covplan::core::sim::{EpisodeOptions, generate_scenario};
     use covplan::gnn::{Kernel, Workspace};
-    // Large enough that the steps are split across threads.
+    // Large enough that the steps are split across threads, and with enough candidate edges (80 robots,
+    // up to 5 each) that the taps are split too.
     let graph = common::grid_graph(40, 40, |_, _| false);
-    let options = EpisodeOptions { robots: 20, nearby_starts: false, ..EpisodeOptions::default() };
+    let options = EpisodeOptions { robots: 80, nearby_starts: false, ..EpisodeOptions::default() };
     let scenario = generate_scenario(&graph, &options, 4, "t".into(), "threads".into()).unwrap();
     let obs = ObsGraph::from_snapshot(&Simulator::new(&scenario, Task::Coverage).unwrap().snapshot());
     for arch in [Architecture::NonLinear, Architecture::Linear] {
