@@ -260,8 +260,10 @@ fn measure(
         }
         let auth = auth.clone();
         let encoded = pre_encoded.then(|| prost::bytes::Bytes::from(prost::Message::encode_to_vec(&request)));
+        // Clients that send the encoded bytes, beside `clients` (none without --pre-encoded).
         let mut raw: Vec<_> = targets
             .iter()
+            .filter(|_| pre_encoded)
             .map(|channels| {
                 tonic::client::Grpc::new(channels[t % channels.len()].clone())
                     .max_decoding_message_size(64 << 20)

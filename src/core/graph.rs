@@ -239,13 +239,12 @@ impl WaypointGraph {
     pub fn median_edge_length(&self) -> Option<f64> {
         // Squared lengths select the same edge (the square root is monotonic) without a square root per
         // edge; every large snapshot's features need this.
+        // As bit patterns: metric lengths are finite and positive, squares of finite numbers never
+        // negative nor NaN, and such doubles order as their bits do (faster than `f64::total_cmp`).
         if self.is_metric() {
-            let mut lengths: Vec<f64> = self.edges().map(|(a, b)| self.edge_length(a, b)).collect();
-            let middle = lengths.len() / 2;
-            return (!lengths.is_empty()).then(|| *lengths.select_nth_unstable_by(middle, f64::total_cmp).1);
+            return median_of(self.edges().map(|(a, b)| self.edge_length(a, b).to_bits()))
+                .map(f64::from_bits);
         }
-        // As bit patterns: squares of finite numbers are never negative nor NaN, and non-negative
-        // doubles order as their bits do, which compare faster than `f64::total_cmp`.
         let squares = (0..self.len()).flat_map(|a| {
             let p = self.positions[a];
             self.neighbours(a as u32).iter().filter(move |&&b| b as usize > a).map(move |&b| {

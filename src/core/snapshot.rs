@@ -132,8 +132,6 @@ impl Snapshot {
             }
             Some(order)
         };
-        // The columns in id order, each gathered by one tight loop (several columns per loop, or the
-        // flags through an index vector, was a tenth of a large snapshot's decode-to-decision time).
         // Named in the order sent: the first bad waypoint of the request.
         if let Some(i) =
             waypoints.iter().position(|w| !(w.position[0].is_finite() && w.position[1].is_finite()))
@@ -144,6 +142,8 @@ impl Snapshot {
                 format!("coordinates must be finite, got [{}, {}]", p[0], p[1]),
             ));
         }
+        // The columns in id order, each gathered by one tight loop (several columns per loop, or the
+        // flags through an index vector, was a tenth of a large snapshot's decode-to-decision time).
         fn column<T>(
             waypoints: &[WaypointState],
             order: Option<&[usize]>,
@@ -163,13 +163,13 @@ impl Snapshot {
         // cost a fifth of a large snapshot's decode-to-decision time.
         let first = ids[0];
         let contiguous = ids[ids.len() - 1] - first == (ids.len() - 1) as WaypointId;
-        let lookup = |id: WaypointId| {
-            if contiguous {
-                id.checked_sub(first).filter(|&v| v < ids.len() as WaypointId).map(|v| v as u32)
-            } else {
-                ids.binary_search(&id).ok().map(|v| v as u32)
-            }
+        let n = ids.len() as WaypointId;
+        let direct = |id: WaypointId| {
+            let v = id.wrapping_sub(first);
+            (v < n).then_some(v as u32)
         };
+        let search = |id: WaypointId| ids.binary_search(&id).ok().map(|v| v as u32);
+        let lookup = |id: WaypointId| if contiguous { direct(id) } else { search(id) };
         // Each lookup monomorphised into its own loop: the direct one is the common case, and a test of
         // `contiguous` per end in it was a tenth of a large snapshot's validation.
         fn densify(
@@ -185,15 +185,7 @@ impl Snapshot {
             }
             Ok(out)
         }
-        let n = ids.len() as WaypointId;
-        let dense_edges = if contiguous {
-            densify(edges, |id| {
-                let v = id.wrapping_sub(first);
-                (v < n).then_some(v as u32)
-            })
-        } else {
-            densify(edges, |id| ids.binary_search(&id).ok().map(|v| v as u32))
-        };
+        let dense_edges = if contiguous { densify(edges, direct) } else { densify(edges, search) };
         let dense_edges = match dense_edges {
             Ok(dense) => dense,
             Err(i) => {

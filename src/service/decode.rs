@@ -197,8 +197,9 @@ fn push_varints<T>(
             out.reserve(packed_varints(packed));
             let mut at = 0;
             while at < packed.len() {
-                // One tight loop per entry: a large map's ids and pairs take one to three bytes each,
-                // and a call per byte (as `varint` makes) cost a third of their decoding.
+                // `varint` written out, with the capacity reserved once: through a call and a capacity
+                // check per entry, the packed ids and pairs were 16 % of the server's CPU on the
+                // large-snapshot benchmark (README), 10 % like this. The overflow rules are `varint`'s.
                 let b = packed[at];
                 at += 1;
                 let mut v = u64::from(b & 0x7f);
