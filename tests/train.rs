@@ -130,6 +130,73 @@ fn dagger_rounds_label_the_policys_states_and_resume() {
 }
 
 #[test]
+fn a_run_can_start_from_a_model_directory_of_its_config_only() {
+    let data = demos(8);
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let options = TrainOptions {
+        epochs: 2,
+        batch: 4,
+        lr: 1e-2,
+        val_fraction: 0.25,
+        ..TrainOptions::paper(cfg.clone())
+    };
+    let first = tempfile::tempdir().unwrap();
+    let history = train(&data, &options, first.path(), &mut ()).unwrap();
+    let start = first.path().join("best");
+    let weights = std::fs::read(start.join("model.safetensors")).unwrap();
+
+    // With a learning rate of zero the warm-started run keeps the weights it started from, to the byte,
+    // and its first epoch's loss is the starting model's, not a fresh model's.
+    let warm = tempfile::tempdir().unwrap();
+    let still = TrainOptions { epochs: 1, lr: 0.0, init: Some(start.clone()), ..options.clone() };
+    let warm_history = train(&data, &still, warm.path(), &mut ()).unwrap();
+    assert_eq!(std::fs::read(warm.path().join("best/model.safetensors")).unwrap(), weights);
+    let fresh = tempfile::tempdir().unwrap();
+    let fresh_history =
+        train(&data, &TrainOptions { init: None, ..still.clone() }, fresh.path(), &mut ()).unwrap();
+    assert_ne!(warm_history[0].val_loss, fresh_history[0].val_loss);
+    assert!(history.iter().any(|r| r.val_loss == warm_history[0].val_loss), "{history:?} {warm_history:?}");
+
+    // A model of another shape is refused, naming it.
+    let other = TrainOptions { config: GnnConfig { k: 3, ..cfg }, init: Some(start), ..options };
+    let err = train(&data, &other, tempfile::tempdir().unwrap().path(), &mut ()).unwrap_err().to_string();
+    assert!(err.starts_with("init: ") && err.contains("best"), "{err}");
+}
+
+#[test]
+fn the_dagger_lookahead_is_the_labelling_experts() {
+    // On 8-move episodes a lookahead of one move labels differently from one of the whole episode.
+    let data = demos(6);
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let labels = |lookahead: u32| {
+        // No behaviour cloning first: the round runs before any checkpoint was written.
+        let options = TrainOptions {
+            epochs: 0,
+            batch: 4,
+            val_fraction: 0.34,
+            dagger_rounds: 1,
+            dagger_epochs: 1,
+            dagger_episodes: 4,
+            dagger_lookahead: lookahead,
+            ..TrainOptions::paper(cfg.clone())
+        };
+        let dir = tempfile::tempdir().unwrap();
+        train(&data, &options, dir.path(), &mut ()).unwrap();
+        let text = std::fs::read_to_string(dir.path().join("dagger-1.jsonl")).unwrap();
+        parse_demonstrations(&text, "dagger").unwrap().into_iter().map(|d| d.targets).collect::<Vec<_>>()
+    };
+    assert_eq!(labels(8), labels(8));
+    assert_ne!(labels(1), labels(8));
+    // Older training states, written before the option existed, read as the paper's 19.
+    let old: TrainOptions = serde_json::from_value(serde_json::json!({
+        "config": cfg, "epochs": 1, "batch": 4, "lr": 0.001, "decay": 0.95, "decay_steps": 200, "seed": 0,
+        "val_fraction": 0.1
+    }))
+    .unwrap();
+    assert_eq!((old.dagger_lookahead, old.init), (19, None));
+}
+
+#[test]
 fn a_privileged_expert_labels_exploration_from_the_explorers_view() {
     let mut expert =
         OpenLoopExpert::new(SolverOptions { max_iterations: Some(200), ..SolverOptions::default() });

@@ -151,6 +151,9 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         dagger_epochs: cmd.dagger_epochs,
         dagger_episodes: cmd.episodes,
         privileged: false,
+        dagger_lookahead: 19,
+        init: None,
+        latent: 16,
         limit: None,
         out: cmd.out.join("run"),
     })?;

@@ -106,12 +106,19 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
         options.lr,
         options.seed,
     );
+    if options.config.latent != 16 {
+        command += &format!(" --latent {}", options.config.latent);
+    }
+    if let Some(init) = &options.init {
+        command += &format!(" --init {}", init.display());
+    }
     if options.dagger_rounds > 0 {
         command += &format!(
-            " --dagger {} --dagger-epochs {} --dagger-episodes {}{}",
+            " --dagger {} --dagger-epochs {} --dagger-episodes {} --dagger-lookahead {}{}",
             options.dagger_rounds,
             options.dagger_epochs,
             options.dagger_episodes,
+            options.dagger_lookahead,
             if options.privileged { " --privileged" } else { "" }
         );
     }

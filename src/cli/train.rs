@@ -49,6 +49,16 @@ pub(crate) struct TrainCmd {
     /// DAgger's expert sees the whole map (exploration; see `covplan record --privileged`).
     #[arg(long)]
     pub(super) privileged: bool,
+    /// Lookahead H of the expert that labels DAgger states (49, an episode's moves, replans all that is
+    /// left, like the open-loop expert of the demonstrations).
+    #[arg(long, default_value_t = 19)]
+    pub(super) dagger_lookahead: u32,
+    /// Start from this model directory's weights (same architecture, K and latent) instead of fresh ones.
+    #[arg(long)]
+    pub(super) init: Option<PathBuf>,
+    /// Latent width (the kernel runs 4, 8, 16, 32 and 64).
+    #[arg(long, default_value_t = 16)]
+    pub(super) latent: usize,
     /// Use only the first N episodes of the data.
     #[arg(long)]
     pub(super) limit: Option<usize>,
@@ -78,7 +88,9 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         dagger_epochs: cmd.dagger_epochs,
         dagger_episodes: cmd.dagger_episodes,
         privileged: cmd.privileged,
-        ..TrainOptions::paper(GnnConfig::paper(architecture, cmd.k))
+        dagger_lookahead: cmd.dagger_lookahead,
+        init: cmd.init.clone(),
+        ..TrainOptions::paper(GnnConfig { latent: cmd.latent, ..GnnConfig::paper(architecture, cmd.k) })
     };
     eprintln!("training {architecture:?} K={} on {} episodes -> {}", cmd.k, demos.len(), cmd.out.display());
     let bar = ProgressBar::new(0);

@@ -121,10 +121,17 @@ pub fn load_model_dir(dir: &Path) -> Result<GnnPolicy, GnnError> {
     policy_from_tensors(&cfg, tensors, &file)
 }
 
-/// Loads a model directory as the inference kernel (the weights are checked as for the candle model).
-pub fn load_kernel_dir(dir: &Path) -> Result<Kernel, GnnError> {
+/// Loads a model directory's config and weight tensors, checked against each other (a training run's
+/// starting point).
+pub fn load_checked_tensors(dir: &Path) -> Result<(GnnConfig, HashMap<String, Tensor>), GnnError> {
     let (cfg, tensors, file) = load_model_tensors(dir)?;
     check_tensors(&cfg, &tensors, &file)?;
+    Ok((cfg, tensors))
+}
+
+/// Loads a model directory as the inference kernel (the weights are checked as for the candle model).
+pub fn load_kernel_dir(dir: &Path) -> Result<Kernel, GnnError> {
+    let (cfg, tensors) = load_checked_tensors(dir)?;
     Kernel::from_tensors(&cfg, &tensors)
 }
 

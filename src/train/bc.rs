@@ -20,7 +20,8 @@ use crate::eval::evaluate;
 use crate::gnn::grad::{self, FlatParams};
 use crate::gnn::model::grouped_log_softmax;
 use crate::gnn::{
-    GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, ObsGraph, random_tensors, save_model_dir,
+    GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, ObsGraph, load_checked_tensors,
+    random_tensors, save_model_dir,
 };
 use crate::routing::{RecedingHorizonExpert, SolverOptions};
 use rayon::prelude::*;
@@ -62,10 +63,22 @@ pub struct TrainOptions {
     /// DAgger's labelling expert sees the whole map (exploration), as `covplan record --privileged`.
     #[serde(default)]
     pub privileged: bool,
+    /// Lookahead H of the receding-horizon expert that labels DAgger states (capped by the moves left):
+    /// 19 is the paper's; the moves of a whole episode make it replan everything left, like the
+    /// open-loop expert the demonstrations come from.
+    #[serde(default = "default_dagger_lookahead")]
+    pub dagger_lookahead: u32,
+    /// A model directory (of the same config) whose weights the run starts from instead of fresh ones.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
 }
 
 fn default_dagger_epochs() -> usize {
     4
+}
+
+fn default_dagger_lookahead() -> u32 {
+    RecedingHorizonExpert::DEFAULT_LOOKAHEAD
 }
 
 /// Each DAgger round restarts the learning-rate schedule at this fraction of the initial rate: the
@@ -101,6 +114,8 @@ impl TrainOptions {
             dagger_epochs: default_dagger_epochs(),
             dagger_episodes: 0,
             privileged: false,
+            dagger_lookahead: default_dagger_lookahead(),
+            init: None,
         }
     }
 
@@ -406,14 +421,29 @@ pub fn train(
     if demos.is_empty() {
         return Err(TrainError::Invalid("no demonstrations to train on".into()));
     }
+    std::fs::create_dir_all(out).map_err(|e| io_error(out, e))?;
     let mut split = split(demos, options)?;
     let mut train_samples = std::mem::take(&mut split.train_samples);
     // Weights: fresh from the seed, or the checkpoint's.
     let varmap = VarMap::new();
     {
+        let start = match &options.init {
+            Some(dir) => {
+                let (cfg, tensors) = load_checked_tensors(dir)?;
+                if cfg != options.config {
+                    return Err(TrainError::Invalid(format!(
+                        "init: {} holds a {cfg:?} model, the run trains a {:?} one",
+                        dir.display(),
+                        options.config
+                    )));
+                }
+                tensors
+            }
+            None => random_tensors(&options.config, options.seed)?,
+        };
         let mut data =
             varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
-        for (name, tensor) in random_tensors(&options.config, options.seed)? {
+        for (name, tensor) in start {
             data.insert(name, Var::from_tensor(&tensor)?);
         }
     }
@@ -488,7 +518,7 @@ fn dagger_round(
             let demo = train_demos[i];
             let seed = derive_seed(options.seed, (round as u64) << 32 | i as u64);
             let mut expert = RecedingHorizonExpert::new(
-                RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
+                options.dagger_lookahead,
                 SolverOptions { seed, threads: 1, ..SolverOptions::default() },
             );
             let mut driver = policy.clone();
