@@ -657,3 +657,93 @@ fn fit_records_trains_packages_and_compares_on_a_users_map_and_resumes() {
     let err = failure(&["fit", "--source", "/nonexistent/site.yaml", "--out", path_str(&out)]);
     assert!(err.contains("/nonexistent/site.yaml"), "{err}");
 }
+
+#[test]
+fn ablation_measures_each_variant_once_and_again_when_its_weights_change() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    // A shared folder with the first three scenarios of arl-sub-4r, so that a debug build runs it quickly.
+    let bench = dir.path().join("shared/bench/scenarios");
+    std::fs::create_dir_all(&bench).unwrap();
+    let full = std::fs::read_to_string(shared().join("bench/scenarios/arl-sub-4r.jsonl")).unwrap();
+    let three: String = full.lines().take(3).map(|l| format!("{l}\n")).collect();
+    let scenarios = write(&bench, "arl-sub-4r.jsonl", three.as_bytes());
+    let copy = dir.path().join("copy");
+    std::fs::create_dir_all(&copy).unwrap();
+    for f in ["config.json", "model.safetensors", "manifest.json"] {
+        std::fs::copy(root.join("models/coverage-nl19").join(f), copy.join(f)).unwrap();
+    }
+    let variants = serde_json::json!({"variants": [
+        {"name": "nl", "change": "the shipped model", "coverage": root.join("models/coverage-nl19")},
+        {"name": "copy", "change": "a copy, changed below", "coverage": &copy},
+    ]});
+    let variants_file = write(dir.path(), "variants.json", variants.to_string().as_bytes());
+    let out = dir.path().join("out");
+    let shared_copy = dir.path().join("shared");
+    let args = [
+        "ablation",
+        "--variants",
+        &variants_file,
+        "--shared",
+        path_str(&shared_copy),
+        "--out",
+        path_str(&out),
+        "--sets",
+        "arl-sub-4r:coverage",
+    ];
+    let run = || {
+        let o = covplan(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let mut reader = csv::Reader::from_path(out.join("policy-ablation.csv")).unwrap();
+        let rows: Vec<Vec<String>> =
+            reader.records().map(|r| r.unwrap().iter().map(str::to_string).collect()).collect();
+        rows
+    };
+    let eval_mean = |model: &Path| -> f64 {
+        json_of(&[
+            "eval",
+            "--controller",
+            "gnn",
+            "--model",
+            path_str(model),
+            "--scenarios",
+            &scenarios,
+            "--json",
+        ])["mean"]
+            .as_f64()
+            .unwrap()
+    };
+    // Columns: variant, set, task, model, version, episodes, mean, sem, ms_per_step, train_seconds.
+    let rows = run();
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    let nl_mean = eval_mean(&root.join("models/coverage-nl19"));
+    for row in &rows {
+        assert_eq!((&row[1][..], &row[2][..], &row[5][..]), ("arl-sub-4r", "coverage", "3"));
+        assert_eq!(row[6].parse::<f64>().unwrap(), nl_mean, "{row:?}");
+        // The training time is the manifest's.
+        assert_eq!(row[9], "1971.3", "{row:?}");
+    }
+    let table = std::fs::read_to_string(out.join("policy-ablation.md")).unwrap();
+    assert!(table.contains("| copy | a copy, changed below |") && table.contains("33 min"), "{table}");
+
+    // A row whose weights are unchanged is reused, not rerun: a mean written into the file stays.
+    let csv_path = out.join("policy-ablation.csv");
+    let text = std::fs::read_to_string(&csv_path).unwrap();
+    let marked = text.replace(&format!(",{},", rows[1][6]), ",-1.0,");
+    std::fs::write(&csv_path, &marked).unwrap();
+    assert!(run().iter().all(|r| r[6] == "-1.0"), "{:?}", run());
+    // New weights in the copy's directory are measured again; the other row is still reused.
+    for f in ["config.json", "model.safetensors", "manifest.json"] {
+        std::fs::copy(root.join("models/coverage-linear19").join(f), copy.join(f)).unwrap();
+    }
+    let rows = run();
+    assert_eq!(rows[0][6], "-1.0");
+    assert_eq!(rows[1][6].parse::<f64>().unwrap(), eval_mean(&copy));
+    assert_ne!(rows[1][4], rows[0][4], "the version follows the weights");
+
+    // A variant naming a directory without a model is an error naming it.
+    let bad = serde_json::json!({"variants": [{"name": "gone", "change": "", "coverage": "/nonexistent/m"}]});
+    let bad_file = write(dir.path(), "bad.json", bad.to_string().as_bytes());
+    let err = failure(&["ablation", "--variants", &bad_file, "--out", path_str(&out)]);
+    assert!(err.contains("variant gone") && err.contains("/nonexistent/m"), "{err}");
+}

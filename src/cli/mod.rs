@@ -1,5 +1,6 @@
 //! Command-line interface: subcommand definitions and dispatch. The only place that reads files.
 
+mod ablation;
 mod episodes;
 mod eval;
 mod experiment;
@@ -44,6 +45,8 @@ enum Command {
     Fit(fit::FitCmd),
     /// Run a named experiment suite (resumable) and write its CSV, Markdown table and SVG plots.
     Experiment(experiment::ExperimentCmd),
+    /// Measure every learned-policy variant of the ablation suite on the shared sets (resumable).
+    Ablation(ablation::AblationCmd),
     /// Generate scenarios on a map and write them as JSON Lines.
     Scenarios(scenarios::ScenariosCmd),
     /// Load-test a running service's NextActions over gRPC: throughput, latency percentiles, errors.
@@ -86,6 +89,7 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Package(cmd) => package::run(cmd),
         Command::Fit(cmd) => fit::run(cmd),
         Command::Experiment(cmd) => experiment::run(cmd),
+        Command::Ablation(cmd) => ablation::run(cmd),
         Command::Scenarios(cmd) => scenarios::run(cmd),
         Command::Serve(cmd) => serve::run(cmd),
         Command::Request(cmd) => request::run(cmd),
