@@ -217,9 +217,24 @@ fn baseline_controllers(task: Task) -> Vec<(String, ControllerSpec)> {
     let solver = crate::routing::SolverOptions { threads: 2, ..Default::default() };
     out.push((
         "gnn-nl19".to_string(),
-        ControllerSpec { kind: ControllerKind::Gnn, task, solver, ..ControllerSpec::default() },
+        ControllerSpec {
+            kind: ControllerKind::Gnn,
+            task,
+            solver,
+            model: Some(suite_model(task).into()),
+            ..ControllerSpec::default()
+        },
     ));
     out
+}
+
+/// The shipped model the suites run for `task`: the one their committed figures were measured with, named
+/// rather than the task's default, so that a new default does not silently change what a rerun reproduces.
+fn suite_model(task: Task) -> &'static str {
+    match task {
+        Task::Coverage => "coverage-nl19",
+        Task::Exploration { .. } => "exploration-nl19",
+    }
 }
 
 fn scenarios_on(
@@ -306,10 +321,10 @@ fn receptive_field_points(inputs: &SuiteInputs<'_>, episodes: usize, plan: &mut 
             if k == 19 {
                 let shipped: &[(&str, &str)] = match task {
                     Task::Coverage => &[
-                        ("gnn-nl19-shipped", "coverage-nl19"),
+                        ("gnn-nl19-shipped", suite_model(task)),
                         ("gnn-linear19-shipped", "coverage-linear19"),
                     ],
-                    Task::Exploration { .. } => &[("gnn-nl19-shipped", "exploration-nl19")],
+                    Task::Exploration { .. } => &[("gnn-nl19-shipped", suite_model(task))],
                 };
                 for &(label, model) in shipped {
                     let spec = ControllerSpec {
@@ -398,7 +413,12 @@ fn diameter_points(
         }
         controllers.push((
             "gnn-nl19-shipped".to_string(),
-            ControllerSpec { kind: ControllerKind::Gnn, task, ..ControllerSpec::default() },
+            ControllerSpec {
+                kind: ControllerKind::Gnn,
+                task,
+                model: Some(suite_model(task).into()),
+                ..ControllerSpec::default()
+            },
         ));
         for (diameter, scenarios) in &bins {
             for (label, controller) in &controllers {
