@@ -13,6 +13,7 @@ use covplan::gnn::{GnnController, load_kernel_dir, sha256_hex};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
+use super::experiment::{read_done, write_rows};
 use super::map_source::load_scenarios;
 
 /// Options of `covplan ablation`.
@@ -92,27 +93,6 @@ fn train_seconds(dir: &Path) -> Option<f64> {
     read(dir.parent()?.join("checkpoint/state.json"))?["seconds"].as_f64()
 }
 
-fn read_rows(path: &Path) -> anyhow::Result<Vec<Row>> {
-    if !path.exists() {
-        return Ok(Vec::new());
-    }
-    let mut reader =
-        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
-    reader
-        .deserialize()
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("{}: not an ablation file", path.display()))
-}
-
-fn write_rows(path: &Path, rows: &[Row]) -> anyhow::Result<()> {
-    let mut w = csv::Writer::from_path(path).with_context(|| format!("cannot write {}", path.display()))?;
-    for r in rows {
-        w.serialize(r)?;
-    }
-    w.flush()?;
-    Ok(())
-}
-
 pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(&cmd.variants)
         .with_context(|| format!("cannot read {}", cmd.variants.display()))?;
@@ -127,7 +107,7 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
         .collect();
     std::fs::create_dir_all(&cmd.out).with_context(|| format!("cannot create {}", cmd.out.display()))?;
     let csv_path = cmd.out.join("policy-ablation.csv");
-    let mut rows = read_rows(&csv_path)?;
+    let mut rows: Vec<Row> = read_done(&csv_path)?;
     let bar = ProgressBar::new((list.variants.len() * sets.len()) as u64);
     bar.set_style(ProgressStyle::with_template(
         "ablation [{bar:30}] {pos}/{len} runs, {msg} ({elapsed}, eta {eta})",

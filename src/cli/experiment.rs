@@ -56,7 +56,8 @@ fn suite_map(suite: Suite, shared: &Path) -> MapArgs {
     MapArgs { perimeter, downsample, ..MapArgs::file(&source) }
 }
 
-fn read_done(path: &Path) -> anyhow::Result<Vec<PointResult>> {
+/// The rows of a results CSV (none when the file is not there yet: nothing is done).
+pub(super) fn read_done<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T>> {
     if !path.exists() {
         return Ok(Vec::new());
     }
@@ -68,7 +69,7 @@ fn read_done(path: &Path) -> anyhow::Result<Vec<PointResult>> {
         .with_context(|| format!("{}: not a results file", path.display()))
 }
 
-fn write_rows(path: &Path, rows: &[PointResult]) -> anyhow::Result<()> {
+pub(super) fn write_rows<T: serde::Serialize>(path: &Path, rows: &[T]) -> anyhow::Result<()> {
     let mut w = csv::Writer::from_path(path).with_context(|| format!("cannot write {}", path.display()))?;
     for r in rows {
         w.serialize(r)?;
@@ -117,7 +118,7 @@ pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
         eprintln!("diameter bins (windows): {}", bins.join(", "));
     }
     let csv_path = cmd.out.join(format!("{name}.csv"));
-    let mut rows = read_done(&csv_path)?;
+    let mut rows: Vec<PointResult> = read_done(&csv_path)?;
     let total: usize = points.iter().map(|p| p.scenarios.len()).sum();
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
@@ -148,7 +149,7 @@ pub(crate) fn run(cmd: ExperimentCmd) -> anyhow::Result<()> {
     write_rows(&csv_path, &rows)?;
     let table = markdown(&rows);
     std::fs::write(cmd.out.join(format!("{name}.md")), &table)?;
-    let reference = read_done(&cmd.reference.join(format!("{name}.csv")))?;
+    let reference: Vec<PointResult> = read_done(&cmd.reference.join(format!("{name}.csv")))?;
     for task in ["coverage", "exploration"] {
         let of_task: Vec<&PointResult> = rows.iter().filter(|r| r.task == task).collect();
         let reference: Vec<&PointResult> = reference.iter().filter(|r| r.task == task).collect();
