@@ -741,6 +741,10 @@ fn ablation_measures_each_variant_once_and_again_when_its_weights_change() {
     assert_eq!(rows[1][6].parse::<f64>().unwrap(), eval_mean(&copy));
     assert_ne!(rows[1][4], rows[0][4], "the version follows the weights");
 
+    // A set the suite does not know is an error naming it.
+    let err =
+        failure(&["ablation", "--variants", &variants_file, "--out", path_str(&out), "--sets", "arl-sub-5r"]);
+    assert!(err.contains("arl-sub-5r") && err.contains("arl-full-10r:coverage"), "{err}");
     // A variant naming a directory without a model is an error naming it.
     let bad = serde_json::json!({"variants": [{"name": "gone", "change": "", "coverage": "/nonexistent/m"}]});
     let bad_file = write(dir.path(), "bad.json", bad.to_string().as_bytes());

@@ -98,12 +98,16 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
         .with_context(|| format!("cannot read {}", cmd.variants.display()))?;
     let list: Variants = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a variants file", cmd.variants.display()))?;
+    // `--sets` names a set (all its tasks) or `set:task`.
+    let names = |x: &str, set: &str, task: TaskKind| x == set || x == format!("{set}:{}", task.name());
+    if let Some(unknown) = cmd.sets.iter().find(|x| !SETS.iter().any(|&(s, t)| names(x, s, t))) {
+        let all: Vec<String> = SETS.iter().map(|(s, t)| format!("{s}:{}", t.name())).collect();
+        anyhow::bail!("--sets: `{unknown}` is none of {} (a name alone means all its tasks)", all.join(", "));
+    }
     let sets: Vec<(&str, TaskKind)> = SETS
         .iter()
         .copied()
-        .filter(|(s, t)| {
-            cmd.sets.is_empty() || cmd.sets.iter().any(|x| x == s || *x == format!("{s}:{}", t.name()))
-        })
+        .filter(|&(s, t)| cmd.sets.is_empty() || cmd.sets.iter().any(|x| names(x, s, t)))
         .collect();
     std::fs::create_dir_all(&cmd.out).with_context(|| format!("cannot create {}", cmd.out.display()))?;
     let csv_path = cmd.out.join("policy-ablation.csv");
@@ -115,8 +119,7 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
     for variant in &list.variants {
         for &(set, kind) in &sets {
             bar.inc(1);
-            let Some(model) = variant.model(kind) else { continue };
-            let dir = model.clone();
+            let Some(dir) = variant.model(kind) else { continue };
             let weights = std::fs::read(dir.join("model.safetensors"))
                 .with_context(|| format!("variant {}: no model in {}", variant.name, dir.display()))?;
             let version = sha256_hex(&weights)[..12].to_string();
@@ -126,7 +129,7 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
             }
             bar.set_message(format!("{} on {set} ({})", variant.name, kind.name()));
             let scenarios = load_scenarios(&cmd.shared.join(format!("bench/scenarios/{set}.jsonl")))?;
-            let kernel = load_kernel_dir(&dir).with_context(|| format!("variant {}", variant.name))?;
+            let kernel = load_kernel_dir(dir).with_context(|| format!("variant {}", variant.name))?;
             let mut controller = GnnController::new(variant.name.clone(), kernel);
             let task = match kind {
                 TaskKind::Coverage => Task::Coverage,
@@ -140,13 +143,13 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
                 variant: variant.name.clone(),
                 set: set.to_string(),
                 task: kind.name().to_string(),
-                model: model.display().to_string(),
+                model: dir.display().to_string(),
                 version,
                 episodes: report.episodes,
                 mean: report.mean,
                 sem: report.sem,
                 ms_per_step: ms,
-                train_seconds: train_seconds(&dir),
+                train_seconds: train_seconds(dir),
             });
             write_rows(&csv_path, &rows)?;
         }
