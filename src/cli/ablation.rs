@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
-use covplan::core::{Task, TaskKind};
+use covplan::core::TaskKind;
 use covplan::eval::evaluate;
-use covplan::gnn::{GnnController, load_kernel_dir, sha256_hex};
+use covplan::gnn::{GnnController, load_kernel_dir, weights_version};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -122,7 +122,7 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
             let Some(dir) = variant.model(kind) else { continue };
             let weights = std::fs::read(dir.join("model.safetensors"))
                 .with_context(|| format!("variant {}: no model in {}", variant.name, dir.display()))?;
-            let version = sha256_hex(&weights)[..12].to_string();
+            let version = weights_version(&weights);
             let same = |r: &Row| r.variant == variant.name && r.set == set && r.task == kind.name();
             if rows.iter().any(|r| same(r) && r.version == version) {
                 continue;
@@ -131,13 +131,7 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
             let scenarios = load_scenarios(&cmd.shared.join(format!("bench/scenarios/{set}.jsonl")))?;
             let kernel = load_kernel_dir(dir).with_context(|| format!("variant {}", variant.name))?;
             let mut controller = GnnController::new(variant.name.clone(), kernel);
-            let task = match kind {
-                TaskKind::Coverage => Task::Coverage,
-                TaskKind::Exploration => Task::exploration(),
-            };
-            let report = evaluate(&scenarios, task, &mut controller, 0, |_, _| {})?;
-            let ms = report.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>()
-                / report.details.len().max(1) as f64;
+            let report = evaluate(&scenarios, kind.task(), &mut controller, 0, |_, _| {})?;
             rows.retain(|r| !same(r));
             rows.push(Row {
                 variant: variant.name.clone(),
@@ -148,7 +142,7 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
                 episodes: report.episodes,
                 mean: report.mean,
                 sem: report.sem,
-                ms_per_step: ms,
+                ms_per_step: report.mean_decision_ms(),
                 train_seconds: train_seconds(dir),
             });
             write_rows(&csv_path, &rows)?;

@@ -112,8 +112,7 @@ pub(crate) fn run(cmd: EvalCmd) -> anyhow::Result<()> {
             report.controller, report.task, report.episodes, report.mean, report.std, report.sem
         );
         let held: u32 = report.details.iter().map(|d| d.held_back).sum();
-        let ms: f64 = report.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>()
-            / report.episodes.max(1) as f64;
+        let ms = report.mean_decision_ms();
         let per = if matches!(time, Time::Continuous(_)) { "decision" } else { "step" };
         println!("held-back moves {held}, decision time {ms:.3} ms per {per}");
     }

@@ -13,7 +13,7 @@ use covplan::core::scenario::scenario_to_json_line;
 use covplan::core::{Task, TaskKind};
 use covplan::eval::{ControllerSpec, build_controller, evaluate};
 use covplan::gnn::Architecture;
-use covplan::routing::SolverOptions;
+use covplan::routing::{RecedingHorizonExpert, SolverOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
@@ -121,7 +121,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
     super::record::run(super::record::RecordCmd {
         task: cmd.task.clone(),
         expert: Some(cmd.expert()),
-        lookahead: 19,
+        lookahead: RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
         expert_iterations: cmd.expert_iterations,
         privileged: false,
         source: cmd.episodes(cmd.episodes, cmd.seed),
@@ -151,7 +151,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         dagger_epochs: cmd.dagger_epochs,
         dagger_episodes: cmd.episodes,
         privileged: false,
-        dagger_lookahead: 19,
+        dagger_lookahead: RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
         init: None,
         latent: 16,
         limit: None,
@@ -254,8 +254,7 @@ fn compare(
         bar.set_prefix(kind.name());
         let report = evaluate(&scenarios, task, controller.as_mut(), cmd.seed, |_, _| bar.inc(1))?;
         bar.finish_and_clear();
-        let ms = report.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>()
-            / report.episodes.max(1) as f64;
+        let ms = report.mean_decision_ms();
         rows.push(json!({
             "controller": if kind == ControllerKind::Gnn { "gnn (fitted)" } else { kind.name() },
             "mean": report.mean,

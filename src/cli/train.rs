@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use covplan::gnn::{Architecture, GnnConfig};
+use covplan::routing::RecedingHorizonExpert;
 use covplan::train::{EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -51,7 +52,7 @@ pub(crate) struct TrainCmd {
     pub(super) privileged: bool,
     /// Lookahead H of the expert that labels DAgger states (49, an episode's moves, replans all that is
     /// left, like the open-loop expert of the demonstrations).
-    #[arg(long, default_value_t = 19)]
+    #[arg(long, default_value_t = RecedingHorizonExpert::DEFAULT_LOOKAHEAD)]
     pub(super) dagger_lookahead: u32,
     /// Start from this model directory's weights (same architecture, K and latent) instead of fresh ones.
     #[arg(long)]

@@ -536,8 +536,7 @@ pub fn run_point(
     })?;
     let report =
         evaluate_in(&point.scenarios, point.task, point.time, controller.as_mut(), 0, |_, _| on_episode())?;
-    let decision_ms =
-        report.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>() / report.episodes.max(1) as f64;
+    let decision_ms = report.mean_decision_ms();
     let row = |x: f64, summary: Summary| PointResult {
         suite: suite.name().to_string(),
         task: point.task.name().to_string(),

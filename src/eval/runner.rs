@@ -197,6 +197,14 @@ pub struct EvalReport {
     pub details: Vec<EpisodeResult>,
 }
 
+impl EvalReport {
+    /// The mean over episodes of each episode's controller time per step (per decision in continuous
+    /// time), milliseconds.
+    pub fn mean_decision_ms(&self) -> f64 {
+        self.details.iter().map(|d| d.decision_ms_per_step).sum::<f64>() / self.details.len().max(1) as f64
+    }
+}
+
 /// Runs every scenario in lock-step, checks it, and summarises. `on_episode` is called after each
 /// episode (progress).
 pub fn evaluate(

@@ -275,7 +275,7 @@ pub fn load_package(dir: &Path) -> Result<PackagedModel, GnnError> {
     let task = value["task"].as_str().ok_or_else(|| bad("no `task` (coverage or exploration)".into()))?;
     let task =
         TaskKind::parse(task).ok_or_else(|| bad(format!("task `{task}` is not coverage or exploration")))?;
-    Ok(PackagedModel { kernel, manifest, task, weights_version: sha256_hex(&weights)[..12].to_string() })
+    Ok(PackagedModel { kernel, manifest, task, weights_version: weights_version(&weights) })
 }
 
 /// A repository entry that did not load: its name (or `name@version`) and why.
@@ -337,6 +337,12 @@ pub fn scan_repository(dir: &Path) -> Result<(Vec<RepositoryEntry>, Vec<LoadErro
 pub fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::{Digest, Sha256};
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// A model's version: the first 12 hex digits of its weights' sha256 (what `ListModels` reports and the
+/// manifests' hashes begin with).
+pub fn weights_version(weights: &[u8]) -> String {
+    sha256_hex(weights)[..12].to_string()
 }
 
 /// Seeded random weights for `cfg` (uniform in +-1/sqrt(fan_in), biases too): tests and fresh training.

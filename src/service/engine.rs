@@ -158,7 +158,7 @@ impl LoadedModel {
         let cfg = kernel.config().clone();
         Ok(Self {
             name: m.name.to_string(),
-            version: crate::gnn::sha256_hex(m.weights())[..12].to_string(),
+            version: crate::gnn::weights_version(m.weights()),
             task: m.task,
             architecture: cfg.architecture,
             k: cfg.k,
