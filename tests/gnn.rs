@@ -319,6 +319,43 @@ fn hand_written_gradients_match_candle_autograd() {
 }
 
 #[test]
+fn weighted_gradients_scale_each_graphs_cross_entropy_by_its_weight() {
+    use covplan::gnn::grad::{loss_and_grads, weighted_loss_and_grads};
+    let snaps =
+        [line_snapshot(9, &[3, 7], &[1, 5]), line_snapshot(6, &[0, 4], &[2]), line_snapshot(7, &[1], &[4])];
+    let graphs: Vec<ObsGraph> = snaps.iter().map(ObsGraph::from_snapshot).collect();
+    let labels: Vec<Vec<u32>> = graphs.iter().map(|g| vec![1; g.n_robots]).collect();
+    let batch: Vec<(&ObsGraph, &[u32])> =
+        graphs.iter().zip(&labels).map(|(g, l)| (g, l.as_slice())).collect();
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 3) };
+    let flat: HashMap<String, Vec<f32>> = random_tensors(&cfg, 5)
+        .unwrap()
+        .iter()
+        .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
+        .collect();
+    let close = |a: f32, b: f32| (a - b).abs() <= 1e-5 * (1.0 + b.abs());
+    let (loss, grads) = loss_and_grads(&cfg, &flat, &batch).unwrap();
+    // Every weight 2 (or -1): twice (minus) the plain loss and gradients.
+    for w in [2.0f32, -1.0] {
+        let (wl, wg) = weighted_loss_and_grads(&cfg, &flat, &batch, &[w; 3]).unwrap();
+        assert!(close(wl, w * loss), "{wl} vs {w} x {loss}");
+        for (name, g) in &grads {
+            assert!(wg[name].iter().zip(g).all(|(a, b)| close(*a, w * b)), "{name}");
+        }
+    }
+    // Weight on the first graph only: its own loss and gradients, over the batch's robot count.
+    let (l0, g0) = loss_and_grads(&cfg, &flat, &batch[..1]).unwrap();
+    let share = graphs[0].n_robots as f32 / graphs.iter().map(|g| g.n_robots).sum::<usize>() as f32;
+    let (wl, wg) = weighted_loss_and_grads(&cfg, &flat, &batch, &[1.0, 0.0, 0.0]).unwrap();
+    assert!(close(wl, share * l0), "{wl} vs {share} x {l0}");
+    for (name, g) in &g0 {
+        assert!(wg[name].iter().zip(g).all(|(a, b)| close(*a, share * b)), "{name}");
+    }
+    let err = weighted_loss_and_grads(&cfg, &flat, &batch, &[1.0]).unwrap_err().to_string();
+    assert!(err.contains("1 weights for 3 graphs"), "{err}");
+}
+
+#[test]
 fn shipped_models_load_and_match_their_manifests() {
     use covplan::core::TaskKind;
     use covplan::gnn::{SHIPPED_MODELS, ShippedModel};

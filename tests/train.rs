@@ -209,3 +209,113 @@ fn a_privileged_expert_labels_exploration_from_the_explorers_view() {
         assert!(demo.reward >= observed.reward, "{} < {}", demo.reward, observed.reward);
     }
 }
+
+#[test]
+fn a_dagger_cap_bounds_the_samples_of_each_dagger_epoch() {
+    let data = demos(8);
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let options = TrainOptions {
+        epochs: 1,
+        batch: 4,
+        val_fraction: 0.25,
+        dagger_rounds: 2,
+        dagger_epochs: 1,
+        dagger_episodes: 3,
+        ..TrainOptions::paper(cfg)
+    };
+    let updates = |cap: usize| {
+        let dir = tempfile::tempdir().unwrap();
+        let history =
+            train(&data, &TrainOptions { dagger_cap: cap, ..options.clone() }, dir.path(), &mut ()).unwrap();
+        history.windows(2).map(|w| w[1].steps - w[0].steps).collect::<Vec<_>>()
+    };
+    // Uncapped, each DAgger epoch runs over the whole growing aggregate; under a cap of 10 samples each
+    // takes ceil(10 / 4) updates.
+    let uncapped = updates(0);
+    assert!(uncapped[0] > 3 && uncapped[1] > uncapped[0], "{uncapped:?}");
+    assert_eq!(updates(10), vec![3, 3]);
+    // A cap above the aggregate changes nothing.
+    assert_eq!(updates(1000), updates(0));
+}
+
+#[test]
+fn fine_tuning_is_seeded_resumable_and_keeps_the_best_model() {
+    use covplan::eval::evaluate;
+    use covplan::gnn::{GnnController, load_kernel_dir};
+    use covplan::train::reinforce::read_finetune_state;
+    use covplan::train::{FinetuneOptions, Method, finetune};
+    let data = demos(6);
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let bc = tempfile::tempdir().unwrap();
+    train(
+        &data,
+        &TrainOptions { epochs: 2, batch: 4, val_fraction: 0.34, ..TrainOptions::paper(cfg) },
+        bc.path(),
+        &mut (),
+    )
+    .unwrap();
+    let init = bc.path().join("best");
+    let scenarios = grid_scenarios(10);
+    let (train_set, val) = scenarios.split_at(6);
+    let options = FinetuneOptions {
+        iterations: 2,
+        scenarios_per_iteration: 3,
+        group: 3,
+        lr: 1e-2,
+        batch: 8,
+        method: Method::Reinforce,
+        ..FinetuneOptions::new(init.clone())
+    };
+    let run = |options: &FinetuneOptions, dir: &std::path::Path| {
+        finetune(train_set, &[], val, Task::Coverage, options, dir, &mut ()).unwrap()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let history = run(&options, dir.path());
+    assert_eq!(history.iter().map(|r| r.iteration).collect::<Vec<_>>(), vec![1, 2]);
+    // The init model's validation reward is its evaluation on the validation scenarios.
+    let state = read_finetune_state(dir.path()).unwrap();
+    let mut init_policy = GnnController::new("init".into(), load_kernel_dir(&init).unwrap());
+    let init_reward = evaluate(val, Task::Coverage, &mut init_policy, options.seed, |_, _| {}).unwrap().mean;
+    assert_eq!(state.init_val_reward, init_reward);
+    // best/ holds the model of the best validation reward, the init model's when nothing beat it.
+    let best_reward = history.iter().map(|r| r.val_reward).fold(init_reward, f64::max);
+    assert_eq!(state.best_val_reward, best_reward);
+    let mut best = GnnController::new("best".into(), load_kernel_dir(&dir.path().join("best")).unwrap());
+    assert_eq!(evaluate(val, Task::Coverage, &mut best, options.seed, |_, _| {}).unwrap().mean, best_reward);
+    // The updates moved the weights.
+    let weights = |d: &std::path::Path| std::fs::read(d.join("checkpoint/model.safetensors")).unwrap();
+    assert_ne!(weights(dir.path()), std::fs::read(init.join("model.safetensors")).unwrap());
+
+    // The same seed gives the same run; asking for more iterations resumes after the second.
+    let again = tempfile::tempdir().unwrap();
+    let same = run(&options, again.path());
+    assert_eq!(weights(again.path()), weights(dir.path()));
+    assert_eq!(
+        same.iter().map(|r| r.rollout_reward).collect::<Vec<_>>(),
+        history.iter().map(|r| r.rollout_reward).collect::<Vec<_>>()
+    );
+    let more = run(&FinetuneOptions { iterations: 3, ..options.clone() }, dir.path());
+    assert_eq!(more.len(), 3);
+    assert_eq!(more[1].val_reward, history[1].val_reward);
+    // Self-imitation runs too, from the same start.
+    let imitation = FinetuneOptions { method: Method::SelfImitation, ..options.clone() };
+    assert_eq!(run(&imitation, tempfile::tempdir().unwrap().path()).len(), 2);
+
+    // Bad options are refused, naming the option.
+    let bad = FinetuneOptions { group: 1, ..options.clone() };
+    let err =
+        finetune(train_set, &[], val, Task::Coverage, &bad, tempfile::tempdir().unwrap().path(), &mut ())
+            .unwrap_err()
+            .to_string();
+    assert!(err.starts_with("group must be at least 2"), "{err}");
+    // A run directory of another init model is refused.
+    let copy = bc.path().join("copy");
+    std::fs::create_dir_all(&copy).unwrap();
+    for file in ["config.json", "model.safetensors"] {
+        std::fs::copy(init.join(file), copy.join(file)).unwrap();
+    }
+    let other = FinetuneOptions { init: copy, ..options };
+    let err =
+        finetune(train_set, &[], val, Task::Coverage, &other, dir.path(), &mut ()).unwrap_err().to_string();
+    assert!(err.contains("another init model"), "{err}");
+}

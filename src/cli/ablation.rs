@@ -82,7 +82,8 @@ struct Row {
     train_seconds: Option<f64>,
 }
 
-/// The training time a model directory records: its manifest's, or, for a run's `best/`, the run's state.
+/// The training time a model directory records: its manifest's, or, for a run's `best/`, the run's state
+/// (a `covplan train` or a `covplan finetune` run).
 fn train_seconds(dir: &Path) -> Option<f64> {
     let read = |p: PathBuf| -> Option<serde_json::Value> {
         serde_json::from_str(&std::fs::read_to_string(p).ok()?).ok()
@@ -90,7 +91,9 @@ fn train_seconds(dir: &Path) -> Option<f64> {
     if let Some(m) = read(dir.join("manifest.json")) {
         return m["training"]["seconds"].as_f64();
     }
-    read(dir.parent()?.join("checkpoint/state.json"))?["seconds"].as_f64()
+    let checkpoint = dir.parent()?.join("checkpoint");
+    read(checkpoint.join("state.json")).or_else(|| read(checkpoint.join("finetune.json")))?["seconds"]
+        .as_f64()
 }
 
 pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {

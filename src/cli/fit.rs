@@ -153,6 +153,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         privileged: false,
         dagger_lookahead: RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
         init: None,
+        dagger_cap: 0,
         latent: 16,
         limit: None,
         out: cmd.out.join("run"),

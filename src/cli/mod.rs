@@ -4,6 +4,7 @@ mod ablation;
 mod episodes;
 mod eval;
 mod experiment;
+mod finetune;
 mod fit;
 mod loadgen;
 mod map;
@@ -38,6 +39,8 @@ enum Command {
     Record(record::RecordCmd),
     /// Train a GNN policy by behaviour cloning on recorded demonstrations (resumable).
     Train(train::TrainCmd),
+    /// Fine-tune a trained model with the simulator's reward (policy gradient; resumable).
+    Finetune(finetune::FinetuneCmd),
     /// Package a finished training run as a model directory with its manifest (evaluated, hashed).
     Package(package::PackageCmd),
     /// Fit a model to one map in one command: record, train with DAgger, package, and compare with the
@@ -86,6 +89,7 @@ pub(crate) fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Plan(cmd) => plan::run(cmd),
         Command::Record(cmd) => record::run(cmd),
         Command::Train(cmd) => train::run(cmd),
+        Command::Finetune(cmd) => finetune::run(cmd),
         Command::Package(cmd) => package::run(cmd),
         Command::Fit(cmd) => fit::run(cmd),
         Command::Experiment(cmd) => experiment::run(cmd),

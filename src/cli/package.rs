@@ -121,6 +121,9 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
             options.dagger_lookahead,
             if options.privileged { " --privileged" } else { "" }
         );
+        if options.dagger_cap > 0 {
+            command += &format!(" --dagger-cap {}", options.dagger_cap);
+        }
     }
     std::fs::create_dir_all(&cmd.out).with_context(|| format!("cannot create {}", cmd.out.display()))?;
     let config = read(&best.join("config.json"))?;

@@ -54,6 +54,10 @@ pub(crate) struct TrainCmd {
     /// left, like the open-loop expert of the demonstrations).
     #[arg(long, default_value_t = RecedingHorizonExpert::DEFAULT_LOOKAHEAD)]
     pub(super) dagger_lookahead: u32,
+    /// Samples per DAgger epoch at most (0: all): the newest round's and a seeded draw of the older
+    /// ones, so that late rounds cost no more than early ones.
+    #[arg(long, default_value_t = 0)]
+    pub(super) dagger_cap: usize,
     /// Start from this model directory's weights (same architecture, K and latent) instead of fresh ones.
     #[arg(long)]
     pub(super) init: Option<PathBuf>,
@@ -91,6 +95,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         privileged: cmd.privileged,
         dagger_lookahead: cmd.dagger_lookahead,
         init: cmd.init.clone(),
+        dagger_cap: cmd.dagger_cap,
         ..TrainOptions::paper(GnnConfig { latent: cmd.latent, ..GnnConfig::paper(architecture, cmd.k) })
     };
     eprintln!("training {architecture:?} K={} on {} episodes -> {}", cmd.k, demos.len(), cmd.out.display());

@@ -444,10 +444,21 @@ impl<'a> Net<'a> {
         (loss, grads)
     }
 
-    fn batch<const L: usize>(&self, graphs: &[(&ObsGraph, &[u32])], scale: f32) -> (f64, Grads) {
+    /// The weighted loss (graph `i`'s summed loss times `weights[i]`) and gradients of its loss times
+    /// `scale`.
+    fn batch<const L: usize>(
+        &self,
+        graphs: &[(&ObsGraph, &[u32])],
+        weights: &[f32],
+        scale: f32,
+    ) -> (f64, Grads) {
         let parts: Vec<(f64, Grads)> = graphs
             .par_iter()
-            .map_init(GradWorkspace::default, |ws, (g, labels)| self.graph::<L>(g, labels, scale, ws))
+            .zip(weights)
+            .map_init(GradWorkspace::default, |ws, ((g, labels), &w)| {
+                let (loss, grads) = self.graph::<L>(g, labels, scale * w, ws);
+                (loss * f64::from(w), grads)
+            })
             .collect();
         let mut total = Grads::zeros(self.kernel);
         let mut loss = 0.0;
@@ -481,7 +492,24 @@ pub fn loss_and_grads(
     params: &FlatParams,
     graphs: &[(&ObsGraph, &[u32])],
 ) -> Result<(f32, FlatParams), GnnError> {
+    weighted_loss_and_grads(cfg, params, graphs, &vec![1.0; graphs.len()])
+}
+
+/// [`loss_and_grads`] with graph `i`'s cross-entropy weighted by `weights[i]` (any sign): the policy-gradient
+/// loss `-sum_i w_i log p(labels_i)` per robot, with `w_i` an advantage, is this with the chosen moves as labels.
+pub fn weighted_loss_and_grads(
+    cfg: &GnnConfig,
+    params: &FlatParams,
+    graphs: &[(&ObsGraph, &[u32])],
+    weights: &[f32],
+) -> Result<(f32, FlatParams), GnnError> {
     let kernel = Kernel::from_flat(cfg, params)?;
+    if weights.len() != graphs.len() {
+        return Err(GnnError::Config {
+            file: "batch".into(),
+            reason: format!("{} weights for {} graphs", weights.len(), graphs.len()),
+        });
+    }
     for (i, (g, labels)) in graphs.iter().enumerate() {
         check_labels(g, labels, i)?;
     }
@@ -489,7 +517,7 @@ pub fn loss_and_grads(
     let scale = 1.0 / robots.max(1) as f32;
     let net = Net::new(&kernel, params);
     debug_assert!(KERNEL_LATENTS.contains(&cfg.latent));
-    let (loss, grads) = by_latent!(cfg.latent, L => net.batch::<L>(graphs, scale));
+    let (loss, grads) = by_latent!(cfg.latent, L => net.batch::<L>(graphs, weights, scale));
     let mut out = FlatParams::new();
     let l = cfg.latent;
     grads.encoder_edge.export(net.encoder_edge.name, l, &mut out);

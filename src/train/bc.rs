@@ -8,7 +8,7 @@ use std::time::Instant;
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use rand::seq::SliceRandom;
+use rand::seq::{IndexedRandom, SliceRandom};
 use serde::{Deserialize, Serialize};
 
 use super::dataset::{
@@ -71,6 +71,11 @@ pub struct TrainOptions {
     /// A model directory (of the same config) whose weights the run starts from instead of fresh ones.
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// Samples per DAgger epoch at most (0: all): the newest round's samples and a seeded draw of the
+    /// older ones. Without a cap each epoch runs over the whole growing aggregate, and the later rounds
+    /// of a long run cost three times the first.
+    #[serde(default)]
+    pub dagger_cap: usize,
 }
 
 fn default_dagger_epochs() -> usize {
@@ -116,6 +121,7 @@ impl TrainOptions {
             privileged: false,
             dagger_lookahead: default_dagger_lookahead(),
             init: None,
+            dagger_cap: 0,
         }
     }
 
@@ -308,21 +314,29 @@ impl Checkpoint {
     }
 }
 
-/// The samples of the DAgger rounds that started before a resume, from their files.
-fn resumed_dagger_samples(out: &Path, options: &TrainOptions, epochs_done: usize) -> Result<Vec<Sample>> {
+/// The samples of the DAgger rounds that started before a resume, from their files, and how many of
+/// them the last of those rounds added.
+fn resumed_dagger_samples(
+    out: &Path,
+    options: &TrainOptions,
+    epochs_done: usize,
+) -> Result<(Vec<Sample>, usize)> {
     let mut samples = Vec::new();
+    let mut newest = 0;
     for round in 1..=options.dagger_rounds {
         let start = options.epochs + (round - 1) * options.dagger_epochs.max(1);
         if start < epochs_done {
+            let before = samples.len();
             let path = dagger_path(out, round);
             for demo in parse_demonstrations(&read_text(&path)?, &path.display().to_string())? {
                 samples.extend(
                     samples_of(&demo).map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?,
                 );
             }
+            newest = samples.len() - before;
         }
     }
-    Ok(samples)
+    Ok((samples, newest))
 }
 
 /// One DAgger round before an epoch: rolls the current weights out, has the expert label the states,
@@ -355,18 +369,37 @@ struct Learner {
     optimizer: AdamW,
 }
 
-/// One epoch of updates over `samples` in a seeded order; returns the mean batch loss.
+/// Which samples a DAgger epoch trains on under `cap` (0: all): the `newest` last ones, then a seeded
+/// draw of the others up to the cap.
+fn capped_order(len: usize, newest: usize, cap: usize, rng: &mut crate::core::rng::CoreRng) -> Vec<usize> {
+    if cap == 0 || len <= cap {
+        return (0..len).collect();
+    }
+    let newest = newest.min(len);
+    let mut order: Vec<usize> = (len - newest..len).collect();
+    order.truncate(cap);
+    let older: Vec<usize> = (0..len - newest).collect();
+    order.extend(older.choose_multiple(rng, cap - order.len()).copied());
+    order
+}
+
+/// One epoch of updates over `samples` in a seeded order (a DAgger epoch over at most
+/// `options.dagger_cap` of them, the `newest` last ones first); returns the mean batch loss.
 fn epoch_step(
     learner: &mut Learner,
     samples: &[Sample],
+    newest: usize,
     options: &TrainOptions,
     epoch: usize,
     state: &mut TrainState,
     observer: &mut dyn TrainObserver,
 ) -> Result<f64> {
-    let base_lr = if epoch >= options.epochs { options.lr * DAGGER_LR_SCALE } else { options.lr };
-    let mut batch_order: Vec<usize> = (0..samples.len()).collect();
-    batch_order.shuffle(&mut seeded(derive_seed(options.seed, 100 + epoch as u64)));
+    let dagger = epoch >= options.epochs;
+    let base_lr = if dagger { options.lr * DAGGER_LR_SCALE } else { options.lr };
+    let mut rng = seeded(derive_seed(options.seed, 100 + epoch as u64));
+    let cap = if dagger { options.dagger_cap } else { 0 };
+    let mut batch_order = capped_order(samples.len(), newest, cap, &mut rng);
+    batch_order.shuffle(&mut rng);
     let mut loss_sum = 0.0;
     let batches: Vec<&[usize]> = batch_order.chunks(options.batch).collect();
     for (b, chunk) in batches.iter().enumerate() {
@@ -449,7 +482,8 @@ pub fn train(
     }
     let checkpoint = Checkpoint::of(out);
     let mut state = checkpoint.load_or_start(options, &varmap)?;
-    train_samples.extend(resumed_dagger_samples(out, options, state.epochs_done)?);
+    let (resumed, mut newest) = resumed_dagger_samples(out, options, state.epochs_done)?;
+    train_samples.extend(resumed);
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let policy = GnnPolicy::new(&options.config, vb)?;
     let params = ParamsAdamW { lr: options.lr, weight_decay: 0.0, eps: 1e-8, ..ParamsAdamW::default() };
@@ -460,11 +494,13 @@ pub fn train(
         let started = Instant::now();
         if let Some(round) = options.round_starting_at(epoch) {
             let (samples, episodes, mean) = dagger_step(out, &split, options, round, &learner.varmap)?;
+            newest = samples.len();
             train_samples.extend(samples);
             state.phase_start = state.steps;
             observer.dagger(round, episodes, mean);
         }
-        let train_loss = epoch_step(&mut learner, &train_samples, options, epoch, &mut state, observer)?;
+        let train_loss =
+            epoch_step(&mut learner, &train_samples, newest, options, epoch, &mut state, observer)?;
         let (val_loss, val_reward) = validation_step(&learner.varmap, &split, options)?;
         state.seconds += started.elapsed().as_secs_f64();
         let epoch_report = EpochReport {
@@ -541,13 +577,25 @@ pub fn training_step(
     samples: &[&Sample],
     optimizer: &mut AdamW,
 ) -> Result<f64> {
+    let batch: Vec<(&ObsGraph, &[u32])> = samples.iter().map(|s| (&s.graph, s.labels.as_slice())).collect();
+    weighted_training_step(cfg, varmap, &batch, &vec![1.0; batch.len()], optimizer)
+}
+
+/// One update with graph `i`'s cross-entropy weighted by `weights[i]` ([`grad::weighted_loss_and_grads`]);
+/// returns the weighted batch loss.
+pub fn weighted_training_step(
+    cfg: &GnnConfig,
+    varmap: &VarMap,
+    batch: &[(&ObsGraph, &[u32])],
+    weights: &[f32],
+    optimizer: &mut AdamW,
+) -> Result<f64> {
     let data = varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
     let mut params = FlatParams::new();
     for (name, var) in data.iter() {
         params.insert(name.clone(), var.as_tensor().flatten_all()?.to_vec1::<f32>()?);
     }
-    let batch: Vec<(&ObsGraph, &[u32])> = samples.iter().map(|s| (&s.graph, s.labels.as_slice())).collect();
-    let (loss, grads) = grad::loss_and_grads(cfg, &params, &batch)?;
+    let (loss, grads) = grad::weighted_loss_and_grads(cfg, &params, batch, weights)?;
     let mut store = GradStore::default();
     for (name, var) in data.iter() {
         let g = grads.get(name).ok_or_else(|| TrainError::Invalid(format!("no gradient for {name}")))?;
@@ -558,7 +606,7 @@ pub fn training_step(
     Ok(f64::from(loss))
 }
 
-fn current_tensors(varmap: &VarMap) -> Result<std::collections::HashMap<String, Tensor>> {
+pub(super) fn current_tensors(varmap: &VarMap) -> Result<std::collections::HashMap<String, Tensor>> {
     let data = varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
     Ok(data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect())
 }
