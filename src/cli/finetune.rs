@@ -1,14 +1,11 @@
 //! `covplan finetune`: policy-gradient fine-tuning of a trained model with the simulator's reward.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::Context;
 use clap::Args;
-use covplan::core::Scenario;
-use covplan::core::scenario::parse_scenarios;
-use covplan::train::{
-    FinetuneObserver, FinetuneOptions, IterationReport, Method, finetune, parse_demonstrations, samples_of,
-};
+use covplan::train::{FinetuneObserver, FinetuneOptions, IterationReport, Method, finetune, samples_of};
+
+use super::map_source::load_scenarios;
 
 /// Options of `covplan finetune`.
 #[derive(Debug, Args)]
@@ -69,21 +66,15 @@ fn parse_method(text: &str) -> Result<Method, String> {
     })
 }
 
-fn read_scenarios(path: &Path) -> anyhow::Result<Vec<Scenario>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    Ok(parse_scenarios(&text, &path.display().to_string())?)
-}
-
 pub(crate) fn run(cmd: FinetuneCmd) -> anyhow::Result<()> {
-    let train = read_scenarios(&cmd.scenarios)?;
-    let val = read_scenarios(&cmd.val)?;
+    let train = load_scenarios(&cmd.scenarios)?;
+    let val = load_scenarios(&cmd.val)?;
     let mut anchor = Vec::new();
-    for path in &cmd.anchor {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        for demo in parse_demonstrations(&text, &path.display().to_string())? {
-            anchor.extend(samples_of(&demo).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?);
-        }
+    for demo in super::train::read_demonstrations(&cmd.anchor)? {
+        anchor.extend(
+            samples_of(&demo)
+                .map_err(|e| anyhow::anyhow!("--anchor episode {}: {e}", demo.scenario.name()))?,
+        );
     }
     let options = FinetuneOptions {
         iterations: cmd.iterations,

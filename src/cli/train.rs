@@ -6,7 +6,7 @@ use anyhow::Context;
 use clap::Args;
 use covplan::gnn::{Architecture, GnnConfig};
 use covplan::routing::RecedingHorizonExpert;
-use covplan::train::{EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train};
+use covplan::train::{Demonstration, EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Options of `covplan train`.
@@ -72,13 +72,19 @@ pub(crate) struct TrainCmd {
     pub(super) out: PathBuf,
 }
 
-pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
+/// Every demonstration of the dataset files `paths`, in order.
+pub(super) fn read_demonstrations(paths: &[PathBuf]) -> anyhow::Result<Vec<Demonstration>> {
     let mut demos = Vec::new();
-    for path in &cmd.data {
+    for path in paths {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
         demos.extend(parse_demonstrations(&text, &path.display().to_string())?);
     }
+    Ok(demos)
+}
+
+pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
+    let mut demos = read_demonstrations(&cmd.data)?;
     if let Some(limit) = cmd.limit {
         demos.truncate(limit);
     }

@@ -206,11 +206,11 @@ pub enum TrainError {
 /// Training's result alias.
 pub type Result<T> = std::result::Result<T, TrainError>;
 
-fn io_error(path: &Path, e: impl std::fmt::Display) -> TrainError {
+pub(super) fn io_error(path: &Path, e: impl std::fmt::Display) -> TrainError {
     TrainError::Io { file: path.display().to_string(), reason: e.to_string() }
 }
 
-fn read_text(path: &Path) -> Result<String> {
+pub(super) fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| io_error(path, e))
 }
 
@@ -262,16 +262,28 @@ fn split<'a>(demos: &'a [Demonstration], options: &TrainOptions) -> Result<Split
     Ok(split)
 }
 
-/// The run's weights and state on disk: `checkpoint/state.json` and `checkpoint/model.safetensors`.
-struct Checkpoint {
+/// The run's weights and state on disk: `checkpoint/model.safetensors` and the state file
+/// (`checkpoint/state.json` for training, another name for another kind of run).
+pub(super) struct Checkpoint {
     dir: PathBuf,
-    state_path: PathBuf,
+    pub(super) state_path: PathBuf,
 }
 
 impl Checkpoint {
     fn of(out: &Path) -> Self {
+        Self::named(out, "state.json")
+    }
+
+    /// The checkpoint under `out` whose state is in `state_file`.
+    pub(super) fn named(out: &Path, state_file: &str) -> Self {
         let dir = checkpoint_dir(out);
-        Self { state_path: dir.join("state.json"), dir }
+        Self { state_path: dir.join(state_file), dir }
+    }
+
+    /// Loads the checkpoint's weights into `varmap`.
+    pub(super) fn load_weights(&self, varmap: &VarMap) -> Result<()> {
+        let weights = self.dir.join("model.safetensors");
+        varmap.clone().load(&weights).map_err(|e| io_error(&weights, format!("loading the checkpoint: {e}")))
     }
 
     /// The state to go on from: the checkpoint's (its weights loaded into `varmap`) or a fresh one.
@@ -295,17 +307,14 @@ impl Checkpoint {
                 self.state_path.display()
             )));
         }
-        let weights = self.dir.join("model.safetensors");
-        varmap
-            .clone()
-            .load(&weights)
-            .map_err(|e| io_error(&weights, format!("loading the checkpoint: {e}")))?;
+        self.load_weights(varmap)?;
         // A resume may add epochs or DAgger rounds; the state (and the manifest made from it) records what
         // the run as a whole was asked for, not its first leg.
         Ok(TrainState { options: options.clone(), ..state })
     }
 
-    fn save(&self, varmap: &VarMap, state: &TrainState) -> Result<()> {
+    /// Writes the weights of `varmap` and `state`.
+    pub(super) fn save(&self, varmap: &VarMap, state: &impl Serialize) -> Result<()> {
         std::fs::create_dir_all(&self.dir).map_err(|e| io_error(&self.dir, e))?;
         let weights = self.dir.join("model.safetensors");
         varmap.save(&weights).map_err(|e| io_error(&weights, e))?;
@@ -458,8 +467,7 @@ pub fn train(
     let mut split = split(demos, options)?;
     let mut train_samples = std::mem::take(&mut split.train_samples);
     // Weights: fresh from the seed, or the checkpoint's.
-    let varmap = VarMap::new();
-    {
+    let varmap = {
         let start = match &options.init {
             Some(dir) => {
                 let (cfg, tensors) = load_checked_tensors(dir)?;
@@ -474,20 +482,15 @@ pub fn train(
             }
             None => random_tensors(&options.config, options.seed)?,
         };
-        let mut data =
-            varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
-        for (name, tensor) in start {
-            data.insert(name, Var::from_tensor(&tensor)?);
-        }
-    }
+        varmap_of(&start)?
+    };
     let checkpoint = Checkpoint::of(out);
     let mut state = checkpoint.load_or_start(options, &varmap)?;
     let (resumed, mut newest) = resumed_dagger_samples(out, options, state.epochs_done)?;
     train_samples.extend(resumed);
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let policy = GnnPolicy::new(&options.config, vb)?;
-    let params = ParamsAdamW { lr: options.lr, weight_decay: 0.0, eps: 1e-8, ..ParamsAdamW::default() };
-    let optimizer = AdamW::new(varmap.all_vars(), params)?;
+    let optimizer = adam(&varmap, options.lr)?;
     let mut learner = Learner { varmap, policy, optimizer };
 
     for epoch in state.epochs_done..options.total_epochs() {
@@ -604,6 +607,25 @@ pub fn weighted_training_step(
     drop(data);
     optimizer.step(&store)?;
     Ok(f64::from(loss))
+}
+
+/// Trainable variables holding `tensors`.
+pub(super) fn varmap_of(tensors: &std::collections::HashMap<String, Tensor>) -> Result<VarMap> {
+    let varmap = VarMap::new();
+    {
+        let mut data =
+            varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
+        for (name, tensor) in tensors {
+            data.insert(name.clone(), Var::from_tensor(tensor)?);
+        }
+    }
+    Ok(varmap)
+}
+
+/// Adam (no weight decay) over every variable of `varmap`.
+pub(super) fn adam(varmap: &VarMap, lr: f64) -> Result<AdamW> {
+    let params = ParamsAdamW { lr, weight_decay: 0.0, eps: 1e-8, ..ParamsAdamW::default() };
+    Ok(AdamW::new(varmap.all_vars(), params)?)
 }
 
 pub(super) fn current_tensors(varmap: &VarMap) -> Result<std::collections::HashMap<String, Tensor>> {

@@ -11,18 +11,20 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::Var;
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
+use candle_nn::VarMap;
 use rand::Rng;
 use rand::seq::SliceRandom;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::bc::{Result, TrainError, current_tensors, weighted_training_step};
+use super::bc::{
+    Checkpoint, Result, TrainError, adam, current_tensors, io_error, read_text, varmap_of,
+    weighted_training_step,
+};
 use super::dataset::Sample;
 use crate::core::rng::{derive_seed, seeded};
 use crate::core::{Scenario, Simulator, Task};
-use crate::eval::evaluate;
+use crate::eval::{evaluate, run_episode};
 use crate::gnn::{
     GnnConfig, GnnController, Kernel, ObsGraph, Workspace, candidate_probabilities,
     decode_with_probabilities, load_checked_tensors, save_model_dir,
@@ -167,17 +169,14 @@ impl FinetuneObserver for () {}
 
 /// Reads the fine-tuning state of the run under `out`.
 pub fn read_finetune_state(out: &Path) -> Result<FinetuneState> {
-    let path = state_path(out);
-    let text = std::fs::read_to_string(&path).map_err(|e| io_error(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| io_error(&path, format!("not a fine-tuning state: {e}")))
+    let path = checkpoint(out).state_path;
+    serde_json::from_str(&read_text(&path)?)
+        .map_err(|e| io_error(&path, format!("not a fine-tuning state: {e}")))
 }
 
-fn state_path(out: &Path) -> PathBuf {
-    super::bc::checkpoint_dir(out).join("finetune.json")
-}
-
-fn io_error(path: &Path, e: impl std::fmt::Display) -> TrainError {
-    TrainError::Io { file: path.display().to_string(), reason: e.to_string() }
+/// A fine-tuning run's checkpoint: the weights and `checkpoint/finetune.json`.
+fn checkpoint(out: &Path) -> Checkpoint {
+    Checkpoint::named(out, "finetune.json")
 }
 
 /// One sampled rollout: per step the observation, every robot's chosen candidate and the step's reward.
@@ -194,14 +193,8 @@ impl Rollout {
 
 /// Rolls `kernel` out on `scenario`, each robot's move drawn from its softmax at `temperature` (Gumbel
 /// noise on the logits, then the conflict-free decoder, so the move rule holds nobody back as in the
-/// deterministic policy); without a temperature, the deterministic policy.
-fn rollout(
-    kernel: &Kernel,
-    scenario: &Scenario,
-    task: Task,
-    temperature: Option<f32>,
-    seed: u64,
-) -> Result<Rollout> {
+/// deterministic policy).
+fn rollout(kernel: &Kernel, scenario: &Scenario, task: Task, temperature: f32, seed: u64) -> Result<Rollout> {
     let sim_err = |e: crate::core::CoreError| TrainError::Invalid(format!("{}: {e}", scenario.name()));
     let mut sim = Simulator::new(scenario, task).map_err(sim_err)?;
     let mut rng = seeded(seed);
@@ -213,12 +206,9 @@ fn rollout(
         let perturbed: Vec<f32> = kernel
             .logits(&graph, &mut ws)
             .iter()
-            .map(|&l| match temperature {
-                Some(t) => {
-                    let u: f32 = rng.random::<f32>().clamp(1e-7, 1.0 - 1e-7);
-                    l / t - (-u.ln()).ln()
-                }
-                None => l,
+            .map(|&l| {
+                let u: f32 = rng.random::<f32>().clamp(1e-7, 1.0 - 1e-7);
+                l / temperature - (-u.ln()).ln()
             })
             .collect();
         let probabilities = candidate_probabilities(&graph, &perturbed);
@@ -294,29 +284,17 @@ pub fn finetune(
         return Err(TrainError::Invalid("fine-tuning needs training and validation scenarios".into()));
     }
     let (config, init_tensors) = load_checked_tensors(&options.init)?;
-    let checkpoint = super::bc::checkpoint_dir(out);
-    let weights_path = checkpoint.join("model.safetensors");
-    std::fs::create_dir_all(&checkpoint).map_err(|e| io_error(&checkpoint, e))?;
-    let varmap = VarMap::new();
-    {
-        let mut data =
-            varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
-        for (name, tensor) in &init_tensors {
-            data.insert(name.clone(), Var::from_tensor(tensor)?);
-        }
-    }
-    let mut state = if state_path(out).exists() {
+    let checkpoint = checkpoint(out);
+    let varmap = varmap_of(&init_tensors)?;
+    let mut state = if checkpoint.state_path.exists() {
         let state = read_finetune_state(out)?;
         if state.config != config || state.options.init != options.init {
             return Err(TrainError::Invalid(format!(
                 "{} was written for another init model; use a fresh --out directory",
-                state_path(out).display()
+                checkpoint.state_path.display()
             )));
         }
-        varmap
-            .clone()
-            .load(&weights_path)
-            .map_err(|e| io_error(&weights_path, format!("loading the checkpoint: {e}")))?;
+        checkpoint.load_weights(&varmap)?;
         FinetuneState { options: options.clone(), ..state }
     } else {
         let init_val_reward = validate(&config, &varmap, val, task, options.seed)?;
@@ -331,8 +309,7 @@ pub fn finetune(
         }
     };
     observer.start(state.init_val_reward);
-    let params = ParamsAdamW { lr: options.lr, weight_decay: 0.0, eps: 1e-8, ..ParamsAdamW::default() };
-    let mut optimizer = AdamW::new(varmap.all_vars(), params)?;
+    let mut optimizer = adam(&varmap, options.lr)?;
     let mut order: Vec<usize> = (0..train.len()).collect();
     order.shuffle(&mut seeded(derive_seed(options.seed, 1)));
     for iteration in state.history.len()..options.iterations {
@@ -348,14 +325,17 @@ pub fn finetune(
             .map(|&(s, g)| {
                 let seed =
                     derive_seed(options.seed, ((iteration as u64) << 40) | ((s as u64) << 16) | g as u64);
-                rollout(&kernel, &train[picks[s]], task, Some(options.temperature), seed)
+                rollout(&kernel, &train[picks[s]], task, options.temperature, seed)
             })
             .collect::<Result<_>>()?;
         let deterministic: Vec<u32> = match options.method {
             Method::Reinforce => Vec::new(),
             Method::SelfImitation => picks
                 .par_iter()
-                .map(|&i| Ok(rollout(&kernel, &train[i], task, None, 0)?.total()))
+                .map(|&i| {
+                    let mut policy = GnnController::new("deterministic".into(), kernel.clone());
+                    Ok(run_episode(&train[i], task, &mut policy, 0)?.simulated_reward)
+                })
                 .collect::<Result<_>>()?,
         };
         let rollout_reward =
@@ -409,9 +389,7 @@ pub fn finetune(
         }
         state.seconds += report.seconds;
         state.history.push(report.clone());
-        varmap.save(&weights_path).map_err(|e| io_error(&weights_path, e))?;
-        let json = serde_json::to_string_pretty(&state).map_err(|e| io_error(&state_path(out), e))?;
-        std::fs::write(state_path(out), json).map_err(|e| io_error(&state_path(out), e))?;
+        checkpoint.save(&varmap, &state)?;
         observer.iteration(&report, improved);
     }
     Ok(state.history)
