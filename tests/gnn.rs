@@ -7,8 +7,8 @@ use candle_core::{Device, Tensor};
 use covplan::core::{RobotState, Simulator, Snapshot, Task, WaypointState};
 use covplan::eval::{check_episode, run_episode};
 use covplan::gnn::{
-    Architecture, GnnConfig, GnnController, GraphTensors, Kernel, ObsGraph, Workspace, load_model_dir,
-    policy_from_tensors, random_tensors, save_model_dir,
+    Architecture, FeatureSet, GnnConfig, GnnController, GraphTensors, Kernel, ObsGraph, Workspace,
+    load_model_dir, policy_from_tensors, random_tensors, save_model_dir,
 };
 
 mod common;
@@ -256,23 +256,29 @@ fn hand_written_gradients_match_candle_autograd() {
     for scenario in common::bench_scenarios("arl-sub-4r", 2) {
         snaps.push(Simulator::new(&scenario, Task::Coverage).unwrap().snapshot());
     }
-    let samples: Vec<Sample> = snaps
-        .iter()
-        .map(|s| {
-            let graph = ObsGraph::from_snapshot(s);
-            let labels = (0..graph.n_robots)
-                .map(|r| ((r + 1) as u32) % (graph.candidate_offsets[r + 1] - graph.candidate_offsets[r]))
-                .collect();
-            Sample { graph, labels }
-        })
-        .collect();
-    for (arch, latent, k) in [
-        (Architecture::NonLinear, 8, 3),
-        (Architecture::Linear, 8, 3),
-        (Architecture::NonLinear, 16, 19),
-        (Architecture::Linear, 16, 19),
+    let samples_with = |features: FeatureSet| -> Vec<Sample> {
+        snaps
+            .iter()
+            .map(|s| {
+                let graph = ObsGraph::with_features(s, features);
+                let labels = (0..graph.n_robots)
+                    .map(|r| ((r + 1) as u32) % (graph.candidate_offsets[r + 1] - graph.candidate_offsets[r]))
+                    .collect();
+                Sample { graph, labels }
+            })
+            .collect()
+    };
+    let (paper, distances) = (FeatureSet::Paper, FeatureSet::Distances);
+    for (arch, latent, k, features) in [
+        (Architecture::NonLinear, 8, 3, paper),
+        (Architecture::Linear, 8, 3, paper),
+        (Architecture::NonLinear, 16, 19, paper),
+        (Architecture::Linear, 16, 19, paper),
+        (Architecture::NonLinear, 8, 3, distances),
+        (Architecture::Linear, 16, 19, distances),
     ] {
-        let cfg = GnnConfig { latent, ..GnnConfig::paper(arch, k) };
+        let samples = samples_with(features);
+        let cfg = GnnConfig { latent, ..GnnConfig::paper(arch, k) }.with_features(features);
         let tensors = random_tensors(&cfg, 11).unwrap();
         let varmap = VarMap::new();
         let mut vars = HashMap::new();
@@ -309,9 +315,11 @@ fn hand_written_gradients_match_candle_autograd() {
             let reference: Vec<f32> =
                 candle_grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
             for (i, (a, b)) in my_grads[name].iter().zip(&reference).enumerate() {
-                // Relative 1e-3, with a floor of 1e-4 of the largest gradient for entries near zero (the
-                // output bias's true gradient is exactly 0: probabilities sum to one per robot).
-                let tol = 1e-3 * b.abs() + 1e-4 * scale;
+                // Relative 1e-3, with a floor of 1e-4 of the largest gradient for entries near zero. The
+                // output bias's true gradient is exactly 0 (probabilities sum to one per robot), so both
+                // sides are f32 rounding of a sum over every candidate: an absolute 1e-6 there.
+                let floor = if name == "output.bias" { 1e-6 } else { 1e-4 * scale };
+                let tol = 1e-3 * b.abs() + floor;
                 assert!((a - b).abs() <= tol, "{arch:?} K={k} {name}[{i}]: hand {a} vs candle {b}");
             }
         }
@@ -375,18 +383,19 @@ fn shipped_models_load_and_match_their_manifests() {
 }
 
 /// The observation graph cut to the model's reach gives the same logits, to the bit, as the whole graph:
-/// on random lattices with holes, for receptive fields 1 to 4 and both architectures, and for the shipped
-/// models.
+/// on random lattices with holes, for receptive fields 1 to 4, both architectures and both feature sets,
+/// and for the shipped models.
 #[test]
 fn the_graph_near_the_robots_scores_as_the_whole_graph() {
     let mut next = common::xorshift(99);
     let mut kernels: Vec<Kernel> = covplan::gnn::SHIPPED_MODELS.iter().map(|m| m.kernel().unwrap()).collect();
     for (i, arch) in [Architecture::NonLinear, Architecture::Linear].into_iter().enumerate() {
         for k in 1..=4 {
-            let cfg = tiny(arch, k);
-            kernels.push(
-                Kernel::from_tensors(&cfg, &random_tensors(&cfg, 10 * i as u64 + k as u64).unwrap()).unwrap(),
-            );
+            for features in FeatureSet::ALL {
+                let cfg = tiny(arch, k).with_features(features);
+                let seed = 10 * i as u64 + k as u64;
+                kernels.push(Kernel::from_tensors(&cfg, &random_tensors(&cfg, seed).unwrap()).unwrap());
+            }
         }
     }
     let mut cut_smaller = 0;
@@ -414,9 +423,10 @@ fn the_graph_near_the_robots_scores_as_the_whole_graph() {
         let robots: Vec<RobotState> =
             robots.iter().enumerate().map(|(i, &w)| RobotState::at(i as u64, w)).collect();
         let snapshot = Snapshot::new(&wps, &edges, &robots).unwrap();
-        let whole = ObsGraph::from_snapshot(&snapshot);
         for kernel in &kernels {
-            let near = ObsGraph::near_robots(&snapshot, kernel.config().k);
+            let features = kernel.config().features;
+            let whole = ObsGraph::with_features(&snapshot, features);
+            let near = ObsGraph::near_robots(&snapshot, kernel.config().k, features);
             assert_eq!(near.candidate_waypoints, whole.candidate_waypoints);
             assert_eq!(near.candidate_offsets, whole.candidate_offsets);
             let mut ws = Workspace::default();
@@ -426,5 +436,48 @@ fn the_graph_near_the_robots_scores_as_the_whole_graph() {
             cut_smaller += usize::from(near.n_nodes < whole.n_nodes);
         }
     }
-    assert!(cut_smaller > 50, "the cut graphs were rarely smaller: {cut_smaller}");
+    assert!(cut_smaller > 100, "the cut graphs were rarely smaller: {cut_smaller}");
+}
+
+/// The `distances` features on a line: `1 / (1 + hops)` to the nearest interest waypoint, frontier
+/// waypoint and robot, 0 beyond the cap, the same in the graph cut to a model's reach (whose search
+/// stops short of the far end); robots carry 0 there.
+#[test]
+fn distance_features_are_capped_hop_distances() {
+    let n = 80u64;
+    let wps: Vec<WaypointState> = (0..n)
+        .map(|id| WaypointState {
+            id,
+            position: [id as f64 * 3.0, 0.0],
+            interest: id == 10 || id == 70,
+            frontier: id == 79,
+        })
+        .collect();
+    let edges: Vec<(u64, u64)> = (0..n - 1).map(|i| (i, i + 1)).collect();
+    let snapshot = Snapshot::new(&wps, &edges, &[RobotState::at(0, 2)]).unwrap();
+    let width = FeatureSet::Distances.node_width();
+    let cap = covplan::gnn::features::DISTANCE_CAP as u64;
+    let expect = |v: u64| -> [f32; 3] {
+        let f = |d: u64| if d <= cap { 1.0 / (1.0 + d as f32) } else { 0.0 };
+        [
+            f((10i64 - v as i64).unsigned_abs().min((70i64 - v as i64).unsigned_abs())),
+            f(79 - v),
+            f((v as i64 - 2).unsigned_abs()),
+        ]
+    };
+    let whole = ObsGraph::with_features(&snapshot, FeatureSet::Distances);
+    assert_eq!(whole.node_width, width);
+    assert_eq!(&whole.node_features[..width], &[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    for v in 0..n {
+        let row = &whole.node_features[(1 + v as usize) * width..(2 + v as usize) * width];
+        assert_eq!(&row[4..], &expect(v), "waypoint {v}");
+    }
+    let near = ObsGraph::near_robots(&snapshot, 3, FeatureSet::Distances);
+    // Waypoints 0..=6 (4 hops of the robot at 2, plus the robot's own cone bound).
+    assert_eq!(near.n_nodes, 1 + 7);
+    for v in 0..7u64 {
+        let row = &near.node_features[(1 + v as usize) * width..(2 + v as usize) * width];
+        assert_eq!(&row[4..], &expect(v), "cut graph, waypoint {v}");
+    }
+    assert_eq!(ObsGraph::from_snapshot(&snapshot).node_width, 4);
 }

@@ -3,7 +3,7 @@
 
 use covplan::core::sim::{EpisodeOptions, generate_scenario};
 use covplan::core::{Scenario, Task};
-use covplan::gnn::{Architecture, GnnConfig, load_model_dir};
+use covplan::gnn::{Architecture, FeatureSet, GnnConfig, load_model_dir};
 use covplan::routing::{OpenLoopExpert, SolverOptions};
 mod common;
 use common::grid_graph;
@@ -37,8 +37,14 @@ fn demonstrations_round_trip_and_replay() {
     let parsed = parse_demonstrations(&text, "d.jsonl").unwrap();
     assert_eq!(parsed, recorded);
     for demo in &parsed {
-        let samples = samples_of(demo).unwrap();
+        let samples = samples_of(demo, FeatureSet::Paper).unwrap();
         assert_eq!(samples.len(), demo.targets.len());
+        // The distance features change what a node carries, not the candidates or the labels.
+        let wide = samples_of(demo, FeatureSet::Distances).unwrap();
+        for (a, b) in samples.iter().zip(&wide) {
+            assert_eq!((a.graph.node_width, b.graph.node_width), (4, 7));
+            assert_eq!((&a.labels, &a.graph.candidate_waypoints), (&b.labels, &b.graph.candidate_waypoints));
+        }
         for s in &samples {
             for (r, &label) in s.labels.iter().enumerate() {
                 assert!(label < s.graph.candidate_offsets[r + 1] - s.graph.candidate_offsets[r]);
@@ -121,12 +127,45 @@ fn dagger_rounds_label_the_policys_states_and_resume() {
         // The policy drove; the labels are the expert's, one per executed step, and replay into samples.
         let executed = demo.executed.as_ref().expect("executed moves");
         assert_eq!(executed.len(), demo.targets.len());
-        assert_eq!(samples_of(demo).unwrap().len(), demo.targets.len());
+        assert_eq!(samples_of(demo, FeatureSet::Paper).unwrap().len(), demo.targets.len());
     }
     // Nothing is left to do: a second call resumes past both phases and returns the same history.
     let again = train(&data, &options, dir.path(), &mut ()).unwrap();
     assert_eq!(again.len(), 2);
     assert_eq!(again[1].train_loss, history[1].train_loss);
+}
+
+/// A model with the distance features trains, saves its feature set in `config.json` and drives episodes
+/// (the controller observes with the model's feature set); a paper-feature model cannot warm-start it.
+#[test]
+fn a_distance_feature_model_trains_and_drives() {
+    let data = demos(8);
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) }
+        .with_features(FeatureSet::Distances);
+    let options = TrainOptions {
+        epochs: 2,
+        batch: 4,
+        lr: 1e-2,
+        val_fraction: 0.25,
+        ..TrainOptions::paper(cfg.clone())
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let history = train(&data, &options, dir.path(), &mut ()).unwrap();
+    assert!(history[1].train_loss < history[0].train_loss, "{history:?}");
+    assert!(history.iter().all(|r| r.val_reward > 0.0), "{history:?}");
+    let text = std::fs::read_to_string(dir.path().join("best/config.json")).unwrap();
+    assert!(
+        text.contains("\"features\": \"distances\"") || text.contains("\"features\":\"distances\""),
+        "{text}"
+    );
+    assert_eq!(load_model_dir(&dir.path().join("best")).unwrap().config(), &cfg);
+
+    let paper = TrainOptions { config: cfg.clone().with_features(FeatureSet::Paper), ..options.clone() };
+    let paper_dir = tempfile::tempdir().unwrap();
+    train(&data, &TrainOptions { epochs: 1, ..paper.clone() }, paper_dir.path(), &mut ()).unwrap();
+    let warm = TrainOptions { init: Some(paper_dir.path().join("best")), ..options };
+    let err = train(&data, &warm, tempfile::tempdir().unwrap().path(), &mut ()).unwrap_err().to_string();
+    assert!(err.starts_with("init: "), "{err}");
 }
 
 #[test]
@@ -204,7 +243,7 @@ fn a_privileged_expert_labels_exploration_from_the_explorers_view() {
     for s in grid_scenarios(3) {
         let demo = record_episode(&s, task, &mut expert, ExpertView::Privileged, None, 1).unwrap();
         // Every label is a candidate of the explorer's own snapshot.
-        assert_eq!(samples_of(&demo).unwrap().len(), demo.targets.len());
+        assert_eq!(samples_of(&demo, FeatureSet::Paper).unwrap().len(), demo.targets.len());
         let observed = record_episode(&s, task, &mut expert, ExpertView::Observed, None, 1).unwrap();
         assert!(demo.reward >= observed.reward, "{} < {}", demo.reward, observed.reward);
     }

@@ -154,6 +154,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         dagger_lookahead: RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
         init: None,
         dagger_cap: 0,
+        features: covplan::gnn::FeatureSet::Paper,
         latent: 16,
         limit: None,
         out: cmd.out.join("run"),

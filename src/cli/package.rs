@@ -109,6 +109,9 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
     if options.config.latent != 16 {
         command += &format!(" --latent {}", options.config.latent);
     }
+    if options.config.features != covplan::gnn::FeatureSet::Paper {
+        command += &format!(" --features {}", options.config.features.name());
+    }
     if let Some(init) = &options.init {
         command += &format!(" --init {}", init.display());
     }
@@ -136,6 +139,7 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
         "architecture": arch,
         "k": options.config.k,
         "latent": options.config.latent,
+        "features": options.config.features.name(),
         "parameters": options.config.parameter_count(),
         "training": {
             "command": command,

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use covplan::gnn::{Architecture, GnnConfig};
+use covplan::gnn::{Architecture, FeatureSet, GnnConfig};
 use covplan::routing::RecedingHorizonExpert;
 use covplan::train::{Demonstration, EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -61,6 +61,10 @@ pub(crate) struct TrainCmd {
     /// Start from this model directory's weights (same architecture, K and latent) instead of fresh ones.
     #[arg(long)]
     pub(super) init: Option<PathBuf>,
+    /// Node features: paper (the paper's four flags) or distances (also each waypoint's hop distance to
+    /// the nearest interest waypoint, frontier waypoint and robot).
+    #[arg(long, default_value = "paper", value_parser = parse_features)]
+    pub(super) features: FeatureSet,
     /// Latent width (the kernel runs 4, 8, 16, 32 and 64).
     #[arg(long, default_value_t = 16)]
     pub(super) latent: usize,
@@ -70,6 +74,13 @@ pub(crate) struct TrainCmd {
     /// Output directory: `checkpoint/` (resumed when present) and `best/` (the model to ship).
     #[arg(long)]
     pub(super) out: PathBuf,
+}
+
+fn parse_features(text: &str) -> Result<FeatureSet, String> {
+    FeatureSet::parse(text).ok_or_else(|| {
+        let known: Vec<&str> = FeatureSet::ALL.iter().map(|f| f.name()).collect();
+        format!("`{text}`: expected one of {}", known.join(", "))
+    })
 }
 
 /// Every demonstration of the dataset files `paths`, in order.
@@ -102,7 +113,10 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         dagger_lookahead: cmd.dagger_lookahead,
         init: cmd.init.clone(),
         dagger_cap: cmd.dagger_cap,
-        ..TrainOptions::paper(GnnConfig { latent: cmd.latent, ..GnnConfig::paper(architecture, cmd.k) })
+        ..TrainOptions::paper(
+            GnnConfig { latent: cmd.latent, ..GnnConfig::paper(architecture, cmd.k) }
+                .with_features(cmd.features),
+        )
     };
     eprintln!("training {architecture:?} K={} on {} episodes -> {}", cmd.k, demos.len(), cmd.out.display());
     let bar = ProgressBar::new(0);

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::features::{EDGE_FEATURES, NODE_FEATURES};
+use super::features::{EDGE_FEATURES, FeatureSet, NODE_FEATURES};
 
 /// The two architectures of the paper (reference 5.1 and 5.2), spelt `linear` and `non-linear`
 /// everywhere (flags, `config.json`, manifests, the service's enum).
@@ -50,7 +50,10 @@ pub struct GnnConfig {
     /// Layers per MLP (3 in the paper).
     #[serde(default = "default_mlp_layers")]
     pub mlp_layers: usize,
-    /// Node feature width; must be 4.
+    /// What the nodes carry; the paper's set when absent (every model before the `distances` set).
+    #[serde(default, skip_serializing_if = "is_paper")]
+    pub features: FeatureSet,
+    /// Node feature width; must be the feature set's (4 for the paper's, 7 for `distances`).
     #[serde(default = "default_node_features")]
     pub node_features: usize,
     /// Edge feature width; must be 1.
@@ -70,6 +73,9 @@ fn default_node_features() -> usize {
 fn default_edge_features() -> usize {
     EDGE_FEATURES
 }
+fn is_paper(features: &FeatureSet) -> bool {
+    *features == FeatureSet::Paper
+}
 
 impl GnnConfig {
     /// The paper's setting for `architecture` with receptive field `k`.
@@ -79,17 +85,26 @@ impl GnnConfig {
             k,
             latent: default_latent(),
             mlp_layers: default_mlp_layers(),
+            features: FeatureSet::Paper,
             node_features: NODE_FEATURES,
             edge_features: EDGE_FEATURES,
         }
     }
 
+    /// The same model shape with node features `features`.
+    pub fn with_features(self, features: FeatureSet) -> Self {
+        Self { features, node_features: features.node_width(), ..self }
+    }
+
     /// Checks the values a model can be built from.
     pub fn validate(&self) -> Result<(), String> {
-        if self.node_features != NODE_FEATURES || self.edge_features != EDGE_FEATURES {
+        let width = self.features.node_width();
+        if self.node_features != width || self.edge_features != EDGE_FEATURES {
             return Err(format!(
-                "node_features/edge_features must be {NODE_FEATURES}/{EDGE_FEATURES}, got {}/{}",
-                self.node_features, self.edge_features
+                "node_features/edge_features must be {width}/{EDGE_FEATURES} for the `{}` features, got {}/{}",
+                self.features.name(),
+                self.node_features,
+                self.edge_features
             ));
         }
         if !(1..=256).contains(&self.latent) {
@@ -157,5 +172,13 @@ mod tests {
         assert_eq!(lin.parameter_count(), enc + 816 + 16 * 20 + 1);
         assert!(GnnConfig { k: 0, ..nl.clone() }.validate().is_err());
         assert!(nl.validate().is_ok());
+        let wide = nl.clone().with_features(FeatureSet::Distances);
+        assert!(wide.validate().is_ok());
+        assert_eq!(wide.parameter_count(), nl.parameter_count() + 3 * 16);
+        assert!(GnnConfig { node_features: 4, ..wide }.validate().is_err());
+        // A paper config reads and writes as before the feature sets (its file hashes stay valid).
+        let text = serde_json::to_string(&nl).unwrap();
+        assert!(!text.contains("\"features\""));
+        assert_eq!(serde_json::from_str::<GnnConfig>(&text).unwrap(), nl);
     }
 }

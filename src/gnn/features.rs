@@ -1,15 +1,74 @@
 //! The observation graph: a snapshot as GNN input (nodes, edges, features, candidate edges per robot).
 //!
 //! Nodes are the robots (`0..R`) then the waypoints (`R..R+N`, in snapshot order). Node features are
-//! `[robot, waypoint, interest, frontier]` for both tasks. Edges are the motion edges in both directions,
+//! `[robot, waypoint, interest, frontier]` for both tasks (the paper's set); the `distances` set adds three
+//! hop distances per waypoint (see [`FeatureSet`]). Edges are the motion edges in both directions,
 //! then for each robot and each of its candidates (its own waypoint first, then its neighbours) an edge
 //! candidate -> robot and one robot -> candidate. The edge feature is the length divided by the median
 //! motion-edge length, so maps of other scales look alike. Candidate counts vary; nothing is padded.
 
+use serde::{Deserialize, Serialize};
+
 use crate::core::snapshot::Snapshot;
 
-/// Node feature width.
+/// Node feature width of the paper's set.
 pub const NODE_FEATURES: usize = 4;
+
+/// How far the `distances` features look: a hop distance beyond it reads as "none".
+pub const DISTANCE_CAP: u32 = 24;
+
+/// What a node carries.
+///
+/// `distances` adds, per waypoint, `1 / (1 + d)` for `d` the hop distance to the nearest interest
+/// waypoint, the nearest frontier waypoint and the nearest robot (0 when there is none within
+/// [`DISTANCE_CAP`] hops); robots carry 0 there. Why: the mean over neighbours that a message-passing step
+/// takes cannot keep a minimum over 19 steps, and a minimum distance is what routing to the nearest work,
+/// away from the other robots, needs; three breadth-first searches give it exactly, for a few per cent of
+/// a decision's time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum FeatureSet {
+    /// The paper's four flags.
+    #[default]
+    #[serde(rename = "paper")]
+    Paper,
+    /// The flags and three hop distances.
+    #[serde(rename = "distances")]
+    Distances,
+}
+
+impl FeatureSet {
+    /// Both sets.
+    pub const ALL: [FeatureSet; 2] = [FeatureSet::Paper, FeatureSet::Distances];
+
+    /// Node feature width.
+    pub fn node_width(self) -> usize {
+        match self {
+            Self::Paper => NODE_FEATURES,
+            Self::Distances => NODE_FEATURES + 3,
+        }
+    }
+
+    /// Its one spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Distances => "distances",
+        }
+    }
+
+    /// The set of that spelling.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.name() == name)
+    }
+
+    /// Hops beyond a node that its features depend on.
+    fn reach(self) -> u32 {
+        match self {
+            Self::Paper => 0,
+            Self::Distances => DISTANCE_CAP,
+        }
+    }
+}
 
 /// Edge feature width.
 pub const EDGE_FEATURES: usize = 1;
@@ -21,7 +80,9 @@ pub struct ObsGraph {
     pub n_robots: usize,
     /// Number of nodes (robots plus waypoints).
     pub n_nodes: usize,
-    /// Row-major `[n_nodes, NODE_FEATURES]`.
+    /// Node feature width (its [`FeatureSet`]'s).
+    pub node_width: usize,
+    /// Row-major `[n_nodes, node_width]`.
     pub node_features: Vec<f32>,
     /// Sender node of each edge.
     pub senders: Vec<u32>,
@@ -38,20 +99,30 @@ pub struct ObsGraph {
 }
 
 impl ObsGraph {
-    /// Builds the observation graph of `snapshot`.
+    /// Builds the observation graph of `snapshot` with the paper's features.
     pub fn from_snapshot(snapshot: &Snapshot) -> Self {
-        let r = snapshot.num_robots() as u32;
-        Self::over(snapshot, 0..snapshot.len() as u32, |v| Some(v + r))
+        Self::with_features(snapshot, FeatureSet::Paper)
     }
 
-    /// The part of [`ObsGraph::from_snapshot`] a `k`-layer model reads: the robots and the waypoints
+    /// Builds the observation graph of `snapshot` with `features`.
+    pub fn with_features(snapshot: &Snapshot, features: FeatureSet) -> Self {
+        let r = snapshot.num_robots() as u32;
+        let extra = distance_features(snapshot, features, None);
+        Self::over(snapshot, 0..snapshot.len() as u32, |v| Some(v + r), features, &extra)
+    }
+
+    /// The part of [`ObsGraph::with_features`] a `k`-layer model reads: the robots and the waypoints
     /// within `k + 1` hops of one (the model's cone is `k`; one more keeps every in-edge of the cone's
     /// nodes), with the edges among them, in the same order as the whole graph has them, so that a
     /// `k`-layer model's logits are the same to the bit (candidate waypoints keep the snapshot's dense
-    /// indices). A decision on a 175 000-waypoint map then reads a few thousand waypoints.
-    pub fn near_robots(snapshot: &Snapshot, k: usize) -> Self {
+    /// indices). A decision on a 175 000-waypoint map then reads a few thousand waypoints. The distance
+    /// features are searched within [`DISTANCE_CAP`] hops more, which holds every path they can take, so
+    /// they too are the whole graph's.
+    pub fn near_robots(snapshot: &Snapshot, k: usize, features: FeatureSet) -> Self {
         let graph = snapshot.graph();
         let (r, n) = (snapshot.num_robots(), graph.len());
+        let keep = k as u32 + 1;
+        let depth = keep + features.reach();
         // A robot's candidates are one hop from it: a waypoint `h >= 1` hops from a robot's waypoint is
         // `h` hops from the robot, and the waypoint itself one.
         let mut hops = vec![u32::MAX; n];
@@ -66,7 +137,7 @@ impl ObsGraph {
         while head < queue.len() {
             let u = queue[head];
             head += 1;
-            if hops[u as usize] as usize > k {
+            if hops[u as usize] >= depth {
                 continue;
             }
             for &w in graph.neighbours(u) {
@@ -76,16 +147,25 @@ impl ObsGraph {
                 }
             }
         }
-        if queue.len() == n {
-            return Self::from_snapshot(snapshot);
+        let mut kept: Vec<u32> = queue.iter().copied().filter(|&v| hops[v as usize] <= keep).collect();
+        if kept.len() == n {
+            return Self::with_features(snapshot, features);
         }
+        let within: Vec<bool> = hops.iter().map(|&h| h != u32::MAX).collect();
+        let extra = distance_features(snapshot, features, Some(&within));
         // Kept waypoints in snapshot order, renumbered after the robots.
-        queue.sort_unstable();
+        kept.sort_unstable();
         let mut node = vec![u32::MAX; n];
-        for (i, &v) in queue.iter().enumerate() {
+        for (i, &v) in kept.iter().enumerate() {
             node[v as usize] = (r + i) as u32;
         }
-        Self::over(snapshot, queue.iter().copied(), |v| Some(node[v as usize]).filter(|&i| i != u32::MAX))
+        Self::over(
+            snapshot,
+            kept.iter().copied(),
+            |v| Some(node[v as usize]).filter(|&i| i != u32::MAX),
+            features,
+            &extra,
+        )
     }
 
     /// The observation graph on the waypoints `kept` (ascending dense indices; each robot's candidates
@@ -96,14 +176,21 @@ impl ObsGraph {
         snapshot: &Snapshot,
         kept: impl Iterator<Item = u32> + Clone,
         node: impl Fn(u32) -> Option<u32>,
+        features: FeatureSet,
+        extra: &[[f32; 3]],
     ) -> Self {
         let graph = snapshot.graph();
         let r = snapshot.num_robots();
         let scale = graph.median_edge_length().filter(|&m| m > 0.0).unwrap_or(1.0);
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
-        let mut node_features = Vec::with_capacity((r + kept.clone().count()) * NODE_FEATURES);
+        let width = features.node_width();
+        let distances = features == FeatureSet::Distances;
+        let mut node_features = Vec::with_capacity((r + kept.clone().count()) * width);
         for _ in 0..r {
             node_features.extend_from_slice(&[1.0, 0.0, 0.0, 0.0]);
+            if distances {
+                node_features.extend_from_slice(&[0.0; 3]);
+            }
         }
         for v in kept.clone() {
             node_features.extend_from_slice(&[
@@ -112,6 +199,9 @@ impl ObsGraph {
                 flag(snapshot.is_interest(v)),
                 flag(snapshot.is_frontier(v)),
             ]);
+            if distances {
+                node_features.extend_from_slice(&extra[v as usize]);
+            }
         }
         let n_motion: usize = kept.clone().map(|v| graph.degree(v)).sum();
         let n_candidates: usize = snapshot.robot_waypoints().iter().map(|&w| graph.degree(w) + 1).sum();
@@ -151,7 +241,8 @@ impl ObsGraph {
         }
         Self {
             n_robots: r,
-            n_nodes: node_features.len() / NODE_FEATURES,
+            n_nodes: node_features.len() / width,
+            node_width: width,
             node_features,
             senders,
             receivers,
@@ -175,6 +266,53 @@ impl ObsGraph {
         }
         degree.into_iter().map(|d| if d == 0 { 0.0 } else { 1.0 / d as f32 }).collect()
     }
+}
+
+/// Per waypoint (dense index), the `distances` set's three features (empty for the paper's set), searched
+/// over the waypoints `within` marks (all for `None`).
+fn distance_features(snapshot: &Snapshot, features: FeatureSet, within: Option<&[bool]>) -> Vec<[f32; 3]> {
+    if features != FeatureSet::Distances {
+        return Vec::new();
+    }
+    let n = snapshot.len();
+    let inside = |v: u32| within.is_none_or(|w| w[v as usize]);
+    let mut robot_at = vec![false; n];
+    for &w in snapshot.robot_waypoints() {
+        robot_at[w as usize] = true;
+    }
+    let sources: [Box<dyn Fn(u32) -> bool>; 3] = [
+        Box::new(|v| snapshot.is_interest(v)),
+        Box::new(|v| snapshot.is_frontier(v)),
+        Box::new(|v| robot_at[v as usize]),
+    ];
+    let mut out = vec![[0.0f32; 3]; n];
+    let mut hops = vec![u32::MAX; n];
+    let mut queue: Vec<u32> = Vec::new();
+    for (f, is_source) in sources.iter().enumerate() {
+        hops.fill(u32::MAX);
+        queue.clear();
+        queue.extend((0..n as u32).filter(|&v| inside(v) && is_source(v)));
+        for &v in &queue {
+            hops[v as usize] = 0;
+        }
+        let mut head = 0;
+        while head < queue.len() {
+            let u = queue[head];
+            head += 1;
+            let d = hops[u as usize];
+            out[u as usize][f] = 1.0 / (1.0 + d as f32);
+            if d >= DISTANCE_CAP {
+                continue;
+            }
+            for &w in snapshot.graph().neighbours(u) {
+                if hops[w as usize] == u32::MAX && inside(w) {
+                    hops[w as usize] = d + 1;
+                    queue.push(w);
+                }
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]

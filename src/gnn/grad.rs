@@ -14,7 +14,7 @@
 
 use rayon::prelude::*;
 
-use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
+use super::features::{EDGE_FEATURES, ObsGraph};
 use super::kernel::{KERNEL_LATENTS, Kernel, Stack, Workspace, axpy, by_latent, transpose};
 use super::{GnnConfig, GnnError};
 
@@ -409,7 +409,7 @@ impl<'a> Net<'a> {
                 &ws.fwd.nodes[0],
                 &d_h,
                 &g.node_features,
-                NODE_FEATURES,
+                g.node_width,
                 &ws.fwd.cone.node_of,
             ),
         ] {
@@ -471,8 +471,16 @@ impl<'a> Net<'a> {
 }
 
 /// Checks that `labels` index a candidate of each robot of `g`.
-fn check_labels(g: &ObsGraph, labels: &[u32], index: usize) -> Result<(), GnnError> {
+fn check_labels(g: &ObsGraph, labels: &[u32], index: usize, cfg: &GnnConfig) -> Result<(), GnnError> {
     let bad = |reason: String| GnnError::Config { file: format!("batch graph {index}"), reason };
+    if g.node_width != cfg.node_features {
+        return Err(bad(format!(
+            "node features of width {}, the model reads {} (`{}` features)",
+            g.node_width,
+            cfg.node_features,
+            cfg.features.name()
+        )));
+    }
     if labels.len() != g.n_robots {
         return Err(bad(format!("{} labels for {} robots", labels.len(), g.n_robots)));
     }
@@ -511,7 +519,7 @@ pub fn weighted_loss_and_grads(
         });
     }
     for (i, (g, labels)) in graphs.iter().enumerate() {
-        check_labels(g, labels, i)?;
+        check_labels(g, labels, i, cfg)?;
     }
     let robots: usize = graphs.iter().map(|(g, _)| g.n_robots).sum();
     let scale = 1.0 / robots.max(1) as f32;
@@ -535,7 +543,7 @@ pub fn weighted_loss_and_grads(
 /// Mean per-robot cross-entropy of `graphs` under `kernel` (forward only, graphs in parallel).
 pub fn batch_loss(kernel: &Kernel, graphs: &[(&ObsGraph, &[u32])]) -> Result<f32, GnnError> {
     for (i, (g, labels)) in graphs.iter().enumerate() {
-        check_labels(g, labels, i)?;
+        check_labels(g, labels, i, kernel.config())?;
     }
     let robots: usize = graphs.iter().map(|(g, _)| g.n_robots).sum();
     let sums: Vec<f64> = graphs

@@ -15,7 +15,7 @@ use candle_core::Tensor;
 use rayon::prelude::*;
 
 use super::config::{Architecture, GnnConfig};
-use super::features::{EDGE_FEATURES, NODE_FEATURES, ObsGraph};
+use super::features::{EDGE_FEATURES, ObsGraph};
 use super::{FlatParams, GnnError};
 
 /// Latent widths the kernel is compiled for.
@@ -491,6 +491,9 @@ impl Kernel {
             rayon::scope(|_| self.forward::<L, KEEP>(g, ws));
             return;
         }
+        // Graphs come from `ObsGraph::near_robots` or `with_features` with this config's feature set.
+        assert_eq!(g.node_width, self.cfg.node_features, "observation graph of another feature set");
+        let width = g.node_width;
         let k = self.cfg.k;
         ws.cone.build(g, k);
         let slots = if KEEP { k + 1 } else { 1 };
@@ -516,7 +519,7 @@ impl Kernel {
             let node_of = &ws.cone.node_of;
             par_rows(h, s, threads, |p, out| {
                 let n = node_of[p] as usize;
-                let x = &g.node_features[n * NODE_FEATURES..(n + 1) * NODE_FEATURES];
+                let x = &g.node_features[n * width..(n + 1) * width];
                 let state = row::encode(&self.encoder_node, x, record::<L, KEEP>(out));
                 set_state(out, &state);
             });

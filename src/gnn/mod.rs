@@ -18,7 +18,7 @@ use candle_nn::VarBuilder;
 use rand::Rng;
 
 pub use config::{Architecture, GnnConfig};
-pub use features::ObsGraph;
+pub use features::{FeatureSet, ObsGraph};
 pub use kernel::{Kernel, Workspace};
 pub use model::{GnnPolicy, GraphTensors};
 
@@ -463,7 +463,7 @@ pub fn decide_for(
     workspace: &mut Workspace,
 ) -> Decision {
     // Only what the model's receptive field reaches: the same logits, without the rest of a large map.
-    let graph = ObsGraph::near_robots(snapshot, kernel.config().k);
+    let graph = ObsGraph::near_robots(snapshot, kernel.config().k, kernel.config().features);
     let scores = kernel.logits(&graph, workspace).to_vec();
     let probabilities = candidate_probabilities(&graph, &scores);
     let mut targets = decode_for(&graph, &scores, &probabilities, Some(deciding));

@@ -71,7 +71,11 @@ impl GraphTensors {
         let (mut nodes, mut edges, mut senders, mut receivers, mut inv, mut candidates) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut node_base, mut edge_base) = (0u32, 0u32);
+        let width = graphs.first().map_or(super::features::NODE_FEATURES, |g| g.node_width);
         for g in graphs {
+            if g.node_width != width {
+                candle_core::bail!("a batch mixes node feature widths {width} and {}", g.node_width);
+            }
             nodes.extend_from_slice(&g.node_features);
             edges.extend_from_slice(&g.edge_features);
             senders.extend(g.senders.iter().map(|&s| s + node_base));
@@ -83,7 +87,7 @@ impl GraphTensors {
         }
         let (v, e) = (node_base as usize, edge_base as usize);
         Ok(Self {
-            nodes: Tensor::from_vec(nodes, (v, super::features::NODE_FEATURES), dev)?,
+            nodes: Tensor::from_vec(nodes, (v, width), dev)?,
             edges: Tensor::from_vec(edges, (e, super::features::EDGE_FEATURES), dev)?,
             senders: Tensor::from_vec(senders, e, dev)?,
             receivers: Tensor::from_vec(receivers, e, dev)?,

@@ -245,7 +245,10 @@ fn split<'a>(demos: &'a [Demonstration], options: &TrainOptions) -> Result<Split
     let samples = |idx: &[usize]| -> Result<Vec<Sample>> {
         let mut out = Vec::new();
         for &i in idx {
-            out.extend(samples_of(&demos[i]).map_err(|e| TrainError::Invalid(format!("episode {i}: {e}")))?);
+            out.extend(
+                samples_of(&demos[i], options.config.features)
+                    .map_err(|e| TrainError::Invalid(format!("episode {i}: {e}")))?,
+            );
         }
         Ok(out)
     };
@@ -339,7 +342,8 @@ fn resumed_dagger_samples(
             let path = dagger_path(out, round);
             for demo in parse_demonstrations(&read_text(&path)?, &path.display().to_string())? {
                 samples.extend(
-                    samples_of(&demo).map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?,
+                    samples_of(&demo, options.config.features)
+                        .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?,
                 );
             }
             newest = samples.len() - before;
@@ -365,8 +369,10 @@ fn dagger_step(
     let mean = rollouts.iter().map(|d| f64::from(d.reward)).sum::<f64>() / rollouts.len().max(1) as f64;
     let mut samples = Vec::new();
     for demo in &rollouts {
-        samples
-            .extend(samples_of(demo).map_err(|e| TrainError::Invalid(format!("DAgger round {round}: {e}")))?);
+        samples.extend(
+            samples_of(demo, options.config.features)
+                .map_err(|e| TrainError::Invalid(format!("DAgger round {round}: {e}")))?,
+        );
     }
     Ok((samples, rollouts.len(), mean))
 }

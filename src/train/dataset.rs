@@ -10,7 +10,7 @@ use crate::core::error::CoreError;
 use crate::core::scenario::{Scenario, parse_scenarios, scenario_to_json_line};
 use crate::core::sim::{DEFAULT_SENSING_RADIUS, Simulator, Task};
 use crate::core::snapshot::Snapshot;
-use crate::gnn::ObsGraph;
+use crate::gnn::{FeatureSet, ObsGraph};
 
 /// One recorded episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -170,13 +170,13 @@ pub struct Sample {
     pub labels: Vec<u32>,
 }
 
-/// Replays a demonstration into samples (one per step).
-pub fn samples_of(demo: &Demonstration) -> Result<Vec<Sample>, String> {
+/// Replays a demonstration into samples (one per step), observed with `features`.
+pub fn samples_of(demo: &Demonstration, features: FeatureSet) -> Result<Vec<Sample>, String> {
     let mut sim = Simulator::new(&demo.scenario, demo.task).map_err(|e| e.to_string())?;
     let mut out = Vec::with_capacity(demo.targets.len());
     for (step, request) in demo.targets.iter().enumerate() {
         let snapshot: Snapshot = sim.snapshot();
-        let graph = ObsGraph::from_snapshot(&snapshot);
+        let graph = ObsGraph::with_features(&snapshot, features);
         let mut labels = Vec::with_capacity(request.len());
         for (r, &target) in request.iter().enumerate() {
             let (lo, hi) = (graph.candidate_offsets[r] as usize, graph.candidate_offsets[r + 1] as usize);

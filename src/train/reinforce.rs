@@ -202,7 +202,7 @@ fn rollout(kernel: &Kernel, scenario: &Scenario, task: Task, temperature: f32, s
     let mut out = Rollout { steps: Vec::new(), rewards: Vec::new() };
     while !sim.done() {
         let snapshot = sim.snapshot();
-        let graph = ObsGraph::from_snapshot(&snapshot);
+        let graph = ObsGraph::with_features(&snapshot, kernel.config().features);
         let perturbed: Vec<f32> = kernel
             .logits(&graph, &mut ws)
             .iter()
