@@ -284,7 +284,9 @@ async fn health_readiness_reflection_and_models() {
     let mut client = PlannerClient::new(channel);
     let models = client.list_models(pb::ListModelsRequest {}).await.unwrap().into_inner().models;
     assert_eq!(models.iter().filter(|m| m.is_default).count(), 1);
-    for name in ["coverage-nl19-v2", "coverage-nl19", "exploration-nl19", "coverage-linear19"] {
+    for name in
+        ["coverage-nl19-v2", "coverage-nl19", "exploration-nl19-v2", "exploration-nl19", "coverage-linear19"]
+    {
         let m = models.iter().find(|m| m.name == name).unwrap_or_else(|| panic!("{name} missing"));
         assert_eq!(m.k, 19);
         assert!(serde_json::from_str::<serde_json::Value>(&m.manifest_json).is_ok());

@@ -35,8 +35,8 @@ pub(crate) struct EvalCmd {
     /// Expert: ruin-and-recreate iterations per solve (default: scaled to the instance).
     #[arg(long)]
     expert_iterations: Option<u64>,
-    /// GNN: a shipped model's name (`coverage-nl19`, `exploration-nl19`, `coverage-linear19`) or a model
-    /// directory holding `config.json` and `model.safetensors`. Default: the task's shipped model.
+    /// GNN: a shipped model's name (`coverage-nl19-v2`, `exploration-nl19-v2`, ..., see `models/README.md`)
+    /// or a model directory holding `config.json` and `model.safetensors`. Default: the task's shipped model.
     #[arg(long)]
     model: Option<String>,
     /// Expert: time limit per solve in milliseconds (the best plan found by then is used).
