@@ -135,6 +135,11 @@ fn dagger_rounds_label_the_policys_states_and_resume() {
     assert_eq!(again[1].train_loss, history[1].train_loss);
 }
 
+/// Options of a short run on `demos(8)`: 2 epochs of batches of 4, a quarter held out.
+fn two_small_epochs(cfg: GnnConfig) -> TrainOptions {
+    TrainOptions { epochs: 2, batch: 4, lr: 1e-2, val_fraction: 0.25, ..TrainOptions::paper(cfg) }
+}
+
 /// A model with the distance features trains, saves its feature set in `config.json` and drives episodes
 /// (the controller observes with the model's feature set); a paper-feature model cannot warm-start it.
 #[test]
@@ -142,22 +147,13 @@ fn a_distance_feature_model_trains_and_drives() {
     let data = demos(8);
     let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) }
         .with_features(FeatureSet::Distances);
-    let options = TrainOptions {
-        epochs: 2,
-        batch: 4,
-        lr: 1e-2,
-        val_fraction: 0.25,
-        ..TrainOptions::paper(cfg.clone())
-    };
+    let options = two_small_epochs(cfg.clone());
     let dir = tempfile::tempdir().unwrap();
     let history = train(&data, &options, dir.path(), &mut ()).unwrap();
     assert!(history[1].train_loss < history[0].train_loss, "{history:?}");
     assert!(history.iter().all(|r| r.val_reward > 0.0), "{history:?}");
     let text = std::fs::read_to_string(dir.path().join("best/config.json")).unwrap();
-    assert!(
-        text.contains("\"features\": \"distances\"") || text.contains("\"features\":\"distances\""),
-        "{text}"
-    );
+    assert_eq!(serde_json::from_str::<serde_json::Value>(&text).unwrap()["features"], "distances", "{text}");
     assert_eq!(load_model_dir(&dir.path().join("best")).unwrap().config(), &cfg);
 
     let paper = TrainOptions { config: cfg.clone().with_features(FeatureSet::Paper), ..options.clone() };
@@ -172,13 +168,7 @@ fn a_distance_feature_model_trains_and_drives() {
 fn a_run_can_start_from_a_model_directory_of_its_config_only() {
     let data = demos(8);
     let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
-    let options = TrainOptions {
-        epochs: 2,
-        batch: 4,
-        lr: 1e-2,
-        val_fraction: 0.25,
-        ..TrainOptions::paper(cfg.clone())
-    };
+    let options = two_small_epochs(cfg.clone());
     let first = tempfile::tempdir().unwrap();
     let history = train(&data, &options, first.path(), &mut ()).unwrap();
     let start = first.path().join("best");
