@@ -49,6 +49,9 @@ pub(crate) struct FitCmd {
     /// Receptive field of the model (message-passing steps).
     #[arg(long, default_value_t = 19)]
     k: usize,
+    /// Node features of the model: paper or distances (see `covplan train --features`).
+    #[arg(long, default_value = "paper", value_parser = super::train::parse_features)]
+    features: covplan::gnn::FeatureSet,
     /// Behaviour-cloning epochs before DAgger.
     #[arg(long, default_value_t = 8)]
     epochs: usize,
@@ -154,7 +157,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         dagger_lookahead: RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
         init: None,
         dagger_cap: 0,
-        features: covplan::gnn::FeatureSet::Paper,
+        features: cmd.features,
         latent: 16,
         limit: None,
         out: cmd.out.join("run"),

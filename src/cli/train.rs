@@ -76,7 +76,7 @@ pub(crate) struct TrainCmd {
     pub(super) out: PathBuf,
 }
 
-fn parse_features(text: &str) -> Result<FeatureSet, String> {
+pub(super) fn parse_features(text: &str) -> Result<FeatureSet, String> {
     FeatureSet::parse(text).ok_or_else(|| {
         let known: Vec<&str> = FeatureSet::ALL.iter().map(|f| f.name()).collect();
         format!("`{text}`: expected one of {}", known.join(", "))
