@@ -23,8 +23,8 @@ pub const DISTANCE_CAP: u32 = 24;
 /// waypoint, the nearest frontier waypoint and the nearest robot (0 when there is none within
 /// [`DISTANCE_CAP`] hops); robots carry 0 there. Why: the mean over neighbours that a message-passing step
 /// takes cannot keep a minimum over 19 steps, and a minimum distance is what routing to the nearest work,
-/// away from the other robots, needs; three breadth-first searches give it exactly, for a few per cent of
-/// a decision's time.
+/// away from the other robots, needs; three breadth-first searches, linear in the waypoints searched,
+/// give it exactly.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum FeatureSet {
     /// The paper's four flags.
