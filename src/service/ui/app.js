@@ -174,7 +174,11 @@ async function refreshMissions() {
   }
   if (!state.sites) state.sites = (await api("GET", "/v1/sites")).sites || [];
   fillSiteChoices();
-  if (!state.selected && state.missions.length) openMission(state.missions[0].id).catch(problem);
+  // Only while nothing was ever asked to open: a refresh that lands while a clicked mission is still
+  // loading would otherwise overtake the click and open the first mission instead.
+  if (!state.selected && state.opening === 0 && state.missions.length) {
+    openMission(state.missions[0].id).catch(problem);
+  }
 }
 
 function fillSiteChoices() {
