@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use covplan::train::{FinetuneObserver, FinetuneOptions, IterationReport, Method, finetune, samples_of};
+use covplan::train::{FinetuneObserver, FinetuneOptions, IterationReport, Method, finetune};
 
 use super::map_source::load_scenarios;
 
@@ -69,15 +69,7 @@ fn parse_method(text: &str) -> Result<Method, String> {
 pub(crate) fn run(cmd: FinetuneCmd) -> anyhow::Result<()> {
     let train = load_scenarios(&cmd.scenarios)?;
     let val = load_scenarios(&cmd.val)?;
-    // The anchor is observed as the init model observes.
-    let features = covplan::gnn::load_checked_tensors(&cmd.init)?.0.features;
-    let mut anchor = Vec::new();
-    for demo in super::train::read_demonstrations(&cmd.anchor)? {
-        anchor.extend(
-            samples_of(&demo, features)
-                .map_err(|e| anyhow::anyhow!("--anchor episode {}: {e}", demo.scenario.name()))?,
-        );
-    }
+    let anchor = super::train::read_demonstrations(&cmd.anchor)?;
     let options = FinetuneOptions {
         iterations: cmd.iterations,
         scenarios_per_iteration: cmd.scenarios_per_iteration,

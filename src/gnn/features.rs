@@ -151,8 +151,7 @@ impl ObsGraph {
         if kept.len() == n {
             return Self::with_features(snapshot, features);
         }
-        let within: Vec<bool> = hops.iter().map(|&h| h != u32::MAX).collect();
-        let extra = distance_features(snapshot, features, Some(&within));
+        let extra = distance_features(snapshot, features, Some(&hops));
         // Kept waypoints in snapshot order, renumbered after the robots.
         kept.sort_unstable();
         let mut node = vec![u32::MAX; n];
@@ -268,51 +267,74 @@ impl ObsGraph {
     }
 }
 
-/// Per waypoint (dense index), the `distances` set's three features (empty for the paper's set), searched
-/// over the waypoints `within` marks (all for `None`).
-fn distance_features(snapshot: &Snapshot, features: FeatureSet, within: Option<&[bool]>) -> Vec<[f32; 3]> {
+/// Per waypoint (dense index), the `distances` set's three features (empty for the paper's set). With
+/// `from_robots` (each waypoint's hops from the nearest robot, `u32::MAX` beyond a search's depth, as
+/// [`ObsGraph::near_robots`] has them) the searches stay within what it reached and its hops are the
+/// robot distances; without, they cover the whole graph.
+fn distance_features(
+    snapshot: &Snapshot,
+    features: FeatureSet,
+    from_robots: Option<&[u32]>,
+) -> Vec<[f32; 3]> {
     if features != FeatureSet::Distances {
         return Vec::new();
     }
-    let n = snapshot.len();
-    let inside = |v: u32| within.is_none_or(|w| w[v as usize]);
-    let mut robot_at = vec![false; n];
-    for &w in snapshot.robot_waypoints() {
-        robot_at[w as usize] = true;
-    }
-    let sources: [Box<dyn Fn(u32) -> bool>; 3] = [
-        Box::new(|v| snapshot.is_interest(v)),
-        Box::new(|v| snapshot.is_frontier(v)),
-        Box::new(|v| robot_at[v as usize]),
-    ];
-    let mut out = vec![[0.0f32; 3]; n];
-    let mut hops = vec![u32::MAX; n];
-    let mut queue: Vec<u32> = Vec::new();
-    for (f, is_source) in sources.iter().enumerate() {
-        hops.fill(u32::MAX);
-        queue.clear();
-        queue.extend((0..n as u32).filter(|&v| inside(v) && is_source(v)));
-        for &v in &queue {
-            hops[v as usize] = 0;
+    let n = snapshot.len() as u32;
+    let inside = |v: u32| from_robots.is_none_or(|h| h[v as usize] != u32::MAX);
+    let mut out = vec![[0.0f32; 3]; n as usize];
+    let mut hops = vec![u32::MAX; n as usize];
+    let interest: Vec<u32> = (0..n).filter(|&v| inside(v) && snapshot.is_interest(v)).collect();
+    capped_search(snapshot, &inside, interest, &mut hops, |v, d| out[v][0] = closeness(d));
+    let frontier: Vec<u32> = (0..n).filter(|&v| inside(v) && snapshot.is_frontier(v)).collect();
+    capped_search(snapshot, &inside, frontier, &mut hops, |v, d| out[v][1] = closeness(d));
+    match from_robots {
+        Some(from_robots) => {
+            for (row, &d) in out.iter_mut().zip(from_robots) {
+                row[2] = closeness(d);
+            }
         }
-        let mut head = 0;
-        while head < queue.len() {
-            let u = queue[head];
-            head += 1;
-            let d = hops[u as usize];
-            out[u as usize][f] = 1.0 / (1.0 + d as f32);
-            if d >= DISTANCE_CAP {
-                continue;
-            }
-            for &w in snapshot.graph().neighbours(u) {
-                if hops[w as usize] == u32::MAX && inside(w) {
-                    hops[w as usize] = d + 1;
-                    queue.push(w);
-                }
-            }
+        None => {
+            let robots = snapshot.robot_waypoints().to_vec();
+            capped_search(snapshot, &inside, robots, &mut hops, |v, d| out[v][2] = closeness(d));
         }
     }
     out
+}
+
+/// `1 / (1 + d)` within [`DISTANCE_CAP`] hops, 0 beyond.
+fn closeness(d: u32) -> f32 {
+    if d <= DISTANCE_CAP { 1.0 / (1.0 + d as f32) } else { 0.0 }
+}
+
+/// Breadth-first search from `sources` over the waypoints `inside` admits, to [`DISTANCE_CAP`] hops:
+/// `found(v, d)` for every waypoint reached, `d` its hops from the nearest source. `hops` is scratch.
+fn capped_search(
+    snapshot: &Snapshot,
+    inside: &impl Fn(u32) -> bool,
+    mut queue: Vec<u32>,
+    hops: &mut [u32],
+    mut found: impl FnMut(usize, u32),
+) {
+    hops.fill(u32::MAX);
+    for &v in &queue {
+        hops[v as usize] = 0;
+    }
+    let mut head = 0;
+    while head < queue.len() {
+        let u = queue[head];
+        head += 1;
+        let d = hops[u as usize];
+        found(u as usize, d);
+        if d >= DISTANCE_CAP {
+            continue;
+        }
+        for &w in snapshot.graph().neighbours(u) {
+            if hops[w as usize] == u32::MAX && inside(w) {
+                hops[w as usize] = d + 1;
+                queue.push(w);
+            }
+        }
+    }
 }
 
 #[cfg(test)]

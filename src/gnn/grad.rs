@@ -470,7 +470,7 @@ impl<'a> Net<'a> {
     }
 }
 
-/// Checks that `labels` index a candidate of each robot of `g`.
+/// Checks that `g` has the node features `cfg` reads and that `labels` index a candidate of each robot.
 fn check_labels(g: &ObsGraph, labels: &[u32], index: usize, cfg: &GnnConfig) -> Result<(), GnnError> {
     let bad = |reason: String| GnnError::Config { file: format!("batch graph {index}"), reason };
     if g.node_width != cfg.node_features {

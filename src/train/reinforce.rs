@@ -21,7 +21,7 @@ use super::bc::{
     Checkpoint, Result, TrainError, adam, current_tensors, io_error, read_text, varmap_of,
     weighted_training_step,
 };
-use super::dataset::Sample;
+use super::dataset::{Demonstration, Sample, samples_of};
 use crate::core::rng::{derive_seed, seeded};
 use crate::core::{Scenario, Simulator, Task};
 use crate::eval::{evaluate, run_episode};
@@ -269,10 +269,11 @@ fn validate(config: &GnnConfig, varmap: &VarMap, val: &[Scenario], task: Task, s
 
 /// Fine-tunes the model `options.init` on `train` (rollouts) in `task`, selecting by the mean reward on
 /// `val`, writing under `out`: `checkpoint/` (resumed when present) and `best/` (a model directory; the
-/// init model when no iteration beat it). Returns the iteration history.
+/// init model when no iteration beat it). `anchor`'s demonstrations are observed as the init model
+/// observes (its feature set). Returns the iteration history.
 pub fn finetune(
     train: &[Scenario],
-    anchor: &[Sample],
+    anchor: &[Demonstration],
     val: &[Scenario],
     task: Task,
     options: &FinetuneOptions,
@@ -284,6 +285,13 @@ pub fn finetune(
         return Err(TrainError::Invalid("fine-tuning needs training and validation scenarios".into()));
     }
     let (config, init_tensors) = load_checked_tensors(&options.init)?;
+    let mut anchor_samples: Vec<Sample> = Vec::new();
+    for demo in anchor {
+        anchor_samples.extend(
+            samples_of(demo, config.features)
+                .map_err(|e| TrainError::Invalid(format!("anchor episode {}: {e}", demo.scenario.name())))?,
+        );
+    }
     let checkpoint = checkpoint(out);
     let varmap = varmap_of(&init_tensors)?;
     let mut state = if checkpoint.state_path.exists() {
@@ -366,9 +374,9 @@ pub fn finetune(
         for chunk in samples.chunks(options.batch) {
             let mut graphs: Vec<(&ObsGraph, &[u32])> = chunk.iter().map(|(g, l, _)| (*g, *l)).collect();
             let mut weights: Vec<f32> = chunk.iter().map(|s| s.2).collect();
-            if options.anchor_weight > 0.0 && !anchor.is_empty() {
+            if options.anchor_weight > 0.0 && !anchor_samples.is_empty() {
                 for _ in 0..chunk.len() {
-                    let a = &anchor[rng.random_range(0..anchor.len())];
+                    let a = &anchor_samples[rng.random_range(0..anchor_samples.len())];
                     graphs.push((&a.graph, a.labels.as_slice()));
                     weights.push(options.anchor_weight);
                 }
