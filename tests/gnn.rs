@@ -173,9 +173,25 @@ fn gnn_controller_runs_checked_episodes_deterministically() {
     }
 }
 
+/// A `w` x `h` grid, jittered, with edges missing in a pattern set by `seed`.
+fn jittered_grid(w: u32, h: u32, seed: u32) -> covplan::core::graph::WaypointGraph {
+    let positions = (0..w * h)
+        .map(|i| [f64::from(i % w) * 5.0 + f64::from(i % 3) * 0.3, f64::from(i / w) * 4.0])
+        .collect();
+    let mut edges = Vec::new();
+    for i in 0..w * h {
+        if i % w + 1 < w && !(i * 7 + seed).is_multiple_of(5) {
+            edges.push((i, i + 1));
+        }
+        if i + w < w * h && !(i * 3 + seed).is_multiple_of(7) {
+            edges.push((i, i + w));
+        }
+    }
+    covplan::core::graph::WaypointGraph::new(positions, &edges).unwrap()
+}
+
 #[test]
 fn the_kernel_matches_the_candle_model() {
-    use covplan::core::graph::WaypointGraph;
     use covplan::core::sim::{EpisodeOptions, generate_scenario};
     let mut ws = Workspace::default();
     for (arch, k, latent) in
@@ -184,20 +200,7 @@ fn the_kernel_matches_the_candle_model() {
         let cfg = GnnConfig { latent, ..GnnConfig::paper(arch, k) };
         for seed in 0..4u64 {
             // A jittered grid with missing edges, several robots, random interest and frontier flags.
-            let (w, h) = (9 + seed as u32, 7u32);
-            let positions = (0..w * h)
-                .map(|i| [f64::from(i % w) * 5.0 + f64::from(i % 3) * 0.3, f64::from(i / w) * 4.0])
-                .collect();
-            let mut edges = Vec::new();
-            for i in 0..w * h {
-                if i % w + 1 < w && !(i * 7 + seed as u32).is_multiple_of(5) {
-                    edges.push((i, i + 1));
-                }
-                if i + w < w * h && !(i * 3 + seed as u32).is_multiple_of(7) {
-                    edges.push((i, i + w));
-                }
-            }
-            let graph = WaypointGraph::new(positions, &edges).unwrap();
+            let graph = jittered_grid(9 + seed as u32, 7, seed as u32);
             let options = EpisodeOptions { robots: 3, ..EpisodeOptions::default() };
             let scenario = generate_scenario(&graph, &options, seed, "k".into(), "kernel".into()).unwrap();
             for task in [Task::Coverage, Task::Exploration { sensing_radius: 12.0 }] {
@@ -480,4 +483,39 @@ fn distance_features_are_capped_hop_distances() {
         assert_eq!(&row[4..], &expect(v), "cut graph, waypoint {v}");
     }
     assert_eq!(ObsGraph::from_snapshot(&snapshot).node_width, 4);
+}
+
+/// The rollout teacher improves each decision of its policy against the policy's own play-out, so by the
+/// policy improvement theorem its episodes never collect less than the policy's; with a poor policy (random
+/// weights) they collect more.
+#[test]
+fn the_rollout_teacher_never_collects_less_than_its_policy() {
+    use covplan::core::sim::{EpisodeOptions, generate_scenario};
+    use covplan::gnn::RolloutTeacher;
+    let cfg = tiny(Architecture::NonLinear, 3);
+    let kernel = Kernel::from_tensors(&cfg, &random_tensors(&cfg, 5).unwrap()).unwrap();
+    let options = EpisodeOptions { robots: 3, horizon: 12, ..EpisodeOptions::default() };
+    let (mut policy_total, mut teacher_total) = (0, 0);
+    for seed in 0..4u64 {
+        let graph = jittered_grid(7, 5, seed as u32);
+        let scenario = generate_scenario(&graph, &options, seed, "r".into(), "rollout".into()).unwrap();
+        let mut policy = GnnController::new("policy".into(), kernel.clone());
+        let plain = run_episode(&scenario, Task::Coverage, &mut policy, 0).unwrap();
+        let mut teacher = RolloutTeacher::new(kernel.clone(), 2, 1);
+        let improved = run_episode(&scenario, Task::Coverage, &mut teacher, 0).unwrap();
+        assert_eq!(
+            check_episode(&scenario, Task::Coverage, &improved.trajectory).unwrap().reward,
+            improved.simulated_reward
+        );
+        assert_eq!(improved.held_back, 0, "seed {seed}: the teacher asked for a move the rule holds back");
+        assert!(
+            improved.simulated_reward >= plain.simulated_reward,
+            "seed {seed}: teacher {} < policy {}",
+            improved.simulated_reward,
+            plain.simulated_reward
+        );
+        policy_total += plain.simulated_reward;
+        teacher_total += improved.simulated_reward;
+    }
+    assert!(teacher_total > policy_total, "teacher {teacher_total}, policy {policy_total}");
 }

@@ -225,6 +225,58 @@ fn the_dagger_lookahead_is_the_labelling_experts() {
     assert_eq!((old.dagger_lookahead, old.init), (19, None));
 }
 
+/// The rollout teacher labels DAgger states with the policy's own moves where no alternative's play-out
+/// collects more, and with the better alternative where one does; it plays coverage only.
+#[test]
+fn the_rollout_teacher_labels_dagger_rounds_in_coverage_only() {
+    use covplan::train::DaggerTeacher;
+    let data = demos(6);
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let options = TrainOptions {
+        epochs: 0,
+        batch: 4,
+        val_fraction: 0.34,
+        dagger_rounds: 1,
+        dagger_epochs: 1,
+        dagger_episodes: 4,
+        dagger_teacher: DaggerTeacher::Rollout { alternatives: 2, margin: 1 },
+        ..TrainOptions::paper(cfg.clone())
+    };
+    let dir = tempfile::tempdir().unwrap();
+    train(&data, &options, dir.path(), &mut ()).unwrap();
+    let text = std::fs::read_to_string(dir.path().join("dagger-1.jsonl")).unwrap();
+    let rounds = parse_demonstrations(&text, "dagger").unwrap();
+    assert_eq!(rounds.len(), 4);
+    // Random weights drive poorly, so somewhere an alternative collects more than the policy's move.
+    let (mut same, mut changed) = (0, 0);
+    for demo in &rounds {
+        let executed = demo.executed.as_ref().expect("executed moves");
+        for (label, moved) in demo.targets.iter().zip(executed) {
+            for (l, m) in label.iter().zip(moved) {
+                if l == m { same += 1 } else { changed += 1 }
+            }
+        }
+    }
+    assert!(same > 0 && changed > 0, "{same} labels kept the policy's move, {changed} changed it");
+    // The teacher and its setting are part of the run's state.
+    assert_eq!(read_train_state(dir.path()).unwrap().options.dagger_teacher, options.dagger_teacher);
+    let exploration: Vec<_> = data
+        .iter()
+        .cloned()
+        .map(|d| covplan::train::Demonstration { task: Task::exploration(), ..d })
+        .collect();
+    let err = train(&exploration, &options, tempfile::tempdir().unwrap().path(), &mut ()).unwrap_err();
+    assert!(err.to_string().contains("coverage only"), "{err}");
+    for (alternatives, margin) in [(0, 1), (2, 0)] {
+        let none = TrainOptions {
+            dagger_teacher: DaggerTeacher::Rollout { alternatives, margin },
+            ..options.clone()
+        };
+        let err = train(&data, &none, tempfile::tempdir().unwrap().path(), &mut ()).unwrap_err();
+        assert!(err.to_string().contains("at least 1 alternative and a margin of at least 1"), "{err}");
+    }
+}
+
 #[test]
 fn a_privileged_expert_labels_exploration_from_the_explorers_view() {
     let mut expert =

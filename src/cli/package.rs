@@ -127,6 +127,11 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
         if options.dagger_cap > 0 {
             command += &format!(" --dagger-cap {}", options.dagger_cap);
         }
+        if let covplan::train::DaggerTeacher::Rollout { alternatives, margin } = options.dagger_teacher {
+            command += &format!(
+                " --dagger-teacher rollout --rollout-alternatives {alternatives} --rollout-margin {margin}"
+            );
+        }
     }
     std::fs::create_dir_all(&cmd.out).with_context(|| format!("cannot create {}", cmd.out.display()))?;
     let config = read(&best.join("config.json"))?;

@@ -6,7 +6,9 @@ use anyhow::Context;
 use clap::Args;
 use covplan::gnn::{Architecture, FeatureSet, GnnConfig};
 use covplan::routing::RecedingHorizonExpert;
-use covplan::train::{Demonstration, EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train};
+use covplan::train::{
+    DaggerTeacher, Demonstration, EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Options of `covplan train`.
@@ -58,6 +60,17 @@ pub(crate) struct TrainCmd {
     /// ones, so that late rounds cost no more than early ones.
     #[arg(long, default_value_t = 0)]
     pub(super) dagger_cap: usize,
+    /// Who labels DAgger states: expert (the receding-horizon expert) or rollout (coverage only: the
+    /// current policy, each robot's move replaced by the alternative whose play-out to the episode's
+    /// end collects the most, when one beats the policy's own).
+    #[arg(long, default_value = "expert", value_parser = ["expert", "rollout"])]
+    pub(super) dagger_teacher: String,
+    /// The rollout teacher's alternatives per robot: its best-scoring candidates besides the policy's.
+    #[arg(long, default_value_t = 2)]
+    pub(super) rollout_alternatives: usize,
+    /// The rollout teacher replaces the policy's move only by one that collects at least this much more.
+    #[arg(long, default_value_t = 1)]
+    pub(super) rollout_margin: u32,
     /// Start from this model directory's weights (same architecture, K and latent) instead of fresh ones.
     #[arg(long)]
     pub(super) init: Option<PathBuf>,
@@ -113,6 +126,12 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         dagger_lookahead: cmd.dagger_lookahead,
         init: cmd.init.clone(),
         dagger_cap: cmd.dagger_cap,
+        dagger_teacher: match cmd.dagger_teacher.as_str() {
+            "rollout" => {
+                DaggerTeacher::Rollout { alternatives: cmd.rollout_alternatives, margin: cmd.rollout_margin }
+            }
+            _ => DaggerTeacher::Expert,
+        },
         ..TrainOptions::paper(
             GnnConfig { latent: cmd.latent, ..GnnConfig::paper(architecture, cmd.k) }
                 .with_features(cmd.features),

@@ -9,6 +9,7 @@ pub mod features;
 pub mod grad;
 pub mod kernel;
 pub mod model;
+pub mod rollout;
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -21,6 +22,7 @@ pub use config::{Architecture, GnnConfig};
 pub use features::{FeatureSet, ObsGraph};
 pub use kernel::{Kernel, Workspace};
 pub use model::{GnnPolicy, GraphTensors};
+pub use rollout::RolloutTeacher;
 
 use crate::control::Controller;
 use crate::core::TaskKind;

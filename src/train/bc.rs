@@ -15,13 +15,15 @@ use super::dataset::{
     Demonstration, ExpertView, Sample, demonstration_to_json_line, parse_demonstrations, record_episode,
     samples_of,
 };
+use crate::control::Controller;
+use crate::core::TaskKind;
 use crate::core::rng::{derive_seed, seeded};
 use crate::eval::evaluate;
 use crate::gnn::grad::{self, FlatParams};
 use crate::gnn::model::grouped_log_softmax;
 use crate::gnn::{
-    GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, ObsGraph, load_checked_tensors,
-    random_tensors, save_model_dir,
+    GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, ObsGraph, RolloutTeacher,
+    load_checked_tensors, random_tensors, save_model_dir,
 };
 use crate::routing::{RecedingHorizonExpert, SolverOptions};
 use rayon::prelude::*;
@@ -76,6 +78,25 @@ pub struct TrainOptions {
     /// of a long run cost three times the first.
     #[serde(default)]
     pub dagger_cap: usize,
+    /// Who labels the DAgger states.
+    #[serde(default)]
+    pub dagger_teacher: DaggerTeacher,
+}
+
+/// Who labels the states of a DAgger round.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DaggerTeacher {
+    /// The receding-horizon expert (lookahead `dagger_lookahead`).
+    #[default]
+    Expert,
+    /// The current policy improved by rollouts ([`RolloutTeacher`]); coverage only.
+    Rollout {
+        /// Candidates tried per robot besides the policy's own choice.
+        alternatives: usize,
+        /// How much more an alternative must collect than the policy's move to replace it (at least 1).
+        margin: u32,
+    },
 }
 
 fn default_dagger_epochs() -> usize {
@@ -122,6 +143,7 @@ impl TrainOptions {
             dagger_lookahead: default_dagger_lookahead(),
             init: None,
             dagger_cap: 0,
+            dagger_teacher: DaggerTeacher::Expert,
         }
     }
 
@@ -469,6 +491,20 @@ pub fn train(
     if demos.is_empty() {
         return Err(TrainError::Invalid("no demonstrations to train on".into()));
     }
+    if let DaggerTeacher::Rollout { alternatives, margin } = options.dagger_teacher {
+        if alternatives == 0 || margin == 0 {
+            return Err(TrainError::Invalid(
+                "the rollout teacher needs at least 1 alternative and a margin of at least 1".into(),
+            ));
+        }
+        if let Some(demo) = demos.iter().find(|d| d.task.kind() != TaskKind::Coverage) {
+            return Err(TrainError::Invalid(format!(
+                "the rollout teacher plays coverage only, episode {} is {}",
+                demo.scenario.name(),
+                demo.task.name()
+            )));
+        }
+    }
     std::fs::create_dir_all(out).map_err(|e| io_error(out, e))?;
     let mut split = split(demos, options)?;
     let mut train_samples = std::mem::take(&mut split.train_samples);
@@ -556,18 +592,24 @@ fn dagger_round(
         order.truncate(options.dagger_episodes);
     }
     let view = if options.privileged { ExpertView::Privileged } else { ExpertView::Observed };
+    let teacher_kernel = kernel.clone();
     let policy = GnnController::new(format!("dagger-{round}"), kernel);
     order
         .par_iter()
         .map(|&i| {
             let demo = train_demos[i];
             let seed = derive_seed(options.seed, (round as u64) << 32 | i as u64);
-            let mut expert = RecedingHorizonExpert::new(
-                options.dagger_lookahead,
-                SolverOptions { seed, threads: 1, ..SolverOptions::default() },
-            );
+            let mut expert: Box<dyn Controller> = match options.dagger_teacher {
+                DaggerTeacher::Expert => Box::new(RecedingHorizonExpert::new(
+                    options.dagger_lookahead,
+                    SolverOptions { seed, threads: 1, ..SolverOptions::default() },
+                )),
+                DaggerTeacher::Rollout { alternatives, margin } => {
+                    Box::new(RolloutTeacher::new(teacher_kernel.clone(), alternatives, margin))
+                }
+            };
             let mut driver = policy.clone();
-            record_episode(&demo.scenario, demo.task, &mut expert, view, Some(&mut driver), seed).map_err(
+            record_episode(&demo.scenario, demo.task, expert.as_mut(), view, Some(&mut driver), seed).map_err(
                 |e| {
                     TrainError::Invalid(format!(
                         "DAgger round {round}, episode {}: {e}",

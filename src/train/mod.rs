@@ -5,7 +5,7 @@ pub mod bc;
 pub mod dataset;
 pub mod reinforce;
 
-pub use bc::{EpochReport, TrainObserver, TrainOptions, train};
+pub use bc::{DaggerTeacher, EpochReport, TrainObserver, TrainOptions, train};
 pub use dataset::{
     Demonstration, ExpertView, Sample, demonstration_to_json_line, parse_demonstrations, record_episode,
     samples_of,
