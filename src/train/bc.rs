@@ -94,9 +94,15 @@ pub enum DaggerTeacher {
     Rollout {
         /// Candidates tried per robot besides the policy's own choice.
         alternatives: usize,
-        /// How much more an alternative must collect than the policy's move to replace it (at least 1).
+        /// How much more an alternative must collect than the policy's move to replace it (at least 1;
+        /// 1 in training states written before the option).
+        #[serde(default = "default_margin")]
         margin: u32,
     },
+}
+
+fn default_margin() -> u32 {
+    1
 }
 
 fn default_dagger_epochs() -> usize {
