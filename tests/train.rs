@@ -61,7 +61,7 @@ fn demonstrations_round_trip_and_replay() {
 fn behaviour_cloning_learns_checkpoints_and_resumes() {
     let data = demos(12);
     let dir = tempfile::tempdir().unwrap();
-    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let cfg = tiny_nl2();
     let options = TrainOptions {
         epochs: 4,
         batch: 8,
@@ -103,19 +103,28 @@ fn behaviour_cloning_learns_checkpoints_and_resumes() {
     assert!(err.contains("another model config"), "{err}");
 }
 
-#[test]
-fn dagger_rounds_label_the_policys_states_and_resume() {
-    let data = demos(6);
-    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
-    let options = TrainOptions {
-        epochs: 1,
+/// The non-linear K = 2 model of latent 8 the DAgger tests train.
+fn tiny_nl2() -> GnnConfig {
+    GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) }
+}
+
+/// Options of one DAgger round on 4 of `demos(6)`'s episodes, no behaviour cloning first, a third held out.
+fn one_dagger_round(cfg: GnnConfig) -> TrainOptions {
+    TrainOptions {
+        epochs: 0,
         batch: 4,
         val_fraction: 0.34,
         dagger_rounds: 1,
         dagger_epochs: 1,
-        dagger_episodes: 2,
+        dagger_episodes: 4,
         ..TrainOptions::paper(cfg)
-    };
+    }
+}
+
+#[test]
+fn dagger_rounds_label_the_policys_states_and_resume() {
+    let data = demos(6);
+    let options = TrainOptions { epochs: 1, dagger_episodes: 2, ..one_dagger_round(tiny_nl2()) };
     let dir = tempfile::tempdir().unwrap();
     let history = train(&data, &options, dir.path(), &mut ()).unwrap();
     assert_eq!(history.len(), 2);
@@ -167,7 +176,7 @@ fn a_distance_feature_model_trains_and_drives() {
 #[test]
 fn a_run_can_start_from_a_model_directory_of_its_config_only() {
     let data = demos(8);
-    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let cfg = tiny_nl2();
     let options = two_small_epochs(cfg.clone());
     let first = tempfile::tempdir().unwrap();
     let history = train(&data, &options, first.path(), &mut ()).unwrap();
@@ -196,19 +205,10 @@ fn a_run_can_start_from_a_model_directory_of_its_config_only() {
 fn the_dagger_lookahead_is_the_labelling_experts() {
     // On 8-move episodes a lookahead of one move labels differently from one of the whole episode.
     let data = demos(6);
-    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let cfg = tiny_nl2();
     let labels = |lookahead: u32| {
         // No behaviour cloning first: the round runs before any checkpoint was written.
-        let options = TrainOptions {
-            epochs: 0,
-            batch: 4,
-            val_fraction: 0.34,
-            dagger_rounds: 1,
-            dagger_epochs: 1,
-            dagger_episodes: 4,
-            dagger_lookahead: lookahead,
-            ..TrainOptions::paper(cfg.clone())
-        };
+        let options = TrainOptions { dagger_lookahead: lookahead, ..one_dagger_round(cfg.clone()) };
         let dir = tempfile::tempdir().unwrap();
         train(&data, &options, dir.path(), &mut ()).unwrap();
         let text = std::fs::read_to_string(dir.path().join("dagger-1.jsonl")).unwrap();
@@ -231,16 +231,9 @@ fn the_dagger_lookahead_is_the_labelling_experts() {
 fn the_rollout_teacher_labels_dagger_rounds_in_coverage_only() {
     use covplan::train::DaggerTeacher;
     let data = demos(6);
-    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
     let options = TrainOptions {
-        epochs: 0,
-        batch: 4,
-        val_fraction: 0.34,
-        dagger_rounds: 1,
-        dagger_epochs: 1,
-        dagger_episodes: 4,
         dagger_teacher: DaggerTeacher::Rollout { alternatives: 2, margin: 1 },
-        ..TrainOptions::paper(cfg.clone())
+        ..one_dagger_round(tiny_nl2())
     };
     let dir = tempfile::tempdir().unwrap();
     train(&data, &options, dir.path(), &mut ()).unwrap();
@@ -294,7 +287,7 @@ fn a_privileged_expert_labels_exploration_from_the_explorers_view() {
 #[test]
 fn a_dagger_cap_bounds_the_samples_of_each_dagger_epoch() {
     let data = demos(8);
-    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let cfg = tiny_nl2();
     let options = TrainOptions {
         epochs: 1,
         batch: 4,
@@ -326,7 +319,7 @@ fn fine_tuning_is_seeded_resumable_and_keeps_the_best_model() {
     use covplan::train::reinforce::read_finetune_state;
     use covplan::train::{FinetuneOptions, Method, finetune};
     let data = demos(6);
-    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 2) };
+    let cfg = tiny_nl2();
     let bc = tempfile::tempdir().unwrap();
     train(
         &data,
