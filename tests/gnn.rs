@@ -502,6 +502,12 @@ fn the_rollout_teacher_never_collects_less_than_its_policy() {
         let mut policy = GnnController::new("policy".into(), kernel.clone());
         let plain = run_episode(&scenario, Task::Coverage, &mut policy, 0).unwrap();
         let mut teacher = RolloutTeacher::new(kernel.clone(), 2, 1);
+        if seed == 0 {
+            // Its play-outs run to the episode's end: without a horizon it refuses to decide.
+            let snapshot = Simulator::new(&scenario, Task::Coverage).unwrap().snapshot();
+            let err = covplan::control::Controller::next_waypoints(&mut teacher, &snapshot).unwrap_err();
+            assert!(err.to_string().contains("no episode horizon"), "{err}");
+        }
         let improved = run_episode(&scenario, Task::Coverage, &mut teacher, 0).unwrap();
         assert_eq!(
             check_episode(&scenario, Task::Coverage, &improved.trajectory).unwrap().reward,

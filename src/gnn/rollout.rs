@@ -142,6 +142,13 @@ impl Controller for RolloutTeacher {
     }
 
     fn next_waypoints(&mut self, snapshot: &Snapshot) -> crate::control::Result<Vec<WaypointId>> {
+        // Play-outs run to the episode's end, so without a horizon they would not end.
+        if self.horizon == u32::MAX {
+            return Err(ControlError::Internal {
+                controller: self.name(),
+                reason: "no episode horizon: reset the controller with the episode's moves first".into(),
+            });
+        }
         let left = self.horizon.saturating_sub(self.step).max(1);
         self.step += 1;
         let targets = self
