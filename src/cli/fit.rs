@@ -157,7 +157,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         dagger_lookahead: RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
         init: None,
         dagger_cap: 0,
-        dagger_teacher: "expert".into(),
+        dagger_teacher: super::train::TeacherArg::Expert,
         rollout_alternatives: 2,
         rollout_margin: 1,
         features: cmd.features,

@@ -63,8 +63,8 @@ pub(crate) struct TrainCmd {
     /// Who labels DAgger states: expert (the receding-horizon expert) or rollout (coverage only: the
     /// current policy, each robot's move replaced by the alternative whose play-out to the episode's
     /// end collects the most, when one beats the policy's own).
-    #[arg(long, default_value = "expert", value_parser = ["expert", "rollout"])]
-    pub(super) dagger_teacher: String,
+    #[arg(long, value_enum, default_value_t = TeacherArg::Expert)]
+    pub(super) dagger_teacher: TeacherArg,
     /// The rollout teacher's alternatives per robot: its best-scoring candidates besides the policy's.
     #[arg(long, default_value_t = 2)]
     pub(super) rollout_alternatives: usize,
@@ -87,6 +87,15 @@ pub(crate) struct TrainCmd {
     /// Output directory: `checkpoint/` (resumed when present) and `best/` (the model to ship).
     #[arg(long)]
     pub(super) out: PathBuf,
+}
+
+/// `--dagger-teacher`: who labels DAgger states (its settings come from the `--rollout-*` flags).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum TeacherArg {
+    /// The receding-horizon expert.
+    Expert,
+    /// The current policy improved by play-outs.
+    Rollout,
 }
 
 pub(super) fn parse_features(text: &str) -> Result<FeatureSet, String> {
@@ -126,11 +135,11 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         dagger_lookahead: cmd.dagger_lookahead,
         init: cmd.init.clone(),
         dagger_cap: cmd.dagger_cap,
-        dagger_teacher: match cmd.dagger_teacher.as_str() {
-            "rollout" => {
+        dagger_teacher: match cmd.dagger_teacher {
+            TeacherArg::Rollout => {
                 DaggerTeacher::Rollout { alternatives: cmd.rollout_alternatives, margin: cmd.rollout_margin }
             }
-            _ => DaggerTeacher::Expert,
+            TeacherArg::Expert => DaggerTeacher::Expert,
         },
         ..TrainOptions::paper(
             GnnConfig { latent: cmd.latent, ..GnnConfig::paper(architecture, cmd.k) }

@@ -91,7 +91,7 @@ impl RolloutTeacher {
                 let mut targets = policy.clone();
                 targets[r] = w;
                 // A move the rule would hold back is not an alternative: it is the policy's stay.
-                if resolve_moves(here, &mut targets.clone()).iter().any(|&h| h) {
+                if holds_back(here, &targets) {
                     continue;
                 }
                 let v = value(self, &targets)?;
@@ -112,7 +112,7 @@ impl RolloutTeacher {
         for &(_, r, w) in &gains[1..] {
             let mut trial = joint.clone();
             trial[r] = w;
-            if !resolve_moves(here, &mut trial.clone()).iter().any(|&h| h) {
+            if !holds_back(here, &trial) {
                 joint = trial;
             }
         }
@@ -125,6 +125,11 @@ impl RolloutTeacher {
         }
         Ok(joint)
     }
+}
+
+/// Whether the simulator's move rule would hold any robot back from `targets`.
+fn holds_back(here: &[u32], targets: &[u32]) -> bool {
+    resolve_moves(here, &mut targets.to_vec()).iter().any(|&h| h)
 }
 
 impl Controller for RolloutTeacher {
