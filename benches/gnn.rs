@@ -3,7 +3,8 @@
 //!
 //! Then a behaviour-cloning training step (loss, gradients, AdamW) on 32 `arl-sub-4r` graphs: the
 //! hand-written backward pass against candle's autograd. Run with `cargo bench --bench gnn`; ratios of
-//! medians are printed after the timings. `GNN_BENCH_TRAINING_ONLY=1` times only the hand-written step.
+//! medians are printed after the timings, two threads also after an idle rest (as between a service's
+//! requests). `GNN_BENCH_TRAINING_ONLY=1` times only the hand-written step.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -44,40 +45,81 @@ fn median(mut f: impl FnMut(), runs: usize) -> Duration {
     times[runs / 2]
 }
 
+/// The median time of each variant over `blocks * per_block` calls. The variants take turns in blocks,
+/// so that a slow spell of a shared machine falls on all of them rather than on whichever ran then; a
+/// variant with a rest sleeps that long (untimed) before each call.
+fn interleaved_medians(
+    variants: &mut [(Duration, &mut dyn FnMut())],
+    blocks: usize,
+    per_block: usize,
+) -> Vec<Duration> {
+    let mut times = vec![Vec::new(); variants.len()];
+    for (rest, f) in variants.iter_mut() {
+        std::thread::sleep(*rest);
+        f();
+    }
+    for _ in 0..blocks {
+        for ((rest, f), times) in variants.iter_mut().zip(&mut times) {
+            for _ in 0..per_block {
+                std::thread::sleep(*rest);
+                let t = Instant::now();
+                f();
+                times.push(t.elapsed());
+            }
+        }
+    }
+    times
+        .into_iter()
+        .map(|mut t| {
+            t.sort();
+            t[t.len() / 2]
+        })
+        .collect()
+}
+
 fn main() {
     let cfg = GnnConfig::paper(Architecture::NonLinear, 19);
     let tensors = random_tensors(&cfg, 0).expect("weights");
     let kernel = Kernel::from_tensors(&cfg, &tensors).expect("kernel");
     let policy = policy_from_tensors(&cfg, tensors, "bench").expect("model");
     let two = kernel.clone().with_threads(2);
-    let mut ws = Workspace::default();
     let only_training = std::env::var_os("GNN_BENCH_TRAINING_ONLY").is_some();
-    for (set, runs) in [("arl-sub-4r", 200), ("arl-explorefull-100r", 20)] {
+    for (set, runs) in [("arl-sub-4r", 200), ("arl-explorefull-100r", 40)] {
         if only_training {
             break;
         }
         let g = graph(set);
-        let fast = median(
-            || {
-                black_box(kernel.logits(&g, &mut ws).len());
-            },
-            runs,
+        let (mut ws1, mut ws2, mut ws3) = (Workspace::default(), Workspace::default(), Workspace::default());
+        // The third variant is the second after 5 ms idle, as between a service's requests: the pool's
+        // workers are parked by then, and waking one is part of the pass.
+        let medians = interleaved_medians(
+            &mut [
+                (Duration::ZERO, &mut || {
+                    black_box(kernel.logits(&g, &mut ws1).len());
+                }),
+                (Duration::ZERO, &mut || {
+                    black_box(two.logits(&g, &mut ws2).len());
+                }),
+                (Duration::from_millis(5), &mut || {
+                    black_box(two.logits(&g, &mut ws3).len());
+                }),
+            ],
+            4,
+            runs / 4,
         );
-        let fast2 = median(
-            || {
-                black_box(two.logits(&g, &mut ws).len());
-            },
-            runs,
-        );
+        let (fast, fast2, rested) = (medians[0], medians[1], medians[2]);
         let tensors = GraphTensors::batch(&[&g], &Device::Cpu).expect("tensors");
         let slow = median(|| drop(black_box(policy.forward(&tensors).expect("forward"))), runs.min(20));
         println!(
-            "{set}: {} nodes, {} edges, {} robots: kernel {:.3} ms (1 thread), {:.3} ms (2 threads); candle op-by-op {:.3} ms; ratio {:.1}x",
+            "{set}: {} nodes, {} edges, {} robots: kernel {:.3} ms (1 thread), {:.3} ms (2 threads, {:.2}x), {:.3} ms (2 threads after 5 ms idle, {:.2}x); candle op-by-op {:.3} ms; ratio {:.1}x",
             g.n_nodes,
             g.n_edges(),
             g.n_robots,
             fast.as_secs_f64() * 1e3,
             fast2.as_secs_f64() * 1e3,
+            fast.as_secs_f64() / fast2.as_secs_f64(),
+            rested.as_secs_f64() * 1e3,
+            fast.as_secs_f64() / rested.as_secs_f64(),
             slow.as_secs_f64() * 1e3,
             slow.as_secs_f64() / fast.as_secs_f64().min(fast2.as_secs_f64())
         );
