@@ -33,16 +33,7 @@ fn graph(set: &str) -> ObsGraph {
 }
 
 fn median(mut f: impl FnMut(), runs: usize) -> Duration {
-    f();
-    let mut times: Vec<Duration> = (0..runs)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed()
-        })
-        .collect();
-    times.sort();
-    times[runs / 2]
+    interleaved_medians(&mut [(Duration::ZERO, &mut f)], 1, runs)[0]
 }
 
 /// The median time of each variant over `blocks * per_block` calls. The variants take turns in blocks,
