@@ -4,7 +4,8 @@
 //! Then a behaviour-cloning training step (loss, gradients, AdamW) on 32 `arl-sub-4r` graphs: the
 //! hand-written backward pass against candle's autograd. Run with `cargo bench --bench gnn`; ratios of
 //! medians are printed after the timings, two threads also after an idle rest (as between a service's
-//! requests). `GNN_BENCH_TRAINING_ONLY=1` times only the hand-written step.
+//! requests). The hand-written step is timed for both aggregations (mean, mean-max), interleaved.
+//! `GNN_BENCH_TRAINING_ONLY=1` times only the hand-written steps.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -13,8 +14,8 @@ use candle_core::{DType, Device, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use covplan::core::{Simulator, Task};
 use covplan::gnn::{
-    Architecture, GnnConfig, GnnPolicy, GraphTensors, Kernel, ObsGraph, Workspace, policy_from_tensors,
-    random_tensors,
+    Aggregation, Architecture, GnnConfig, GnnPolicy, GraphTensors, Kernel, ObsGraph, Workspace,
+    policy_from_tensors, random_tensors,
 };
 use covplan::train::Sample;
 use covplan::train::bc::{batch_loss, training_step};
@@ -122,24 +123,39 @@ fn main() {
     let samples: Vec<Sample> =
         batch.into_iter().map(|g| Sample { labels: vec![0; g.n_robots], graph: g }).collect();
     let refs: Vec<&Sample> = samples.iter().collect();
-    let fresh = || {
+    let fresh_for = |cfg: &GnnConfig| {
         let varmap = VarMap::new();
-        for (name, t) in random_tensors(&cfg, 0).expect("weights") {
+        for (name, t) in random_tensors(cfg, 0).expect("weights") {
             varmap.data().lock().expect("lock").insert(name, Var::from_tensor(&t).expect("var"));
         }
         let opt =
             AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 1e-3, ..ParamsAdamW::default() }).expect("adam");
         (varmap, opt)
     };
-    let (varmap, mut opt) = fresh();
-    let hand = median(
-        || {
-            black_box(training_step(&cfg, &varmap, &refs, &mut opt).expect("step"));
-        },
-        10,
+    let fresh = || fresh_for(&cfg);
+    // The same step under the mean-max aggregation, interleaved with the mean's.
+    let cfg_max = GnnConfig { aggregation: Aggregation::MeanMax, ..cfg.clone() };
+    let ((varmap, mut opt), (varmap_max, mut opt_max)) = (fresh(), fresh_for(&cfg_max));
+    let steps = interleaved_medians(
+        &mut [
+            (Duration::ZERO, &mut || {
+                black_box(training_step(&cfg, &varmap, &refs, &mut opt).expect("step"));
+            }),
+            (Duration::ZERO, &mut || {
+                black_box(training_step(&cfg_max, &varmap_max, &refs, &mut opt_max).expect("step"));
+            }),
+        ],
+        5,
+        2,
+    );
+    let hand = steps[0];
+    println!(
+        "training step, 32 arl-sub-4r graphs, K=19: {:.1} ms (mean), {:.1} ms (mean-max, {:.2}x)",
+        hand.as_secs_f64() * 1e3,
+        steps[1].as_secs_f64() * 1e3,
+        steps[1].as_secs_f64() / hand.as_secs_f64()
     );
     if only_training {
-        println!("training step, 32 arl-sub-4r graphs, K=19: {:.1} ms", hand.as_secs_f64() * 1e3);
         return;
     }
     let (varmap, mut opt) = fresh();

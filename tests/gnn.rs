@@ -7,8 +7,8 @@ use candle_core::{Device, Tensor};
 use covplan::core::{RobotState, Simulator, Snapshot, Task, WaypointState};
 use covplan::eval::{check_episode, run_episode};
 use covplan::gnn::{
-    Architecture, FeatureSet, GnnConfig, GnnController, GraphTensors, Kernel, ObsGraph, Workspace,
-    load_model_dir, policy_from_tensors, random_tensors, save_model_dir,
+    Aggregation, Architecture, FeatureSet, GnnConfig, GnnController, GraphTensors, Kernel, ObsGraph,
+    Workspace, load_model_dir, policy_from_tensors, random_tensors, save_model_dir,
 };
 
 mod common;
@@ -194,10 +194,15 @@ fn jittered_grid(w: u32, h: u32, seed: u32) -> covplan::core::graph::WaypointGra
 fn the_kernel_matches_the_candle_model() {
     use covplan::core::sim::{EpisodeOptions, generate_scenario};
     let mut ws = Workspace::default();
-    for (arch, k, latent) in
-        [(Architecture::NonLinear, 19, 16), (Architecture::Linear, 19, 16), (Architecture::NonLinear, 4, 8)]
-    {
-        let cfg = GnnConfig { latent, ..GnnConfig::paper(arch, k) };
+    let (mean, max) = (Aggregation::Mean, Aggregation::MeanMax);
+    for (arch, k, latent, aggregation) in [
+        (Architecture::NonLinear, 19, 16, mean),
+        (Architecture::Linear, 19, 16, mean),
+        (Architecture::NonLinear, 4, 8, mean),
+        (Architecture::NonLinear, 19, 16, max),
+        (Architecture::NonLinear, 4, 8, max),
+    ] {
+        let cfg = GnnConfig { latent, aggregation, ..GnnConfig::paper(arch, k) };
         for seed in 0..4u64 {
             // A jittered grid with missing edges, several robots, random interest and frontier flags.
             let graph = jittered_grid(9 + seed as u32, 7, seed as u32);
@@ -213,7 +218,10 @@ fn the_kernel_matches_the_candle_model() {
                 assert_eq!(fast.len(), reference.len());
                 for (a, b) in fast.iter().zip(&reference) {
                     let rel = (a - b).abs() / b.abs().max(1e-3);
-                    assert!(rel <= 1e-4, "{arch:?} K={k} seed {seed}: kernel {a} vs candle {b}");
+                    assert!(
+                        rel <= 1e-4,
+                        "{arch:?} {aggregation:?} K={k} seed {seed}: kernel {a} vs candle {b}"
+                    );
                 }
             }
         }
@@ -230,8 +238,12 @@ fn the_kernel_gives_the_same_logits_on_two_threads() {
     let options = EpisodeOptions { robots: 80, nearby_starts: false, ..EpisodeOptions::default() };
     let scenario = generate_scenario(&graph, &options, 4, "t".into(), "threads".into()).unwrap();
     let obs = ObsGraph::from_snapshot(&Simulator::new(&scenario, Task::Coverage).unwrap().snapshot());
-    for arch in [Architecture::NonLinear, Architecture::Linear] {
-        let cfg = GnnConfig::paper(arch, 6);
+    let mean_max =
+        GnnConfig { aggregation: Aggregation::MeanMax, ..GnnConfig::paper(Architecture::NonLinear, 6) };
+    for cfg in
+        [GnnConfig::paper(Architecture::NonLinear, 6), GnnConfig::paper(Architecture::Linear, 6), mean_max]
+    {
+        let arch = cfg.architecture;
         let tensors = random_tensors(&cfg, 2).unwrap();
         let one = Kernel::from_tensors(&cfg, &tensors).unwrap();
         let two = one.clone().with_threads(2);
@@ -248,6 +260,9 @@ fn the_kernel_gives_the_same_logits_on_two_threads() {
 
 #[test]
 fn hand_written_gradients_match_candle_autograd() {
+    // Random weights scaled up: at the initialiser's own scale the core's gradients vanish to f32 noise
+    // (1e-7 to 1e-11 of the decoder's), where no tolerance could tell a wrong one from a right one.
+    const GAIN: f64 = 2.0;
     use candle_core::Var;
     use candle_nn::{VarBuilder, VarMap};
     use covplan::gnn::GnnPolicy;
@@ -272,17 +287,21 @@ fn hand_written_gradients_match_candle_autograd() {
             .collect()
     };
     let (paper, distances) = (FeatureSet::Paper, FeatureSet::Distances);
-    for (arch, latent, k, features) in [
-        (Architecture::NonLinear, 8, 3, paper),
-        (Architecture::Linear, 8, 3, paper),
-        (Architecture::NonLinear, 16, 19, paper),
-        (Architecture::Linear, 16, 19, paper),
-        (Architecture::NonLinear, 8, 3, distances),
-        (Architecture::Linear, 16, 19, distances),
+    let (mean, max) = (Aggregation::Mean, Aggregation::MeanMax);
+    for (arch, latent, k, features, aggregation) in [
+        (Architecture::NonLinear, 8, 3, paper, mean),
+        (Architecture::Linear, 8, 3, paper, mean),
+        (Architecture::NonLinear, 16, 19, paper, mean),
+        (Architecture::Linear, 16, 19, paper, mean),
+        (Architecture::NonLinear, 8, 3, distances, mean),
+        (Architecture::Linear, 16, 19, distances, mean),
+        (Architecture::NonLinear, 8, 3, paper, max),
+        (Architecture::NonLinear, 16, 6, distances, max),
     ] {
         let samples = samples_with(features);
-        let cfg = GnnConfig { latent, ..GnnConfig::paper(arch, k) }.with_features(features);
-        let tensors = random_tensors(&cfg, 11).unwrap();
+        let cfg = GnnConfig { latent, aggregation, ..GnnConfig::paper(arch, k) }.with_features(features);
+        let tensors: HashMap<String, Tensor> =
+            random_tensors(&cfg, 11).unwrap().into_iter().map(|(k, t)| (k, (t * GAIN).unwrap())).collect();
         let varmap = VarMap::new();
         let mut vars = HashMap::new();
         for (name, t) in &tensors {
@@ -306,24 +325,32 @@ fn hand_written_gradients_match_candle_autograd() {
             (my_loss - candle_loss).abs() <= 1e-5 * (1.0 + candle_loss.abs()),
             "{arch:?}: loss {my_loss} vs {candle_loss}"
         );
-        let mut scale = 0f32;
+        let reference_of = |var: &Var| -> Vec<f32> {
+            candle_grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let largest = |values: &[f32]| values.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let scale = vars.values().map(|var| largest(&reference_of(var))).fold(0f32, f32::max);
         for (name, var) in &vars {
-            let reference: Vec<f32> =
-                candle_grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            scale = scale.max(reference.iter().fold(0f32, |m, v| m.max(v.abs())));
-            let mine = &my_grads[name];
-            assert_eq!(mine.len(), reference.len(), "{name}");
-        }
-        for (name, var) in &vars {
-            let reference: Vec<f32> =
-                candle_grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let reference = reference_of(var);
+            assert_eq!(my_grads[name].len(), reference.len(), "{name}");
             for (i, (a, b)) in my_grads[name].iter().zip(&reference).enumerate() {
-                // Relative 1e-3, with a floor of 1e-4 of the largest gradient for entries near zero. The
-                // output bias's true gradient is exactly 0 (probabilities sum to one per robot), so both
-                // sides are f32 rounding of a sum over every candidate: an absolute 1e-6 there.
-                let floor = if name == "output.bias" { 1e-6 } else { 1e-4 * scale };
+                // Relative 1e-3, with a floor for entries near zero: 1e-3 of the tensor's largest
+                // gradient, and no less than 1e-5 of the largest of all (where a tensor's gradients
+                // vanish at random weights, as deep in the core, they are f32 noise). Per tensor because
+                // the core's gradients are orders of magnitude below the decoder's, so one floor for all
+                // would let a wrong core gradient pass. The output bias's true gradient is exactly 0
+                // (probabilities sum to one per robot), so both sides are f32 rounding of a sum over every
+                // candidate: an absolute 1e-6 there. So is the decoder's last bias in the non-linear model,
+                // whose last layer has no ReLU: it reaches every logit of a robot alike.
+                let last_decoder_bias = format!("decoder.edge.{}.bias", cfg.mlp_layers - 1);
+                let exact_zero =
+                    name == "output.bias" || (arch == Architecture::NonLinear && *name == last_decoder_bias);
+                let floor = if exact_zero { 1e-6 } else { (1e-3 * largest(&reference)).max(1e-5 * scale) };
                 let tol = 1e-3 * b.abs() + floor;
-                assert!((a - b).abs() <= tol, "{arch:?} K={k} {name}[{i}]: hand {a} vs candle {b}");
+                assert!(
+                    (a - b).abs() <= tol,
+                    "{arch:?} {aggregation:?} K={k} {name}[{i}]: hand {a} vs candle {b}"
+                );
             }
         }
     }

@@ -161,6 +161,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         rollout_alternatives: 2,
         rollout_margin: 1,
         features: cmd.features,
+        aggregation: covplan::gnn::Aggregation::Mean,
         latent: 16,
         limit: None,
         out: cmd.out.join("run"),

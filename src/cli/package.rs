@@ -112,6 +112,9 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
     if options.config.features != covplan::gnn::FeatureSet::Paper {
         command += &format!(" --features {}", options.config.features.name());
     }
+    if options.config.aggregation != covplan::gnn::Aggregation::Mean {
+        command += &format!(" --aggregation {}", options.config.aggregation.name());
+    }
     if let Some(init) = &options.init {
         command += &format!(" --init {}", init.display());
     }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use covplan::gnn::{Architecture, FeatureSet, GnnConfig};
+use covplan::gnn::{Aggregation, Architecture, FeatureSet, GnnConfig};
 use covplan::routing::RecedingHorizonExpert;
 use covplan::train::{
     DaggerTeacher, Demonstration, EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train,
@@ -78,6 +78,10 @@ pub(crate) struct TrainCmd {
     /// the nearest interest waypoint, frontier waypoint and robot).
     #[arg(long, default_value = "paper", value_parser = parse_features)]
     pub(super) features: FeatureSet,
+    /// How the non-linear core aggregates a node's received edge states: mean (the paper's) or mean-max
+    /// (the mean and the elementwise maximum side by side).
+    #[arg(long, default_value = "mean", value_parser = parse_aggregation)]
+    pub(super) aggregation: Aggregation,
     /// Latent width (the kernel runs 4, 8, 16, 32 and 64).
     #[arg(long, default_value_t = 16)]
     pub(super) latent: usize,
@@ -101,6 +105,13 @@ pub(crate) enum TeacherArg {
 pub(super) fn parse_features(text: &str) -> Result<FeatureSet, String> {
     FeatureSet::parse(text).ok_or_else(|| {
         let known: Vec<&str> = FeatureSet::ALL.iter().map(|f| f.name()).collect();
+        format!("`{text}`: expected one of {}", known.join(", "))
+    })
+}
+
+fn parse_aggregation(text: &str) -> Result<Aggregation, String> {
+    Aggregation::parse(text).ok_or_else(|| {
+        let known: Vec<&str> = Aggregation::ALL.iter().map(|a| a.name()).collect();
         format!("`{text}`: expected one of {}", known.join(", "))
     })
 }
@@ -142,8 +153,12 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
             TeacherArg::Expert => DaggerTeacher::Expert,
         },
         ..TrainOptions::paper(
-            GnnConfig { latent: cmd.latent, ..GnnConfig::paper(architecture, cmd.k) }
-                .with_features(cmd.features),
+            GnnConfig {
+                latent: cmd.latent,
+                aggregation: cmd.aggregation,
+                ..GnnConfig::paper(architecture, cmd.k)
+            }
+            .with_features(cmd.features),
         )
     };
     eprintln!("training {architecture:?} K={} on {} episodes -> {}", cmd.k, demos.len(), cmd.out.display());

@@ -36,6 +36,47 @@ impl Architecture {
     }
 }
 
+/// How a non-linear core's node combines the edge states it receives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Aggregation {
+    /// Their mean (reference 5.2).
+    #[default]
+    #[serde(rename = "mean")]
+    Mean,
+    /// Their mean and, beside it, their elementwise maximum (zero for a node that receives nothing). Why:
+    /// a mean over neighbours averages a far cluster's signal with its empty neighbours' at every step,
+    /// while a maximum carries the strongest signal along a shortest path undiminished, as a
+    /// shortest-path sweep does; the node MLP's first layer takes both, so its input is 3 latents wide.
+    #[serde(rename = "mean-max")]
+    MeanMax,
+}
+
+impl Aggregation {
+    /// Both.
+    pub const ALL: [Aggregation; 2] = [Aggregation::Mean, Aggregation::MeanMax];
+
+    /// Its one spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Mean => "mean",
+            Self::MeanMax => "mean-max",
+        }
+    }
+
+    /// The aggregation of that spelling.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|a| a.name() == name)
+    }
+
+    /// How many latent-wide blocks the aggregate is (the node MLP's input is one more, its own state).
+    pub fn blocks(self) -> usize {
+        match self {
+            Self::Mean => 1,
+            Self::MeanMax => 2,
+        }
+    }
+}
+
 /// A model's shape. Weights are named after the modules (`encoder.node.0.weight`, ...).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -53,6 +94,9 @@ pub struct GnnConfig {
     /// What the nodes carry; the paper's set when absent (every model before the `distances` set).
     #[serde(default, skip_serializing_if = "is_paper")]
     pub features: FeatureSet,
+    /// How the core aggregates; the paper's mean when absent (every model before `mean-max`).
+    #[serde(default, skip_serializing_if = "is_mean")]
+    pub aggregation: Aggregation,
     /// Node feature width; must be the feature set's (4 for the paper's, 7 for `distances`).
     #[serde(default = "default_node_features")]
     pub node_features: usize,
@@ -76,6 +120,9 @@ fn default_edge_features() -> usize {
 fn is_paper(features: &FeatureSet) -> bool {
     *features == FeatureSet::Paper
 }
+fn is_mean(aggregation: &Aggregation) -> bool {
+    *aggregation == Aggregation::Mean
+}
 
 impl GnnConfig {
     /// The paper's setting for `architecture` with receptive field `k`.
@@ -86,6 +133,7 @@ impl GnnConfig {
             latent: default_latent(),
             mlp_layers: default_mlp_layers(),
             features: FeatureSet::Paper,
+            aggregation: Aggregation::Mean,
             node_features: NODE_FEATURES,
             edge_features: EDGE_FEATURES,
         }
@@ -116,6 +164,12 @@ impl GnnConfig {
         if !(1..=64).contains(&self.k) {
             return Err(format!("k must be 1..=64, got {}", self.k));
         }
+        if self.architecture == Architecture::Linear && self.aggregation != Aggregation::Mean {
+            return Err(format!(
+                "aggregation must be `mean` for the linear architecture (its core has no weights), got `{}`",
+                self.aggregation.name()
+            ));
+        }
         Ok(())
     }
 
@@ -130,7 +184,7 @@ impl GnnConfig {
         let mut out = vec![("encoder.edge", self.edge_features), ("encoder.node", self.node_features)];
         if self.architecture == Architecture::NonLinear {
             out.push(("core.edge", 3 * l));
-            out.push(("core.node", 2 * l));
+            out.push(("core.node", (self.aggregation.blocks() + 1) * l));
         }
         out.push(("decoder.edge", l));
         out
@@ -176,9 +230,15 @@ mod tests {
         assert!(wide.validate().is_ok());
         assert_eq!(wide.parameter_count(), nl.parameter_count() + 3 * 16);
         assert!(GnnConfig { node_features: 4, ..wide }.validate().is_err());
+        // Mean-max widens the node MLP's first layer by one latent block, and only the non-linear core has one.
+        let max = GnnConfig { aggregation: Aggregation::MeanMax, ..nl.clone() };
+        assert!(max.validate().is_ok());
+        assert_eq!(max.parameter_count(), nl.parameter_count() + 16 * 16);
+        assert!(serde_json::to_string(&max).unwrap().contains("\"aggregation\":\"mean-max\""));
+        assert!(GnnConfig { aggregation: Aggregation::MeanMax, ..lin.clone() }.validate().is_err());
         // A paper config reads and writes as before the feature sets (its file hashes stay valid).
         let text = serde_json::to_string(&nl).unwrap();
-        assert!(!text.contains("\"features\""));
+        assert!(!text.contains("\"features\"") && !text.contains("\"aggregation\""));
         assert_eq!(serde_json::from_str::<GnnConfig>(&text).unwrap(), nl);
     }
 }

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use super::features::{EDGE_FEATURES, ObsGraph};
 use super::kernel::{KERNEL_LATENTS, Kernel, Stack, Workspace, axpy, by_latent, transpose};
-use super::{GnnConfig, GnnError};
+use super::{Aggregation, GnnConfig, GnnError};
 
 pub use super::FlatParams;
 
@@ -304,6 +304,10 @@ impl<'a> Net<'a> {
             buf.resize(len * L, 0.0);
         }
         self.tap_backward::<L>(k, ws, &mut d_e, grads);
+        // The node MLP's first layer reads [mean, max (under mean-max), own state].
+        let with_max = self.kernel.cfg.aggregation == Aggregation::MeanMax;
+        let own_block = self.kernel.cfg.aggregation.blocks() * L;
+        let fan_in = own_block + L;
         for j in (1..=k).rev() {
             let reach = k - j;
             let cone = &ws.fwd.cone;
@@ -325,12 +329,24 @@ impl<'a> Net<'a> {
                             let d: [f32; L] = d_h[p * L..(p + 1) * L].try_into().expect("node row");
                             let g0 = backward_row(core_node, node.row(p), d, g_node);
                             outer_add(&mut g_node.w[0], 0, &edge.mean::<L>(from, to), &g0);
-                            outer_add(&mut g_node.w[0], L, h_prev.state::<L>(p), &g0);
                             let mut d_agg = [0.0; L];
-                            input_grad_add(&mut d_agg, core_node.out_major[0], 2 * L, 0, &g0);
+                            input_grad_add(&mut d_agg, core_node.out_major[0], fan_in, 0, &g0);
+                            if with_max {
+                                // The maximum's gradient goes, element by element, to the edge that held it.
+                                let (max, at) = edge.argmax::<L>(from, to);
+                                outer_add(&mut g_node.w[0], L, &max, &g0);
+                                let mut d_max = [0.0; L];
+                                input_grad_add(&mut d_max, core_node.out_major[0], fan_in, L, &g0);
+                                if to > from {
+                                    for o in 0..L {
+                                        d_e[at[o] * L + o] += d_max[o];
+                                    }
+                                }
+                            }
+                            outer_add(&mut g_node.w[0], own_block, h_prev.state::<L>(p), &g0);
                             let dst: &mut [f32; L] =
                                 (&mut d_h_prev[p * L..(p + 1) * L]).try_into().expect("node row");
-                            input_grad_add(dst, core_node.out_major[0], 2 * L, L, &g0);
+                            input_grad_add(dst, core_node.out_major[0], fan_in, own_block, &g0);
                             if to > from {
                                 let inv = 1.0 / (to - from) as f32;
                                 for q in from..to {

@@ -14,7 +14,7 @@ use std::collections::HashMap;
 use candle_core::Tensor;
 use rayon::prelude::*;
 
-use super::config::{Architecture, GnnConfig};
+use super::config::{Aggregation, Architecture, GnnConfig};
 use super::features::{EDGE_FEATURES, ObsGraph};
 use super::{FlatParams, GnnError};
 
@@ -211,17 +211,26 @@ pub(super) mod row {
         core_edge.finish_each(z, each)
     }
 
-    /// A non-linear core's node update from the mean of its received edge states and its own state.
+    /// A non-linear core's node update from the mean of its received edge states, their maximum under
+    /// the `mean-max` aggregation, and its own state (the first layer's input blocks, in that order).
     #[inline(always)]
     pub(in crate::gnn) fn core_node<const L: usize>(
         core_node: &Stack,
         mean: &[f32; L],
+        max: Option<&[f32; L]>,
         own: &[f32],
         each: impl FnMut(usize, &[f32; L]),
     ) -> [f32; L] {
         let mut z = core_node.bias::<L>();
         core_node.first_block(&mut z, 0, mean);
-        core_node.first_block(&mut z, L, own);
+        let own_block = match max {
+            Some(max) => {
+                core_node.first_block(&mut z, L, max);
+                2 * L
+            }
+            None => L,
+        };
+        core_node.first_block(&mut z, own_block, own);
         core_node.finish_each(z, each)
     }
 
@@ -334,6 +343,43 @@ impl<'a> Rows<'a> {
         }
         out
     }
+
+    /// The elementwise maximum of the states of rows `from..to` (zero for none).
+    #[inline(always)]
+    pub(super) fn max<const L: usize>(&self, from: usize, to: usize) -> [f32; L] {
+        if to <= from {
+            return [0.0; L];
+        }
+        let mut out = *self.state::<L>(from);
+        for q in from + 1..to {
+            let state = self.state::<L>(q);
+            for o in 0..L {
+                out[o] = out[o].max(state[o]);
+            }
+        }
+        out
+    }
+
+    /// [`Rows::max`] and, per element, the first row that holds it (`from` for none), which the gradient
+    /// of the maximum flows to.
+    #[inline(always)]
+    pub(super) fn argmax<const L: usize>(&self, from: usize, to: usize) -> ([f32; L], [usize; L]) {
+        if to <= from {
+            return ([0.0; L], [from; L]);
+        }
+        let mut out = *self.state::<L>(from);
+        let mut at = [from; L];
+        for q in from + 1..to {
+            let state = self.state::<L>(q);
+            for o in 0..L {
+                if state[o] > out[o] {
+                    out[o] = state[o];
+                    at[o] = q;
+                }
+            }
+        }
+        (out, at)
+    }
 }
 
 /// The hook that keeps a row's layer outputs when `KEEP` (and compiles away otherwise).
@@ -438,7 +484,10 @@ impl Kernel {
             encoder_node: stack("encoder.node", cfg.node_features)?,
             core: match cfg.architecture {
                 Architecture::Linear => None,
-                Architecture::NonLinear => Some((stack("core.edge", 3 * l)?, stack("core.node", 2 * l)?)),
+                Architecture::NonLinear => Some((
+                    stack("core.edge", 3 * l)?,
+                    stack("core.node", (cfg.aggregation.blocks() + 1) * l)?,
+                )),
             },
             decoder_edge: stack("decoder.edge", l)?,
             output_w: get("output.weight")?,
@@ -509,6 +558,7 @@ impl Kernel {
         ws.logits.clear();
         ws.logits.resize(ws.cone.candidates.len(), self.output_b);
         let threads = self.threads;
+        let with_max = self.cfg.aggregation == Aggregation::MeanMax;
 
         // Encoders on the whole cone.
         {
@@ -568,8 +618,10 @@ impl Kernel {
                         par_rows(&mut h_next[..n_nodes * s], s, threads, |p, out| {
                             let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
                             let agg = e_next.mean::<L>(from, to);
+                            let max = with_max.then(|| e_next.max::<L>(from, to));
                             let own = own_state::<L>(h_prev, p, out);
-                            let state = row::core_node(core_node, &agg, &own, record::<L, KEEP>(out));
+                            let state =
+                                row::core_node(core_node, &agg, max.as_ref(), &own, record::<L, KEEP>(out));
                             set_state(out, &state);
                         });
                     }

@@ -18,7 +18,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use rand::Rng;
 
-pub use config::{Architecture, GnnConfig};
+pub use config::{Aggregation, Architecture, GnnConfig};
 pub use features::{FeatureSet, ObsGraph};
 pub use kernel::{Kernel, Workspace};
 pub use model::{GnnPolicy, GraphTensors};

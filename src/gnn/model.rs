@@ -7,7 +7,7 @@
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 
-use super::config::{Architecture, GnnConfig};
+use super::config::{Aggregation, Architecture, GnnConfig};
 use super::features::ObsGraph;
 
 /// A stack of linear layers with ReLU between them (and after the last one when `activate_final`).
@@ -63,6 +63,8 @@ pub struct GraphTensors {
     pub candidates: Tensor,
     /// Number of nodes.
     pub n_nodes: usize,
+    /// Each node's in-edges in edge order (where the maximum aggregation looks).
+    in_edges: Vec<Vec<u32>>,
 }
 
 impl GraphTensors {
@@ -86,7 +88,12 @@ impl GraphTensors {
             edge_base += g.n_edges() as u32;
         }
         let (v, e) = (node_base as usize, edge_base as usize);
+        let mut in_edges = vec![Vec::new(); v];
+        for (x, &r) in receivers.iter().enumerate() {
+            in_edges[r as usize].push(x as u32);
+        }
         Ok(Self {
+            in_edges,
             nodes: Tensor::from_vec(nodes, (v, width), dev)?,
             edges: Tensor::from_vec(edges, (e, super::features::EDGE_FEATURES), dev)?,
             senders: Tensor::from_vec(senders, e, dev)?,
@@ -102,6 +109,36 @@ impl GraphTensors {
         let width = edge_values.dim(1)?;
         let zeros = Tensor::zeros((self.n_nodes, width), edge_values.dtype(), edge_values.device())?;
         zeros.index_add(&self.receivers, edge_values, 0)?.broadcast_mul(&self.inv_degree)
+    }
+
+    /// Elementwise maximum over received edges of `edge_values` (`[E, L]` -> `[V, L]`; 0 where nothing is
+    /// received). Which edge holds each maximum is read off the values (the first in edge order, as the
+    /// kernel breaks ties), then gathered, so the gradient flows to that edge alone.
+    fn max_received(&self, edge_values: &Tensor) -> Result<Tensor> {
+        let (n_edges, width) = edge_values.dims2()?;
+        let values = edge_values.to_vec2::<f32>()?;
+        let none = (n_edges * width) as u32;
+        let mut at = Vec::with_capacity(self.n_nodes * width);
+        for edges in &self.in_edges {
+            let mut best: Vec<Option<(u32, f32)>> = vec![None; width];
+            for &x in edges {
+                for (b, &value) in best.iter_mut().zip(&values[x as usize]) {
+                    // Strictly greater keeps the first edge on ties.
+                    if b.is_none_or(|(_, held)| value > held) {
+                        *b = Some((x, value));
+                    }
+                }
+            }
+            at.extend(
+                best.iter().enumerate().map(|(o, b)| b.map_or(none, |(x, _)| x * width as u32 + o as u32)),
+            );
+        }
+        let at = Tensor::from_vec(at, self.n_nodes * width, edge_values.device())?;
+        let padded = Tensor::cat(
+            &[&edge_values.flatten_all()?, &Tensor::zeros(1, edge_values.dtype(), edge_values.device())?],
+            0,
+        )?;
+        padded.index_select(&at, 0)?.reshape((self.n_nodes, width))
     }
 }
 
@@ -126,7 +163,7 @@ impl GnnPolicy {
             Architecture::Linear => None,
             Architecture::NonLinear => Some((
                 Mlp::new(3 * l, l, n, act, vb.pp("core.edge"))?,
-                Mlp::new(2 * l, l, n, act, vb.pp("core.node"))?,
+                Mlp::new((cfg.aggregation.blocks() + 1) * l, l, n, act, vb.pp("core.node"))?,
             )),
         };
         let decoder_edge = Mlp::new(l, l, n, act, vb.pp("decoder.edge"))?;
@@ -157,7 +194,12 @@ impl GnnPolicy {
                     let hs = h.index_select(&g.senders, 0)?;
                     e = core_edge.forward(&Tensor::cat(&[&e, &hr, &hs], 1)?)?;
                     let agg = g.mean_received(&e)?;
-                    h = core_node.forward(&Tensor::cat(&[&agg, &h], 1)?)?;
+                    h = match self.cfg.aggregation {
+                        Aggregation::Mean => core_node.forward(&Tensor::cat(&[&agg, &h], 1)?)?,
+                        Aggregation::MeanMax => {
+                            core_node.forward(&Tensor::cat(&[&agg, &g.max_received(&e)?, &h], 1)?)?
+                        }
+                    };
                     taps.push(self.decoder_edge.forward(&e.index_select(&g.candidates, 0)?)?);
                 }
             }
