@@ -63,8 +63,6 @@ pub struct GraphTensors {
     pub candidates: Tensor,
     /// Number of nodes.
     pub n_nodes: usize,
-    /// Each node's in-edges in edge order (where the maximum aggregation looks).
-    in_edges: Vec<Vec<u32>>,
 }
 
 impl GraphTensors {
@@ -88,12 +86,7 @@ impl GraphTensors {
             edge_base += g.n_edges() as u32;
         }
         let (v, e) = (node_base as usize, edge_base as usize);
-        let mut in_edges = vec![Vec::new(); v];
-        for (x, &r) in receivers.iter().enumerate() {
-            in_edges[r as usize].push(x as u32);
-        }
         Ok(Self {
-            in_edges,
             nodes: Tensor::from_vec(nodes, (v, width), dev)?,
             edges: Tensor::from_vec(edges, (e, super::features::EDGE_FEATURES), dev)?,
             senders: Tensor::from_vec(senders, e, dev)?,
@@ -116,22 +109,20 @@ impl GraphTensors {
     /// kernel breaks ties), then gathered, so the gradient flows to that edge alone.
     fn max_received(&self, edge_values: &Tensor) -> Result<Tensor> {
         let (n_edges, width) = edge_values.dims2()?;
-        let values = edge_values.to_vec2::<f32>()?;
+        let values = edge_values.flatten_all()?.to_vec1::<f32>()?;
+        // Per node and element, the flat index of the value held so far; `none` (the zero padded on
+        // below) where nothing is received.
         let none = (n_edges * width) as u32;
-        let mut at = Vec::with_capacity(self.n_nodes * width);
-        for edges in &self.in_edges {
-            let mut best: Vec<Option<(u32, f32)>> = vec![None; width];
-            for &x in edges {
-                for (b, &value) in best.iter_mut().zip(&values[x as usize]) {
-                    // Strictly greater keeps the first edge on ties.
-                    if b.is_none_or(|(_, held)| value > held) {
-                        *b = Some((x, value));
-                    }
+        let mut at = vec![none; self.n_nodes * width];
+        for (x, r) in self.receivers.to_vec1::<u32>()?.into_iter().enumerate() {
+            let held = &mut at[r as usize * width..(r as usize + 1) * width];
+            for (o, slot) in held.iter_mut().enumerate() {
+                let i = x * width + o;
+                // Edges come in order, so strictly greater keeps the first edge on ties.
+                if *slot == none || values[i] > values[*slot as usize] {
+                    *slot = i as u32;
                 }
             }
-            at.extend(
-                best.iter().enumerate().map(|(o, b)| b.map_or(none, |(x, _)| x * width as u32 + o as u32)),
-            );
         }
         let at = Tensor::from_vec(at, self.n_nodes * width, edge_values.device())?;
         let padded = Tensor::cat(
