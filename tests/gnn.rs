@@ -334,7 +334,7 @@ fn hand_written_gradients_match_candle_autograd() {
             let reference = reference_of(var);
             assert_eq!(my_grads[name].len(), reference.len(), "{name}");
             for (i, (a, b)) in my_grads[name].iter().zip(&reference).enumerate() {
-                // Relative 1e-3, with a floor for entries near zero: 1e-3 of the tensor's largest
+                // Relative 1e-3, with a floor for entries near zero: 1e-4 of the tensor's largest
                 // gradient, and no less than 1e-5 of the largest of all (where a tensor's gradients
                 // vanish at random weights, as deep in the core, they are f32 noise). Per tensor because
                 // the core's gradients are orders of magnitude below the decoder's, so one floor for all
@@ -345,7 +345,7 @@ fn hand_written_gradients_match_candle_autograd() {
                 let last_decoder_bias = format!("decoder.edge.{}.bias", cfg.mlp_layers - 1);
                 let exact_zero =
                     name == "output.bias" || (arch == Architecture::NonLinear && *name == last_decoder_bias);
-                let floor = if exact_zero { 1e-6 } else { (1e-3 * largest(&reference)).max(1e-5 * scale) };
+                let floor = if exact_zero { 1e-6 } else { (1e-4 * largest(&reference)).max(1e-5 * scale) };
                 let tol = 1e-3 * b.abs() + floor;
                 assert!(
                     (a - b).abs() <= tol,
