@@ -224,14 +224,17 @@ fn arb_fleet() -> impl Strategy<Value = (Snapshot, Vec<bool>)> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
 
-    /// Asynchronous decisions with every shipped model: robots not asked keep their waypoint (in transit,
+    /// Asynchronous decisions with every shipped model, with its own and the joint decoder: robots not asked keep their waypoint (in transit,
     /// the one they are committed to), and the robots asked move to a neighbour or stay, never onto a
     /// waypoint another robot holds or is given, never swapping.
     #[test]
     fn asynchronous_decisions_never_conflict_with_committed_robots((snapshot, deciding) in arb_fleet()) {
         let at = snapshot.robot_waypoints();
-        for model in covplan::gnn::SHIPPED_MODELS {
+        let kernels = covplan::gnn::SHIPPED_MODELS.iter().flat_map(|model| {
             let kernel = model.kernel().unwrap();
+            [kernel.clone(), kernel.with_decoder(covplan::gnn::Decoder::Joint)]
+        });
+        for kernel in kernels {
             let decision = covplan::gnn::decide_for(&kernel, &snapshot, &deciding, &mut Default::default());
             let targets = &decision.targets;
             let mut given = HashSet::new();

@@ -162,6 +162,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         rollout_margin: 1,
         features: cmd.features,
         aggregation: covplan::gnn::Aggregation::Mean,
+        decoder: covplan::gnn::Decoder::Greedy,
         latent: 16,
         limit: None,
         out: cmd.out.join("run"),

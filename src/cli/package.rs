@@ -115,6 +115,9 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
     if options.config.aggregation != covplan::gnn::Aggregation::Mean {
         command += &format!(" --aggregation {}", options.config.aggregation.name());
     }
+    if options.config.decoder != covplan::gnn::Decoder::Greedy {
+        command += &format!(" --decoder {}", options.config.decoder.name());
+    }
     if let Some(init) = &options.init {
         command += &format!(" --init {}", init.display());
     }

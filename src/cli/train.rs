@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use covplan::gnn::{Aggregation, Architecture, FeatureSet, GnnConfig};
+use covplan::gnn::{Aggregation, Architecture, Decoder, FeatureSet, GnnConfig};
 use covplan::routing::RecedingHorizonExpert;
 use covplan::train::{
     DaggerTeacher, Demonstration, EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train,
@@ -82,6 +82,11 @@ pub(crate) struct TrainCmd {
     /// (the mean and the elementwise maximum side by side).
     #[arg(long, default_value = "mean", value_parser = parse_aggregation)]
     pub(super) aggregation: Aggregation,
+    /// How the policy's logits become targets, in its DAgger rounds and validation and wherever the model
+    /// runs: greedy (the most confident robot first) or joint (the team's most likely conflict-free
+    /// targets).
+    #[arg(long, default_value = "greedy", value_parser = parse_decoder)]
+    pub(super) decoder: Decoder,
     /// Latent width (the kernel runs 4, 8, 16, 32 and 64).
     #[arg(long, default_value_t = 16)]
     pub(super) latent: usize,
@@ -105,6 +110,13 @@ pub(crate) enum TeacherArg {
 pub(super) fn parse_features(text: &str) -> Result<FeatureSet, String> {
     FeatureSet::parse(text).ok_or_else(|| {
         let known: Vec<&str> = FeatureSet::ALL.iter().map(|f| f.name()).collect();
+        format!("`{text}`: expected one of {}", known.join(", "))
+    })
+}
+
+fn parse_decoder(text: &str) -> Result<Decoder, String> {
+    Decoder::parse(text).ok_or_else(|| {
+        let known: Vec<&str> = Decoder::ALL.iter().map(|d| d.name()).collect();
         format!("`{text}`: expected one of {}", known.join(", "))
     })
 }
@@ -156,6 +168,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
             GnnConfig {
                 latent: cmd.latent,
                 aggregation: cmd.aggregation,
+                decoder: cmd.decoder,
                 ..GnnConfig::paper(architecture, cmd.k)
             }
             .with_features(cmd.features),

@@ -77,6 +77,39 @@ impl Aggregation {
     }
 }
 
+/// How a policy step turns the robots' candidate probabilities into conflict-free targets. The decoder has
+/// no weights: a model's weights decode with either.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Decoder {
+    /// The most confident robot first, each taking its best candidate nobody has taken (every model
+    /// before `joint`).
+    #[default]
+    #[serde(rename = "greedy")]
+    Greedy,
+    /// The conflict-free targets with the largest sum of log-probabilities over the team (exact per group
+    /// of robots that share candidates, up to 64 robots a group).
+    #[serde(rename = "joint")]
+    Joint,
+}
+
+impl Decoder {
+    /// Both.
+    pub const ALL: [Decoder; 2] = [Decoder::Greedy, Decoder::Joint];
+
+    /// Its one spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Greedy => "greedy",
+            Self::Joint => "joint",
+        }
+    }
+
+    /// The decoder of that spelling.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|d| d.name() == name)
+    }
+}
+
 /// A model's shape. Weights are named after the modules (`encoder.node.0.weight`, ...).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -97,6 +130,9 @@ pub struct GnnConfig {
     /// How the core aggregates; the paper's mean when absent (every model before `mean-max`).
     #[serde(default, skip_serializing_if = "is_mean")]
     pub aggregation: Aggregation,
+    /// How its logits become targets; the greedy decoder when absent (every model before `joint`).
+    #[serde(default, skip_serializing_if = "is_greedy")]
+    pub decoder: Decoder,
     /// Node feature width; must be the feature set's (4 for the paper's, 7 for `distances`).
     #[serde(default = "default_node_features")]
     pub node_features: usize,
@@ -123,6 +159,9 @@ fn is_paper(features: &FeatureSet) -> bool {
 fn is_mean(aggregation: &Aggregation) -> bool {
     *aggregation == Aggregation::Mean
 }
+fn is_greedy(decoder: &Decoder) -> bool {
+    *decoder == Decoder::Greedy
+}
 
 impl GnnConfig {
     /// The paper's setting for `architecture` with receptive field `k`.
@@ -134,6 +173,7 @@ impl GnnConfig {
             mlp_layers: default_mlp_layers(),
             features: FeatureSet::Paper,
             aggregation: Aggregation::Mean,
+            decoder: Decoder::Greedy,
             node_features: NODE_FEATURES,
             edge_features: EDGE_FEATURES,
         }
@@ -142,6 +182,11 @@ impl GnnConfig {
     /// The same model shape with node features `features`.
     pub fn with_features(self, features: FeatureSet) -> Self {
         Self { features, node_features: features.node_width(), ..self }
+    }
+
+    /// Whether `other` has the same weights' shapes (it may decode differently).
+    pub fn same_shape(&self, other: &GnnConfig) -> bool {
+        *self == GnnConfig { decoder: self.decoder, ..other.clone() }
     }
 
     /// Checks the values a model can be built from.
@@ -238,7 +283,16 @@ mod tests {
         assert!(GnnConfig { aggregation: Aggregation::MeanMax, ..lin.clone() }.validate().is_err());
         // A paper config reads and writes as before the feature sets (its file hashes stay valid).
         let text = serde_json::to_string(&nl).unwrap();
-        assert!(!text.contains("\"features\"") && !text.contains("\"aggregation\""));
+        assert!(
+            !text.contains("\"features\"")
+                && !text.contains("\"aggregation\"")
+                && !text.contains("\"decoder\"")
+        );
+        // The decoder has no weights: a joint config is the same shape and writes its decoder.
+        let joint = GnnConfig { decoder: Decoder::Joint, ..nl.clone() };
+        assert!(joint.same_shape(&nl) && joint != nl && !max.same_shape(&nl));
+        assert_eq!(joint.parameter_count(), nl.parameter_count());
+        assert!(serde_json::to_string(&joint).unwrap().contains("\"decoder\":\"joint\""));
         assert_eq!(serde_json::from_str::<GnnConfig>(&text).unwrap(), nl);
     }
 }

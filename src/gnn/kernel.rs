@@ -502,6 +502,12 @@ impl Kernel {
         self
     }
 
+    /// The same weights decoded by `decoder` (it has no weights of its own).
+    pub fn with_decoder(mut self, decoder: super::Decoder) -> Self {
+        self.cfg.decoder = decoder;
+        self
+    }
+
     /// The configuration.
     pub fn config(&self) -> &GnnConfig {
         &self.cfg

@@ -7,6 +7,7 @@
 pub mod config;
 pub mod features;
 pub mod grad;
+mod joint;
 pub mod kernel;
 pub mod model;
 pub mod rollout;
@@ -18,8 +19,9 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use rand::Rng;
 
-pub use config::{Aggregation, Architecture, GnnConfig};
+pub use config::{Aggregation, Architecture, Decoder, GnnConfig};
 pub use features::{FeatureSet, ObsGraph};
+pub use joint::MAX_JOINT_COMPONENT;
 pub use kernel::{Kernel, Workspace};
 pub use model::{GnnPolicy, GraphTensors};
 pub use rollout::RolloutTeacher;
@@ -472,6 +474,9 @@ pub fn decide_for(
     let scores = kernel.logits(&graph, workspace).to_vec();
     let probabilities = candidate_probabilities(&graph, &scores);
     let mut targets = decode_for(&graph, &scores, &probabilities, Some(deciding));
+    if kernel.config().decoder == Decoder::Joint {
+        targets = joint::decode_joint(&graph, &probabilities, Some(deciding), targets);
+    }
     let held_by_rule = crate::core::sim::resolve_moves(snapshot.robot_waypoints(), &mut targets);
     let held_back = (0..graph.n_robots)
         .map(|r| {

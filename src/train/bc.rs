@@ -519,7 +519,8 @@ pub fn train(
         let start = match &options.init {
             Some(dir) => {
                 let (cfg, tensors) = load_checked_tensors(dir)?;
-                if cfg != options.config {
+                // The decoder has no weights: a model may start from one that decodes otherwise.
+                if !cfg.same_shape(&options.config) {
                     return Err(TrainError::Invalid(format!(
                         "init: {} holds a {cfg:?} model, the run trains a {:?} one",
                         dir.display(),
