@@ -34,17 +34,24 @@ pub enum FeatureSet {
     /// The flags and three hop distances.
     #[serde(rename = "distances")]
     Distances,
+    /// `distances` and, per waypoint, `1 / (1 + d)` for `d` the hop distance to the second-nearest robot
+    /// (another robot than the nearest; 0 when there is none within [`DISTANCE_CAP`] hops). Why: with the
+    /// nearest robot's distance alone a waypoint cannot say whether it is contested, and which robot
+    /// should go where the work is, given where the others are, is the decision the expert makes jointly.
+    #[serde(rename = "rivals")]
+    Rivals,
 }
 
 impl FeatureSet {
     /// Both sets.
-    pub const ALL: [FeatureSet; 2] = [FeatureSet::Paper, FeatureSet::Distances];
+    pub const ALL: [FeatureSet; 3] = [FeatureSet::Paper, FeatureSet::Distances, FeatureSet::Rivals];
 
     /// Node feature width.
     pub fn node_width(self) -> usize {
         match self {
             Self::Paper => NODE_FEATURES,
             Self::Distances => NODE_FEATURES + 3,
+            Self::Rivals => NODE_FEATURES + 4,
         }
     }
 
@@ -53,6 +60,7 @@ impl FeatureSet {
         match self {
             Self::Paper => "paper",
             Self::Distances => "distances",
+            Self::Rivals => "rivals",
         }
     }
 
@@ -65,7 +73,7 @@ impl FeatureSet {
     fn reach(self) -> u32 {
         match self {
             Self::Paper => 0,
-            Self::Distances => DISTANCE_CAP,
+            Self::Distances | Self::Rivals => DISTANCE_CAP,
         }
     }
 }
@@ -176,20 +184,19 @@ impl ObsGraph {
         kept: impl Iterator<Item = u32> + Clone,
         node: impl Fn(u32) -> Option<u32>,
         features: FeatureSet,
-        extra: &[[f32; 3]],
+        extra: &[[f32; 4]],
     ) -> Self {
         let graph = snapshot.graph();
         let r = snapshot.num_robots();
         let scale = graph.median_edge_length().filter(|&m| m > 0.0).unwrap_or(1.0);
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let width = features.node_width();
-        let distances = features == FeatureSet::Distances;
+        // Extra features after the four flags: 3 distances, and a fourth for `rivals`.
+        let n_extra = features.node_width() - NODE_FEATURES;
         let mut node_features = Vec::with_capacity((r + kept.clone().count()) * width);
         for _ in 0..r {
             node_features.extend_from_slice(&[1.0, 0.0, 0.0, 0.0]);
-            if distances {
-                node_features.extend_from_slice(&[0.0; 3]);
-            }
+            node_features.extend(std::iter::repeat_n(0.0, n_extra));
         }
         for v in kept.clone() {
             node_features.extend_from_slice(&[
@@ -198,8 +205,8 @@ impl ObsGraph {
                 flag(snapshot.is_interest(v)),
                 flag(snapshot.is_frontier(v)),
             ]);
-            if distances {
-                node_features.extend_from_slice(&extra[v as usize]);
+            if n_extra > 0 {
+                node_features.extend_from_slice(&extra[v as usize][..n_extra]);
             }
         }
         let n_motion: usize = kept.clone().map(|v| graph.degree(v)).sum();
@@ -275,13 +282,16 @@ fn distance_features(
     snapshot: &Snapshot,
     features: FeatureSet,
     from_robots: Option<&[u32]>,
-) -> Vec<[f32; 3]> {
-    if features != FeatureSet::Distances {
+) -> Vec<[f32; 4]> {
+    if features == FeatureSet::Paper {
         return Vec::new();
     }
     let n = snapshot.len() as u32;
     let inside = |v: u32| from_robots.is_none_or(|h| h[v as usize] != u32::MAX);
-    let mut out = vec![[0.0f32; 3]; n as usize];
+    let mut out = vec![[0.0f32; 4]; n as usize];
+    if features == FeatureSet::Rivals {
+        second_nearest_search(snapshot, &inside, |v, d| out[v][3] = closeness(d));
+    }
     let mut hops = vec![u32::MAX; n as usize];
     let interest: Vec<u32> = (0..n).filter(|&v| inside(v) && snapshot.is_interest(v)).collect();
     capped_search(snapshot, &inside, interest, &mut hops, |v, d| out[v][0] = closeness(d));
@@ -299,6 +309,55 @@ fn distance_features(
         }
     }
     out
+}
+
+/// Breadth-first search from every robot's waypoint at once, over the waypoints `inside` admits, to
+/// [`DISTANCE_CAP`] hops, where a waypoint takes the first two distinct robots that reach it:
+/// `found(v, d)` for every waypoint two robots reach, `d` its hops from the second-nearest. Breadth-first
+/// order makes the first two arrivals from distinct robots the two nearest, so the cost is at most two
+/// searches'.
+fn second_nearest_search(
+    snapshot: &Snapshot,
+    inside: &impl Fn(u32) -> bool,
+    mut found: impl FnMut(usize, u32),
+) {
+    let n = snapshot.len();
+    // Per waypoint the robots (indices) that reached it, at most two.
+    let mut reached: Vec<[u32; 2]> = vec![[u32::MAX; 2]; n];
+    let mut queue: Vec<(u32, u32, u32)> = Vec::new();
+    for (r, &w) in snapshot.robot_waypoints().iter().enumerate() {
+        let slot = &mut reached[w as usize];
+        if slot[0] == u32::MAX {
+            slot[0] = r as u32;
+        } else if slot[1] == u32::MAX {
+            slot[1] = r as u32;
+            found(w as usize, 0);
+        }
+        queue.push((w, r as u32, 0));
+    }
+    let mut head = 0;
+    while head < queue.len() {
+        let (u, robot, d) = queue[head];
+        head += 1;
+        if d >= DISTANCE_CAP {
+            continue;
+        }
+        for &w in snapshot.graph().neighbours(u) {
+            if !inside(w) {
+                continue;
+            }
+            let slot = &mut reached[w as usize];
+            if slot[0] == u32::MAX {
+                slot[0] = robot;
+            } else if slot[1] == u32::MAX && slot[0] != robot {
+                slot[1] = robot;
+                found(w as usize, d + 1);
+            } else {
+                continue;
+            }
+            queue.push((w, robot, d + 1));
+        }
+    }
 }
 
 /// `1 / (1 + d)` within [`DISTANCE_CAP`] hops, 0 beyond.
@@ -363,5 +422,85 @@ mod tests {
         let second = g.candidate_edges[1] as usize;
         assert_eq!((g.senders[second], g.receivers[second], g.edge_features[second]), (1, 0, 1.0));
         assert_eq!(g.inverse_in_degree()[0], 1.0 / 3.0);
+    }
+
+    /// The `rivals` feature against a search from each robot alone, on the whole graph and on the part a
+    /// 3-layer model reads.
+    #[test]
+    fn rivals_is_the_second_nearest_robot() {
+        // A 30 x 4 grid with a few cells left out, robots spread along it.
+        let (w, h) = (30u64, 4u64);
+        let cell = |x: u64, y: u64| y * w + x;
+        let holes = [cell(5, 1), cell(5, 2), cell(17, 0), cell(17, 1), cell(17, 2)];
+        let wps: Vec<WaypointState> = (0..w * h)
+            .map(|id| WaypointState {
+                id,
+                position: [(id % w) as f64, (id / w) as f64],
+                interest: id % 7 == 0,
+                frontier: false,
+            })
+            .collect();
+        let mut edges = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                if x + 1 < w {
+                    edges.push((cell(x, y), cell(x + 1, y)));
+                }
+                if y + 1 < h {
+                    edges.push((cell(x, y), cell(x, y + 1)));
+                }
+            }
+        }
+        edges.retain(|(a, b)| !holes.contains(a) && !holes.contains(b));
+        let robots = [cell(1, 0), cell(3, 3), cell(12, 2), cell(29, 1)];
+        let states: Vec<RobotState> =
+            robots.iter().enumerate().map(|(i, &c)| RobotState::at(i as u64, c)).collect();
+        let snap = Snapshot::new(&wps, &edges, &states).unwrap();
+        let graph = snap.graph();
+        let n = snap.len();
+        let hops_from = |start: u32| {
+            let mut d = vec![u32::MAX; n];
+            d[start as usize] = 0;
+            let mut queue = std::collections::VecDeque::from([start]);
+            while let Some(u) = queue.pop_front() {
+                for &v in graph.neighbours(u) {
+                    if d[v as usize] == u32::MAX {
+                        d[v as usize] = d[u as usize] + 1;
+                        queue.push_back(v);
+                    }
+                }
+            }
+            d
+        };
+        let each: Vec<Vec<u32>> = snap.robot_waypoints().iter().map(|&r| hops_from(r)).collect();
+        let expect = |v: usize| {
+            let mut ds: Vec<u32> = each.iter().map(|d| d[v]).collect();
+            ds.sort_unstable();
+            closeness(ds[1])
+        };
+        let width = FeatureSet::Rivals.node_width();
+        let whole = ObsGraph::with_features(&snap, FeatureSet::Rivals);
+        let distances = ObsGraph::with_features(&snap, FeatureSet::Distances);
+        let dw = FeatureSet::Distances.node_width();
+        let r = snap.num_robots();
+        for v in 0..n {
+            let row = &whole.node_features[(r + v) * width..(r + v + 1) * width];
+            assert_eq!(row[width - 1], expect(v), "waypoint {v}");
+            assert_eq!(&row[..dw], &distances.node_features[(r + v) * dw..(r + v + 1) * dw], "waypoint {v}");
+        }
+        assert!((0..n).any(|v| expect(v) > 0.0) && (0..n).any(|v| expect(v) == 0.0));
+        let near = ObsGraph::near_robots(&snap, 3, FeatureSet::Rivals);
+        assert!(near.n_nodes < whole.n_nodes);
+        // The kept waypoints are in snapshot order; each keeps its whole-graph features.
+        let kept: Vec<usize> = (0..n).filter(|&v| each.iter().any(|d| d[v] <= 4)).collect();
+        assert_eq!(near.n_nodes, r + kept.len());
+        for (i, &v) in kept.iter().enumerate() {
+            let row = &near.node_features[(r + i) * width..(r + i + 1) * width];
+            assert_eq!(
+                row,
+                &whole.node_features[(r + v) * width..(r + v + 1) * width],
+                "cut graph, waypoint {v}"
+            );
+        }
     }
 }
