@@ -107,25 +107,24 @@ pub(crate) enum TeacherArg {
     Rollout,
 }
 
-pub(super) fn parse_features(text: &str) -> Result<FeatureSet, String> {
-    FeatureSet::parse(text).ok_or_else(|| {
-        let known: Vec<&str> = FeatureSet::ALL.iter().map(|f| f.name()).collect();
+/// The one of `all` spelled `text` (by `name`), or an error listing every spelling.
+fn parse_named<T: Copy>(text: &str, all: &[T], name: fn(T) -> &'static str) -> Result<T, String> {
+    all.iter().copied().find(|&x| name(x) == text).ok_or_else(|| {
+        let known: Vec<&str> = all.iter().map(|&x| name(x)).collect();
         format!("`{text}`: expected one of {}", known.join(", "))
     })
+}
+
+pub(super) fn parse_features(text: &str) -> Result<FeatureSet, String> {
+    parse_named(text, &FeatureSet::ALL, FeatureSet::name)
 }
 
 fn parse_decoder(text: &str) -> Result<Decoder, String> {
-    Decoder::parse(text).ok_or_else(|| {
-        let known: Vec<&str> = Decoder::ALL.iter().map(|d| d.name()).collect();
-        format!("`{text}`: expected one of {}", known.join(", "))
-    })
+    parse_named(text, &Decoder::ALL, Decoder::name)
 }
 
 fn parse_aggregation(text: &str) -> Result<Aggregation, String> {
-    Aggregation::parse(text).ok_or_else(|| {
-        let known: Vec<&str> = Aggregation::ALL.iter().map(|a| a.name()).collect();
-        format!("`{text}`: expected one of {}", known.join(", "))
-    })
+    parse_named(text, &Aggregation::ALL, Aggregation::name)
 }
 
 /// Every demonstration of the dataset files `paths`, in order.
