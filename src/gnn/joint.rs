@@ -54,13 +54,13 @@ fn decode_joint_within(
 ) -> Vec<u32> {
     let robots = graph.n_robots;
     let range = |r: usize| graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize;
-    let own = |r: usize| graph.candidate_waypoints[range(r).start];
     let decides = |r: usize| deciding.is_none_or(|d| d[r]);
-    // Per robot the candidates it may take, as (waypoint, weight); a robot that does not decide stays.
+    // Per robot the candidates it may take, as (waypoint, weight), its own waypoint first (as a robot's
+    // candidates come); a robot that does not decide may only stay.
     let options: Vec<Vec<(u32, i64)>> = (0..robots)
         .map(|r| {
             if !decides(r) {
-                return vec![(own(r), 0)];
+                return vec![(graph.candidate_waypoints[range(r).start], 0)];
             }
             range(r)
                 .map(|c| {
@@ -89,7 +89,7 @@ fn decode_joint_within(
     }
     let mut targets = greedy;
     for team in members.values().filter(|t| t.len() >= 2 && t.len() <= MAX_JOINT_COMPONENT) {
-        if let Some(assigned) = solve_component(team, &options, &|r| own(r), &mut budget) {
+        if let Some(assigned) = solve_component(team, &options, &mut budget) {
             for (&r, w) in team.iter().zip(assigned) {
                 targets[r] = w;
             }
@@ -101,12 +101,7 @@ fn decode_joint_within(
 /// The most likely conflict-free targets of the robots `team`, or `None` when `budget` runs out first (or
 /// no assignment avoids a forbidden move, which cannot happen: every robot may stay, and staying never
 /// conflicts).
-fn solve_component(
-    team: &[usize],
-    options: &[Vec<(u32, i64)>],
-    own: &dyn Fn(usize) -> u32,
-    budget: &mut u64,
-) -> Option<Vec<u32>> {
+fn solve_component(team: &[usize], options: &[Vec<(u32, i64)>], budget: &mut u64) -> Option<Vec<u32>> {
     let mut columns: Vec<u32> = team.iter().flat_map(|&r| options[r].iter().map(|&(w, _)| w)).collect();
     columns.sort_unstable();
     columns.dedup();
@@ -114,14 +109,15 @@ fn solve_component(
     // Moves forbidden so far, as (row, column), to break swaps.
     let mut forbidden: Vec<(usize, usize)> = Vec::new();
     let cost = (team.len() * team.len() * columns.len()) as u64;
+    let mut allowed = vec![FORBIDDEN; team.len() * columns.len()];
+    for (row, &r) in team.iter().enumerate() {
+        for &(w, weight) in &options[r] {
+            allowed[row * columns.len() + column_of(w)] = weight;
+        }
+    }
     let mut solve = |forbidden: &[(usize, usize)]| -> Option<(i64, Vec<usize>)> {
         *budget = budget.checked_sub(cost)?;
-        let mut weights = vec![FORBIDDEN; team.len() * columns.len()];
-        for (row, &r) in team.iter().enumerate() {
-            for &(w, weight) in &options[r] {
-                weights[row * columns.len() + column_of(w)] = weight;
-            }
-        }
+        let mut weights = allowed.clone();
         for &(row, col) in forbidden {
             weights[row * columns.len() + col] = FORBIDDEN;
         }
@@ -129,7 +125,7 @@ fn solve_component(
         let (total, assignment) = kuhn_munkres(&matrix);
         (total > FORBIDDEN / 2).then_some((total, assignment))
     };
-    let own_column: Vec<usize> = team.iter().map(|&r| column_of(own(r))).collect();
+    let own_column: Vec<usize> = team.iter().map(|&r| column_of(options[r][0].0)).collect();
     let mut best = solve(&forbidden)?;
     loop {
         // The first swap, by row order: row a takes b's waypoint and b takes a's.
