@@ -224,9 +224,9 @@ fn arb_fleet() -> impl Strategy<Value = (Snapshot, Vec<bool>)> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
 
-    /// Asynchronous decisions with every shipped model, with its own and the joint decoder: robots not asked keep their waypoint (in transit,
-    /// the one they are committed to), and the robots asked move to a neighbour or stay, never onto a
-    /// waypoint another robot holds or is given, never swapping.
+    /// Asynchronous decisions with every shipped model, with its own and the joint decoder: robots not
+    /// asked keep their waypoint (in transit, the one they are committed to), and the robots asked move to
+    /// a neighbour or stay, never onto a waypoint another robot holds or is given, never swapping.
     #[test]
     fn asynchronous_decisions_never_conflict_with_committed_robots((snapshot, deciding) in arb_fleet()) {
         let at = snapshot.robot_waypoints();

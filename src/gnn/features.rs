@@ -289,15 +289,16 @@ fn distance_features(
     let n = snapshot.len() as u32;
     let inside = |v: u32| from_robots.is_none_or(|h| h[v as usize] != u32::MAX);
     let mut out = vec![[0.0f32; 4]; n as usize];
-    if features == FeatureSet::Rivals {
-        second_nearest_search(snapshot, &inside, |v, d| out[v][3] = closeness(d));
-    }
     let mut hops = vec![u32::MAX; n as usize];
     let interest: Vec<u32> = (0..n).filter(|&v| inside(v) && snapshot.is_interest(v)).collect();
     capped_search(snapshot, &inside, interest, &mut hops, |v, d| out[v][0] = closeness(d));
     let frontier: Vec<u32> = (0..n).filter(|&v| inside(v) && snapshot.is_frontier(v)).collect();
     capped_search(snapshot, &inside, frontier, &mut hops, |v, d| out[v][1] = closeness(d));
     match from_robots {
+        // The nearest robot's distance comes with the second-nearest's.
+        _ if features == FeatureSet::Rivals => {
+            two_nearest_search(snapshot, &inside, |v, rank, d| out[v][2 + rank] = closeness(d));
+        }
         Some(from_robots) => {
             for (row, &d) in out.iter_mut().zip(from_robots) {
                 row[2] = closeness(d);
@@ -313,13 +314,13 @@ fn distance_features(
 
 /// Breadth-first search from every robot's waypoint at once, over the waypoints `inside` admits, to
 /// [`DISTANCE_CAP`] hops, where a waypoint takes the first two distinct robots that reach it:
-/// `found(v, d)` for every waypoint two robots reach, `d` its hops from the second-nearest. Breadth-first
-/// order makes the first two arrivals from distinct robots the two nearest, so the cost is at most two
-/// searches'.
-fn second_nearest_search(
+/// `found(v, rank, d)` for every waypoint a robot reaches, `d` its hops from the nearest robot (`rank`
+/// 0) and, when a second one reaches it, from the second-nearest (`rank` 1). Breadth-first order makes the
+/// first two arrivals from distinct robots the two nearest, so the cost is at most two searches'.
+fn two_nearest_search(
     snapshot: &Snapshot,
     inside: &impl Fn(u32) -> bool,
-    mut found: impl FnMut(usize, u32),
+    mut found: impl FnMut(usize, usize, u32),
 ) {
     let n = snapshot.len();
     // Per waypoint the robots (indices) that reached it, at most two.
@@ -329,9 +330,10 @@ fn second_nearest_search(
         let slot = &mut reached[w as usize];
         if slot[0] == u32::MAX {
             slot[0] = r as u32;
+            found(w as usize, 0, 0);
         } else if slot[1] == u32::MAX {
             slot[1] = r as u32;
-            found(w as usize, 0);
+            found(w as usize, 1, 0);
         }
         queue.push((w, r as u32, 0));
     }
@@ -349,9 +351,10 @@ fn second_nearest_search(
             let slot = &mut reached[w as usize];
             if slot[0] == u32::MAX {
                 slot[0] = robot;
+                found(w as usize, 0, d + 1);
             } else if slot[1] == u32::MAX && slot[0] != robot {
                 slot[1] = robot;
-                found(w as usize, d + 1);
+                found(w as usize, 1, d + 1);
             } else {
                 continue;
             }
