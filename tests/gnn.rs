@@ -288,18 +288,21 @@ fn hand_written_gradients_match_candle_autograd() {
     };
     let (paper, distances) = (FeatureSet::Paper, FeatureSet::Distances);
     let (mean, max) = (Aggregation::Mean, Aggregation::MeanMax);
-    for (arch, latent, k, features, aggregation) in [
-        (Architecture::NonLinear, 8, 3, paper, mean),
-        (Architecture::Linear, 8, 3, paper, mean),
-        (Architecture::NonLinear, 16, 19, paper, mean),
-        (Architecture::Linear, 16, 19, paper, mean),
-        (Architecture::NonLinear, 8, 3, distances, mean),
-        (Architecture::Linear, 16, 19, distances, mean),
-        (Architecture::NonLinear, 8, 3, paper, max),
-        (Architecture::NonLinear, 16, 6, distances, max),
+    for (arch, latent, k, features, aggregation, layers) in [
+        (Architecture::NonLinear, 8, 3, paper, mean, 3),
+        (Architecture::Linear, 8, 3, paper, mean, 3),
+        (Architecture::NonLinear, 16, 19, paper, mean, 3),
+        (Architecture::Linear, 16, 19, paper, mean, 3),
+        (Architecture::NonLinear, 8, 3, distances, mean, 3),
+        (Architecture::Linear, 16, 19, distances, mean, 3),
+        (Architecture::NonLinear, 8, 3, paper, max, 3),
+        (Architecture::NonLinear, 16, 6, distances, max, 3),
+        (Architecture::NonLinear, 8, 3, distances, max, 4),
+        (Architecture::Linear, 8, 3, paper, mean, 2),
     ] {
         let samples = samples_with(features);
-        let cfg = GnnConfig { latent, aggregation, ..GnnConfig::paper(arch, k) }.with_features(features);
+        let cfg = GnnConfig { latent, aggregation, mlp_layers: layers, ..GnnConfig::paper(arch, k) }
+            .with_features(features);
         let tensors: HashMap<String, Tensor> =
             random_tensors(&cfg, 11).unwrap().into_iter().map(|(k, t)| (k, (t * GAIN).unwrap())).collect();
         let varmap = VarMap::new();
@@ -349,7 +352,7 @@ fn hand_written_gradients_match_candle_autograd() {
                 let tol = 1e-3 * b.abs() + floor;
                 assert!(
                     (a - b).abs() <= tol,
-                    "{arch:?} {aggregation:?} K={k} {name}[{i}]: hand {a} vs candle {b}"
+                    "{arch:?} {aggregation:?} K={k} layers={layers} {name}[{i}]: hand {a} vs candle {b}"
                 );
             }
         }

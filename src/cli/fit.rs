@@ -164,6 +164,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         aggregation: covplan::gnn::Aggregation::Mean,
         decoder: covplan::gnn::Decoder::Greedy,
         latent: 16,
+        mlp_layers: 3,
         limit: None,
         out: cmd.out.join("run"),
     })?;

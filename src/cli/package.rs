@@ -109,6 +109,9 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
     if options.config.latent != 16 {
         command += &format!(" --latent {}", options.config.latent);
     }
+    if options.config.mlp_layers != 3 {
+        command += &format!(" --mlp-layers {}", options.config.mlp_layers);
+    }
     if options.config.features != covplan::gnn::FeatureSet::Paper {
         command += &format!(" --features {}", options.config.features.name());
     }
@@ -150,6 +153,7 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
         "architecture": arch,
         "k": options.config.k,
         "latent": options.config.latent,
+        "mlp_layers": options.config.mlp_layers,
         "features": options.config.features.name(),
         "parameters": options.config.parameter_count(),
         "training": {

@@ -90,6 +90,10 @@ pub(crate) struct TrainCmd {
     /// Latent width (the kernel runs 4, 8, 16, 32 and 64).
     #[arg(long, default_value_t = 16)]
     pub(super) latent: usize,
+    /// Layers per MLP (the paper's 3; 1 to 8). Each layer adds about a third of the kernel's time per
+    /// step at 3 layers, and capacity without widening the latent.
+    #[arg(long, default_value_t = 3)]
+    pub(super) mlp_layers: usize,
     /// Use only the first N episodes of the data.
     #[arg(long)]
     pub(super) limit: Option<usize>,
@@ -166,6 +170,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         ..TrainOptions::paper(
             GnnConfig {
                 latent: cmd.latent,
+                mlp_layers: cmd.mlp_layers,
                 aggregation: cmd.aggregation,
                 decoder: cmd.decoder,
                 ..GnnConfig::paper(architecture, cmd.k)
