@@ -473,10 +473,7 @@ pub fn decide_for(
     let graph = ObsGraph::near_robots(snapshot, kernel.config().k, kernel.config().features);
     let scores = kernel.logits(&graph, workspace).to_vec();
     let probabilities = candidate_probabilities(&graph, &scores);
-    let mut targets = decode_for(&graph, &scores, &probabilities, Some(deciding));
-    if kernel.config().decoder == Decoder::Joint {
-        targets = joint::decode_joint(&graph, &probabilities, Some(deciding), targets);
-    }
+    let mut targets = decode_by(kernel.config().decoder, &graph, &scores, &probabilities, Some(deciding));
     let held_by_rule = crate::core::sim::resolve_moves(snapshot.robot_waypoints(), &mut targets);
     let held_back = (0..graph.n_robots)
         .map(|r| {
@@ -524,6 +521,23 @@ pub fn decode_without_conflicts(graph: &ObsGraph, scores: &[f32]) -> Vec<u32> {
 /// [`decode_without_conflicts`] for a caller that already has [`candidate_probabilities`].
 pub fn decode_with_probabilities(graph: &ObsGraph, scores: &[f32], probabilities: &[f32]) -> Vec<u32> {
     decode_for(graph, scores, probabilities, None)
+}
+
+/// The targets `decoder` makes of the candidate logits `scores` (and their [`candidate_probabilities`]),
+/// for the robots `deciding` marks (all, for `None`). The joint decoder starts from the greedy one's
+/// targets: they are its answer wherever it does not run (lone robots, groups past its bounds).
+pub fn decode_by(
+    decoder: Decoder,
+    graph: &ObsGraph,
+    scores: &[f32],
+    probabilities: &[f32],
+    deciding: Option<&[bool]>,
+) -> Vec<u32> {
+    let greedy = decode_for(graph, scores, probabilities, deciding);
+    match decoder {
+        Decoder::Greedy => greedy,
+        Decoder::Joint => joint::decode_joint(graph, probabilities, deciding, greedy),
+    }
 }
 
 /// [`decode_with_probabilities`] where only the robots `deciding` marks (all, for `None`) choose; the

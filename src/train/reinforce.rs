@@ -26,8 +26,8 @@ use crate::core::rng::{derive_seed, seeded};
 use crate::core::{Scenario, Simulator, Task};
 use crate::eval::{evaluate, run_episode};
 use crate::gnn::{
-    GnnConfig, GnnController, Kernel, ObsGraph, Workspace, candidate_probabilities,
-    decode_with_probabilities, load_checked_tensors, save_model_dir,
+    GnnConfig, GnnController, Kernel, ObsGraph, Workspace, candidate_probabilities, decode_by,
+    load_checked_tensors, save_model_dir,
 };
 
 /// Fine-tuning settings.
@@ -192,8 +192,9 @@ impl Rollout {
 }
 
 /// Rolls `kernel` out on `scenario`, each robot's move drawn from its softmax at `temperature` (Gumbel
-/// noise on the logits, then the conflict-free decoder, so the move rule holds nobody back as in the
-/// deterministic policy).
+/// noise on the logits, then the model's own conflict-free decoder, so the move rule holds nobody back as
+/// in the deterministic policy). Under the joint decoder this is perturb-and-MAP: the team's most likely
+/// conflict-free moves under the perturbed logits, so a joint model learns from the decisions it makes.
 fn rollout(kernel: &Kernel, scenario: &Scenario, task: Task, temperature: f32, seed: u64) -> Result<Rollout> {
     let sim_err = |e: crate::core::CoreError| TrainError::Invalid(format!("{}: {e}", scenario.name()));
     let mut sim = Simulator::new(scenario, task).map_err(sim_err)?;
@@ -212,7 +213,7 @@ fn rollout(kernel: &Kernel, scenario: &Scenario, task: Task, temperature: f32, s
             })
             .collect();
         let probabilities = candidate_probabilities(&graph, &perturbed);
-        let targets = decode_with_probabilities(&graph, &perturbed, &probabilities);
+        let targets = decode_by(kernel.config().decoder, &graph, &perturbed, &probabilities, None);
         let labels = (0..graph.n_robots)
             .map(|r| {
                 let lo = graph.candidate_offsets[r] as usize;
@@ -406,6 +407,46 @@ pub fn finetune(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rollouts_sample_through_the_models_own_decoder() {
+        use crate::core::WaypointGraph;
+        use crate::core::sim::{EpisodeOptions, generate_scenario};
+        use crate::gnn::{Architecture, Decoder, random_tensors};
+        // A 10 x 10 grid with 8 robots started close together, so that robots often want one waypoint.
+        let positions = (0..100).map(|i| [(i % 10) as f64 * 5.0, (i / 10) as f64 * 5.0]).collect();
+        let mut edges = Vec::new();
+        for i in 0..100u32 {
+            if i % 10 != 9 {
+                edges.push((i, i + 1));
+            }
+            if i < 90 {
+                edges.push((i, i + 10));
+            }
+        }
+        let graph = WaypointGraph::new(positions, &edges).unwrap();
+        let options =
+            EpisodeOptions { robots: 8, horizon: 12, nearby_density: 2, ..EpisodeOptions::default() };
+        let cfg = GnnConfig::paper(Architecture::NonLinear, 3);
+        let greedy = Kernel::from_tensors(&cfg, &random_tensors(&cfg, 5).unwrap()).unwrap();
+        let joint = greedy.clone().with_decoder(Decoder::Joint);
+        let moves = |kernel: &Kernel, scenario: &Scenario, seed: u64| -> Vec<Vec<u32>> {
+            let r = rollout(kernel, scenario, Task::Coverage, 1.0, seed).unwrap();
+            r.steps.into_iter().map(|(_, labels)| labels).collect()
+        };
+        let mut differ = 0;
+        for seed in 0..6 {
+            let scenario = generate_scenario(&graph, &options, seed, "g".into(), "grid".into()).unwrap();
+            let a = moves(&joint, &scenario, seed);
+            // The same seed draws the same noise, so a rollout repeats.
+            assert_eq!(a, moves(&joint, &scenario, seed));
+            if a != moves(&greedy, &scenario, seed) {
+                differ += 1;
+            }
+        }
+        // Were the sampler to decode greedily whatever the model says, no rollout would differ.
+        assert!(differ > 0, "the joint model's rollouts were the greedy ones");
+    }
 
     fn rollout_of(rewards: &[u32]) -> Rollout {
         Rollout { steps: Vec::new(), rewards: rewards.to_vec() }
