@@ -31,6 +31,26 @@ impl WaypointGraph {
         Self::build(positions, edges, None)
     }
 
+    /// A `side x side` lattice, `spacing` metres apart with 4-neighbour edges, waypoint `y * side + x` at
+    /// `(x, y) * spacing`: the smallest map with room to move, for tests and examples.
+    pub fn lattice(side: u32, spacing: f64) -> Result<Self> {
+        let id = |x: u32, y: u32| y * side + x;
+        let mut positions = Vec::new();
+        let mut edges = Vec::new();
+        for y in 0..side {
+            for x in 0..side {
+                positions.push([f64::from(x) * spacing, f64::from(y) * spacing]);
+                if x + 1 < side {
+                    edges.push((id(x, y), id(x + 1, y)));
+                }
+                if y + 1 < side {
+                    edges.push((id(x, y), id(x, y + 1)));
+                }
+            }
+        }
+        Self::new(positions, &edges)
+    }
+
     /// [`WaypointGraph::new`] with metric edges: `lengths[i]` is edge i's length (finite and positive:
     /// metres, or a traversal time). Of an edge given twice, the shorter length counts.
     pub fn with_lengths(positions: Vec<[f64; 2]>, edges: &[(u32, u32)], lengths: &[f64]) -> Result<Self> {
@@ -698,6 +718,17 @@ mod tests {
         let positions = (0..n).map(|i| [i as f64 * 5.0, 0.0]).collect();
         let edges: Vec<(u32, u32)> = (1..n).map(|i| (i - 1, i)).collect();
         WaypointGraph::new(positions, &edges).unwrap()
+    }
+
+    #[test]
+    fn a_lattice_joins_each_waypoint_to_its_four_neighbours() {
+        let g = WaypointGraph::lattice(3, 2.0).unwrap();
+        assert_eq!(g.len(), 9);
+        // 2 edges a row and a column, 3 rows and 3 columns.
+        assert_eq!(g.num_edges(), 12);
+        assert_eq!(g.position(5), [4.0, 2.0]);
+        assert_eq!(g.neighbours(4), &[1, 3, 5, 7]);
+        assert_eq!(g.neighbours(0), &[1, 3]);
     }
 
     #[test]

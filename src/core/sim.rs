@@ -668,17 +668,7 @@ mod tests {
 
     #[test]
     fn generated_scenarios_follow_the_options() {
-        let positions = (0..100).map(|i| [(i % 10) as f64 * 5.0, (i / 10) as f64 * 5.0]).collect();
-        let mut edges = Vec::new();
-        for i in 0..100u32 {
-            if i % 10 != 9 {
-                edges.push((i, i + 1));
-            }
-            if i < 90 {
-                edges.push((i, i + 10));
-            }
-        }
-        let g = WaypointGraph::new(positions, &edges).unwrap();
+        let g = WaypointGraph::lattice(10, 5.0).unwrap();
         let opts = EpisodeOptions { robots: 4, ..EpisodeOptions::default() };
         let a = generate_scenario(&g, &opts, 9, "a".into(), "grid".into()).unwrap();
         let b = generate_scenario(&g, &opts, 9, "a".into(), "grid".into()).unwrap();

@@ -414,17 +414,7 @@ mod tests {
         use crate::core::sim::{EpisodeOptions, generate_scenario};
         use crate::gnn::{Architecture, Decoder, random_tensors};
         // A 10 x 10 grid with 8 robots started close together, so that robots often want one waypoint.
-        let positions = (0..100).map(|i| [(i % 10) as f64 * 5.0, (i / 10) as f64 * 5.0]).collect();
-        let mut edges = Vec::new();
-        for i in 0..100u32 {
-            if i % 10 != 9 {
-                edges.push((i, i + 1));
-            }
-            if i < 90 {
-                edges.push((i, i + 10));
-            }
-        }
-        let graph = WaypointGraph::new(positions, &edges).unwrap();
+        let graph = WaypointGraph::lattice(10, 5.0).unwrap();
         let options =
             EpisodeOptions { robots: 8, horizon: 12, nearby_density: 2, ..EpisodeOptions::default() };
         let cfg = GnnConfig::paper(Architecture::NonLinear, 3);
