@@ -515,12 +515,7 @@ pub fn candidate_probabilities(graph: &ObsGraph, scores: &[f32]) -> Vec<f32> {
 /// see the same state next step and ask again, and a deterministic policy then stays stuck for the rest
 /// of the episode (measured on `arl-sub-4r`: about a quarter of all moves held back).
 pub fn decode_without_conflicts(graph: &ObsGraph, scores: &[f32]) -> Vec<u32> {
-    decode_with_probabilities(graph, scores, &candidate_probabilities(graph, scores))
-}
-
-/// [`decode_without_conflicts`] for a caller that already has [`candidate_probabilities`].
-pub fn decode_with_probabilities(graph: &ObsGraph, scores: &[f32], probabilities: &[f32]) -> Vec<u32> {
-    decode_for(graph, scores, probabilities, None)
+    decode_for(graph, scores, &candidate_probabilities(graph, scores), None)
 }
 
 /// The targets `decoder` makes of the candidate logits `scores` (and their [`candidate_probabilities`]),
@@ -540,8 +535,9 @@ pub fn decode_by(
     }
 }
 
-/// [`decode_with_probabilities`] where only the robots `deciding` marks (all, for `None`) choose; the
-/// others keep their own waypoint, which nobody else may then take.
+/// [`decode_without_conflicts`] from the [`candidate_probabilities`] at hand, where only the robots
+/// `deciding` marks (all, for `None`) choose; the others keep their own waypoint, which nobody else may
+/// then take.
 fn decode_for(
     graph: &ObsGraph,
     scores: &[f32],
