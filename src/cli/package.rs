@@ -106,10 +106,12 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
         options.lr,
         options.seed,
     );
-    if options.config.latent != 16 {
+    // Shape flags only where the run left the paper's setting, which is also `covplan train`'s default.
+    let paper = covplan::gnn::GnnConfig::paper(options.config.architecture, options.config.k);
+    if options.config.latent != paper.latent {
         command += &format!(" --latent {}", options.config.latent);
     }
-    if options.config.mlp_layers != 3 {
+    if options.config.mlp_layers != paper.mlp_layers {
         command += &format!(" --mlp-layers {}", options.config.mlp_layers);
     }
     if options.config.features != covplan::gnn::FeatureSet::Paper {

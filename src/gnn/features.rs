@@ -192,7 +192,7 @@ impl ObsGraph {
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let width = features.node_width();
         // Extra features after the four flags: 3 distances, and a fourth for `rivals`.
-        let n_extra = features.node_width() - NODE_FEATURES;
+        let n_extra = width - NODE_FEATURES;
         let mut node_features = Vec::with_capacity((r + kept.clone().count()) * width);
         for _ in 0..r {
             node_features.extend_from_slice(&[1.0, 0.0, 0.0, 0.0]);
