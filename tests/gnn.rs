@@ -194,13 +194,15 @@ fn jittered_grid(w: u32, h: u32, seed: u32) -> covplan::core::graph::WaypointGra
 fn the_kernel_matches_the_candle_model() {
     use covplan::core::sim::{EpisodeOptions, generate_scenario};
     let mut ws = Workspace::default();
-    let (mean, max) = (Aggregation::Mean, Aggregation::MeanMax);
+    let (mean, max, att) = (Aggregation::Mean, Aggregation::MeanMax, Aggregation::MeanMaxAttention);
     for (arch, k, latent, aggregation) in [
         (Architecture::NonLinear, 19, 16, mean),
         (Architecture::Linear, 19, 16, mean),
         (Architecture::NonLinear, 4, 8, mean),
         (Architecture::NonLinear, 19, 16, max),
         (Architecture::NonLinear, 4, 8, max),
+        (Architecture::NonLinear, 19, 16, att),
+        (Architecture::NonLinear, 4, 8, att),
     ] {
         let cfg = GnnConfig { latent, aggregation, ..GnnConfig::paper(arch, k) };
         for seed in 0..4u64 {
@@ -240,9 +242,13 @@ fn the_kernel_gives_the_same_logits_on_two_threads() {
     let obs = ObsGraph::from_snapshot(&Simulator::new(&scenario, Task::Coverage).unwrap().snapshot());
     let mean_max =
         GnnConfig { aggregation: Aggregation::MeanMax, ..GnnConfig::paper(Architecture::NonLinear, 6) };
-    for cfg in
-        [GnnConfig::paper(Architecture::NonLinear, 6), GnnConfig::paper(Architecture::Linear, 6), mean_max]
-    {
+    let attention = GnnConfig { aggregation: Aggregation::MeanMaxAttention, ..mean_max.clone() };
+    for cfg in [
+        GnnConfig::paper(Architecture::NonLinear, 6),
+        GnnConfig::paper(Architecture::Linear, 6),
+        mean_max,
+        attention,
+    ] {
         let arch = cfg.architecture;
         let tensors = random_tensors(&cfg, 2).unwrap();
         let one = Kernel::from_tensors(&cfg, &tensors).unwrap();
@@ -287,7 +293,7 @@ fn hand_written_gradients_match_candle_autograd() {
             .collect()
     };
     let (paper, distances) = (FeatureSet::Paper, FeatureSet::Distances);
-    let (mean, max) = (Aggregation::Mean, Aggregation::MeanMax);
+    let (mean, max, att) = (Aggregation::Mean, Aggregation::MeanMax, Aggregation::MeanMaxAttention);
     for (arch, latent, k, features, aggregation, layers) in [
         (Architecture::NonLinear, 8, 3, paper, mean, 3),
         (Architecture::Linear, 8, 3, paper, mean, 3),
@@ -299,6 +305,8 @@ fn hand_written_gradients_match_candle_autograd() {
         (Architecture::NonLinear, 16, 6, distances, max, 3),
         (Architecture::NonLinear, 8, 3, distances, max, 4),
         (Architecture::Linear, 8, 3, paper, mean, 2),
+        (Architecture::NonLinear, 8, 3, paper, att, 3),
+        (Architecture::NonLinear, 16, 6, distances, att, 3),
     ] {
         let samples = samples_with(features);
         let cfg = GnnConfig { latent, aggregation, mlp_layers: layers, ..GnnConfig::paper(arch, k) }

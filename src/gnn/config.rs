@@ -49,17 +49,27 @@ pub enum Aggregation {
     /// shortest-path sweep does; the node MLP's first layer takes both, so its input is 3 latents wide.
     #[serde(rename = "mean-max")]
     MeanMax,
+    /// `mean-max` and, beside them, an attention-weighted sum: each received edge state `e` scores
+    /// `a . e` with one learned vector `a` (`core.attention.weight`), and the node takes the states'
+    /// softmax-weighted sum over its in-edges (zero for a node that receives nothing). Why: the mean
+    /// weighs every neighbour alike and the maximum picks per element, while attention lets a node follow
+    /// whole messages that matter (a direction with work and no rival) and ignore the rest; the node MLP's
+    /// input is 4 latents wide.
+    #[serde(rename = "mean-max-attention")]
+    MeanMaxAttention,
 }
 
 impl Aggregation {
-    /// Both.
-    pub const ALL: [Aggregation; 2] = [Aggregation::Mean, Aggregation::MeanMax];
+    /// Every aggregation.
+    pub const ALL: [Aggregation; 3] =
+        [Aggregation::Mean, Aggregation::MeanMax, Aggregation::MeanMaxAttention];
 
     /// Its one spelling.
     pub fn name(self) -> &'static str {
         match self {
             Self::Mean => "mean",
             Self::MeanMax => "mean-max",
+            Self::MeanMaxAttention => "mean-max-attention",
         }
     }
 
@@ -73,7 +83,18 @@ impl Aggregation {
         match self {
             Self::Mean => 1,
             Self::MeanMax => 2,
+            Self::MeanMaxAttention => 3,
         }
+    }
+
+    /// Whether the aggregate holds the elementwise maximum.
+    pub fn has_max(self) -> bool {
+        self != Self::Mean
+    }
+
+    /// Whether the aggregate holds the attention-weighted sum (and the model the attention vector).
+    pub fn has_attention(self) -> bool {
+        self == Self::MeanMaxAttention
     }
 }
 
@@ -109,6 +130,9 @@ impl Decoder {
         Self::ALL.into_iter().find(|d| d.name() == name)
     }
 }
+
+/// The attention vector's weight name (`[1, latent]`), under the `mean-max-attention` aggregation only.
+pub const ATTENTION: &str = "core.attention.weight";
 
 /// A model's shape. Weights are named after the modules (`encoder.node.0.weight`, ...).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -245,6 +269,9 @@ impl GnnConfig {
                 out.push((format!("{name}.{layer}.bias"), vec![self.latent]));
             }
         }
+        if self.architecture == Architecture::NonLinear && self.aggregation.has_attention() {
+            out.push((ATTENTION.to_string(), vec![1, self.latent]));
+        }
         out.push(("output.weight".to_string(), vec![1, self.latent * (self.k + 1)]));
         out.push(("output.bias".to_string(), vec![1]));
         out
@@ -281,6 +308,13 @@ mod tests {
         assert_eq!(max.parameter_count(), nl.parameter_count() + 16 * 16);
         assert!(serde_json::to_string(&max).unwrap().contains("\"aggregation\":\"mean-max\""));
         assert!(GnnConfig { aggregation: Aggregation::MeanMax, ..lin.clone() }.validate().is_err());
+        // Attention adds one more block and the attention vector.
+        let att = GnnConfig { aggregation: Aggregation::MeanMaxAttention, ..nl.clone() };
+        assert!(att.validate().is_ok());
+        assert_eq!(att.parameter_count(), max.parameter_count() + 16 * 16 + 16);
+        assert!(att.parameters().iter().any(|(n, s)| n == ATTENTION && s == &vec![1, 16]));
+        assert!(!max.parameters().iter().any(|(n, _)| n == ATTENTION));
+        assert!(GnnConfig { aggregation: Aggregation::MeanMaxAttention, ..lin.clone() }.validate().is_err());
         // A paper config reads and writes as before the feature sets (its file hashes stay valid).
         let text = serde_json::to_string(&nl).unwrap();
         assert!(

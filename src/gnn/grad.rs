@@ -14,9 +14,10 @@
 
 use rayon::prelude::*;
 
+use super::config::ATTENTION;
 use super::features::{EDGE_FEATURES, ObsGraph};
 use super::kernel::{KERNEL_LATENTS, Kernel, Stack, Workspace, axpy, by_latent, transpose};
-use super::{Aggregation, GnnConfig, GnnError};
+use super::{GnnConfig, GnnError};
 
 pub use super::FlatParams;
 
@@ -82,6 +83,8 @@ struct Grads {
     decoder_edge: StackGrad,
     output_w: Vec<f32>,
     output_b: f32,
+    /// The attention vector's (empty without one).
+    attention: Vec<f32>,
 }
 
 impl Grads {
@@ -93,6 +96,7 @@ impl Grads {
             decoder_edge: StackGrad::zeros(&kernel.decoder_edge),
             output_w: vec![0.0; kernel.output_w.len()],
             output_b: 0.0,
+            attention: vec![0.0; kernel.attention.len()],
         }
     }
 
@@ -108,6 +112,9 @@ impl Grads {
             *a += b;
         }
         self.output_b += other.output_b;
+        for (a, b) in self.attention.iter_mut().zip(&other.attention) {
+            *a += b;
+        }
     }
 }
 
@@ -239,6 +246,8 @@ struct GradWorkspace {
     d_h: Vec<f32>,
     d_h_prev: Vec<f32>,
     d_proj: Vec<f32>,
+    /// One node's attention weights over its in-edges.
+    alpha: Vec<f32>,
 }
 
 /// The model's weights in both layouts.
@@ -304,8 +313,11 @@ impl<'a> Net<'a> {
             buf.resize(len * L, 0.0);
         }
         self.tap_backward::<L>(k, ws, &mut d_e, grads);
-        // The node MLP's first layer reads [mean, max (under mean-max), own state].
-        let with_max = self.kernel.cfg.aggregation == Aggregation::MeanMax;
+        // The node MLP's first layer reads [mean, max and attention (when the aggregation has them), own
+        // state].
+        let with_max = self.kernel.cfg.aggregation.has_max();
+        let attention = self.kernel.attention.as_slice();
+        let mut alpha = std::mem::take(&mut ws.alpha);
         let own_block = self.kernel.cfg.aggregation.blocks() * L;
         let fan_in = own_block + L;
         for j in (1..=k).rev() {
@@ -340,6 +352,33 @@ impl<'a> Net<'a> {
                                 if to > from {
                                     for o in 0..L {
                                         d_e[at[o] * L + o] += d_max[o];
+                                    }
+                                }
+                            }
+                            if !attention.is_empty() {
+                                outer_add(
+                                    &mut g_node.w[0],
+                                    2 * L,
+                                    &edge.attention::<L>(from, to, attention),
+                                    &g0,
+                                );
+                                let mut d_att = [0.0; L];
+                                input_grad_add(&mut d_att, core_node.out_major[0], fan_in, 2 * L, &g0);
+                                // att = sum_q alpha_q e_q with alpha = softmax(a . e): each state gets its
+                                // weight's share of d_att, and through its score alpha_q (t_q - c) along a,
+                                // where t_q = d_att . e_q and c is t's alpha-weighted mean.
+                                edge.attention_weights::<L>(from, to, attention, &mut alpha);
+                                let dot = |q: usize| -> f32 {
+                                    edge.state::<L>(q).iter().zip(&d_att).map(|(x, y)| x * y).sum()
+                                };
+                                let c: f32 = (from..to).zip(&alpha).map(|(q, w)| w * dot(q)).sum();
+                                for (q, &w) in (from..to).zip(&alpha) {
+                                    let coef = w * (dot(q) - c);
+                                    let state = edge.state::<L>(q);
+                                    let dst = &mut d_e[q * L..(q + 1) * L];
+                                    for o in 0..L {
+                                        dst[o] += w * d_att[o] + coef * attention[o];
+                                        grads.attention[o] += coef * state[o];
                                     }
                                 }
                             }
@@ -441,6 +480,7 @@ impl<'a> Net<'a> {
         ws.d_h = d_h;
         ws.d_h_prev = d_h_prev;
         ws.d_proj = d_proj;
+        ws.alpha = alpha;
     }
 
     /// Loss (summed over the graph's robots) and gradients (of the loss times `scale`) of one graph.
@@ -553,6 +593,9 @@ pub fn weighted_loss_and_grads(
     grads.decoder_edge.export(net.decoder_edge.name, l, &mut out);
     out.insert("output.weight".into(), grads.output_w);
     out.insert("output.bias".into(), vec![grads.output_b]);
+    if !grads.attention.is_empty() {
+        out.insert(ATTENTION.into(), grads.attention);
+    }
     Ok(((loss * f64::from(scale)) as f32, out))
 }
 

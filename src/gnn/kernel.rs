@@ -14,7 +14,7 @@ use std::collections::HashMap;
 use candle_core::Tensor;
 use rayon::prelude::*;
 
-use super::config::{Aggregation, Architecture, GnnConfig};
+use super::config::{ATTENTION, Architecture, GnnConfig};
 use super::features::{EDGE_FEATURES, ObsGraph};
 use super::{FlatParams, GnnError};
 
@@ -211,26 +211,21 @@ pub(super) mod row {
         core_edge.finish_each(z, each)
     }
 
-    /// A non-linear core's node update from the mean of its received edge states, their maximum under
-    /// the `mean-max` aggregation, and its own state (the first layer's input blocks, in that order).
+    /// A non-linear core's node update from the aggregate blocks of its received edge states (the mean,
+    /// then the maximum and the attention-weighted sum when the aggregation has them) and its own state:
+    /// the first layer's input blocks, in that order.
     #[inline(always)]
     pub(in crate::gnn) fn core_node<const L: usize>(
         core_node: &Stack,
-        mean: &[f32; L],
-        max: Option<&[f32; L]>,
+        blocks: &[&[f32; L]],
         own: &[f32],
         each: impl FnMut(usize, &[f32; L]),
     ) -> [f32; L] {
         let mut z = core_node.bias::<L>();
-        core_node.first_block(&mut z, 0, mean);
-        let own_block = match max {
-            Some(max) => {
-                core_node.first_block(&mut z, L, max);
-                2 * L
-            }
-            None => L,
-        };
-        core_node.first_block(&mut z, own_block, own);
+        for (i, block) in blocks.iter().enumerate() {
+            core_node.first_block(&mut z, i * L, &block[..]);
+        }
+        core_node.first_block(&mut z, blocks.len() * L, own);
         core_node.finish_each(z, each)
     }
 
@@ -258,6 +253,8 @@ pub struct Kernel {
     /// `[K + 1][latent]` output weights per tap.
     pub(super) output_w: Vec<f32>,
     pub(super) output_b: f32,
+    /// The attention vector under `mean-max-attention` (empty otherwise).
+    pub(super) attention: Vec<f32>,
     threads: usize,
 }
 
@@ -356,6 +353,60 @@ impl<'a> Rows<'a> {
             for o in 0..L {
                 out[o] = out[o].max(state[o]);
             }
+        }
+        out
+    }
+
+    /// Row `q`'s attention score under the vector `a`: `a . state`.
+    #[inline(always)]
+    pub(super) fn score<const L: usize>(&self, q: usize, a: &[f32]) -> f32 {
+        self.state::<L>(q).iter().zip(a).map(|(x, w)| x * w).sum()
+    }
+
+    /// The softmax over rows `from..to` of their scores under `a` (shifted by their maximum, which the
+    /// softmax does not see), written to `weights` (cleared first).
+    #[inline(always)]
+    pub(super) fn attention_weights<const L: usize>(
+        &self,
+        from: usize,
+        to: usize,
+        a: &[f32],
+        weights: &mut Vec<f32>,
+    ) {
+        weights.clear();
+        weights.extend((from..to).map(|q| self.score::<L>(q, a)));
+        let top = weights.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for w in weights.iter_mut() {
+            *w = (*w - top).exp();
+            sum += *w;
+        }
+        for w in weights.iter_mut() {
+            *w /= sum;
+        }
+    }
+
+    /// The attention-weighted sum of the states of rows `from..to` under `a` (zero for none), without a
+    /// buffer: the scores are computed twice, once for their maximum.
+    #[inline(always)]
+    pub(super) fn attention<const L: usize>(&self, from: usize, to: usize, a: &[f32]) -> [f32; L] {
+        let mut out = [0.0; L];
+        if to <= from {
+            return out;
+        }
+        let top = (from..to).map(|q| self.score::<L>(q, a)).fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for q in from..to {
+            let w = (self.score::<L>(q, a) - top).exp();
+            sum += w;
+            let state = self.state::<L>(q);
+            for o in 0..L {
+                out[o] += w * state[o];
+            }
+        }
+        let inv = 1.0 / sum;
+        for o in out.iter_mut() {
+            *o *= inv;
         }
         out
     }
@@ -492,6 +543,10 @@ impl Kernel {
             decoder_edge: stack("decoder.edge", l)?,
             output_w: get("output.weight")?,
             output_b: get("output.bias")?[0],
+            attention: match cfg.architecture == Architecture::NonLinear && cfg.aggregation.has_attention() {
+                true => get(ATTENTION)?,
+                false => Vec::new(),
+            },
             threads: 1,
         })
     }
@@ -564,7 +619,7 @@ impl Kernel {
         ws.logits.clear();
         ws.logits.resize(ws.cone.candidates.len(), self.output_b);
         let threads = self.threads;
-        let with_max = self.cfg.aggregation == Aggregation::MeanMax;
+        let (with_max, attention) = (self.cfg.aggregation.has_max(), self.attention.as_slice());
 
         // Encoders on the whole cone.
         {
@@ -624,10 +679,17 @@ impl Kernel {
                         par_rows(&mut h_next[..n_nodes * s], s, threads, |p, out| {
                             let (from, to) = (cone.in_start[p] as usize, cone.in_start[p + 1] as usize);
                             let agg = e_next.mean::<L>(from, to);
-                            let max = with_max.then(|| e_next.max::<L>(from, to));
                             let own = own_state::<L>(h_prev, p, out);
-                            let state =
-                                row::core_node(core_node, &agg, max.as_ref(), &own, record::<L, KEEP>(out));
+                            let state = if !attention.is_empty() {
+                                let (max, att) =
+                                    (e_next.max::<L>(from, to), e_next.attention::<L>(from, to, attention));
+                                row::core_node(core_node, &[&agg, &max, &att], &own, record::<L, KEEP>(out))
+                            } else if with_max {
+                                let max = e_next.max::<L>(from, to);
+                                row::core_node(core_node, &[&agg, &max], &own, record::<L, KEEP>(out))
+                            } else {
+                                row::core_node(core_node, &[&agg], &own, record::<L, KEEP>(out))
+                            };
                             set_state(out, &state);
                         });
                     }

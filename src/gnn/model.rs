@@ -104,6 +104,33 @@ impl GraphTensors {
         zeros.index_add(&self.receivers, edge_values, 0)?.broadcast_mul(&self.inv_degree)
     }
 
+    /// Attention-weighted sum over received edges of `edge_values` (`[E, L]` -> `[V, L]`; 0 where nothing
+    /// is received): weights are the softmax, per receiver, of the scores `edge_values a^T` for `a`
+    /// `[1, L]`. Each receiver's scores are shifted by their maximum, read off the values as a constant
+    /// (the softmax does not depend on the shift, so neither does its gradient).
+    fn attention_received(&self, edge_values: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let scores = edge_values.matmul(&a.t()?)?;
+        let values = scores.flatten_all()?.to_vec1::<f32>()?;
+        let receivers = self.receivers.to_vec1::<u32>()?;
+        let mut top = vec![f32::NEG_INFINITY; self.n_nodes];
+        for (&r, &v) in receivers.iter().zip(&values) {
+            top[r as usize] = top[r as usize].max(v);
+        }
+        let shift: Vec<f32> = receivers.iter().map(|&r| top[r as usize]).collect();
+        let shift = Tensor::from_vec(shift, (values.len(), 1), edge_values.device())?;
+        let w = scores.sub(&shift)?.exp()?;
+        let dev = edge_values.device();
+        let sums =
+            Tensor::zeros((self.n_nodes, 1), edge_values.dtype(), dev)?.index_add(&self.receivers, &w, 0)?;
+        // A node that receives nothing divides its zero by one.
+        let none: Vec<f32> = top.iter().map(|t| if t.is_finite() { 0.0 } else { 1.0 }).collect();
+        let sums = sums.add(&Tensor::from_vec(none, (self.n_nodes, 1), dev)?)?;
+        let width = edge_values.dim(1)?;
+        Tensor::zeros((self.n_nodes, width), edge_values.dtype(), dev)?
+            .index_add(&self.receivers, &edge_values.broadcast_mul(&w)?, 0)?
+            .broadcast_div(&sums)
+    }
+
     /// Elementwise maximum over received edges of `edge_values` (`[E, L]` -> `[V, L]`; 0 where nothing is
     /// received). Which edge holds each maximum is read off the values (the first in edge order, as the
     /// kernel breaks ties), then gathered, so the gradient flows to that edge alone.
@@ -142,6 +169,8 @@ pub struct GnnPolicy {
     core: Option<(Mlp, Mlp)>,
     decoder_edge: Mlp,
     output: Linear,
+    /// `[1, latent]` attention vector, under `mean-max-attention`.
+    attention: Option<Tensor>,
 }
 
 impl GnnPolicy {
@@ -159,7 +188,11 @@ impl GnnPolicy {
         };
         let decoder_edge = Mlp::new(l, l, n, act, vb.pp("decoder.edge"))?;
         let output = linear(l * (cfg.k + 1), 1, vb.pp("output"))?;
-        Ok(Self { cfg: cfg.clone(), encoder_edge, encoder_node, core, decoder_edge, output })
+        let attention = match cfg.architecture == Architecture::NonLinear && cfg.aggregation.has_attention() {
+            true => Some(vb.pp("core.attention").get((1, l), "weight")?),
+            false => None,
+        };
+        Ok(Self { cfg: cfg.clone(), encoder_edge, encoder_node, core, decoder_edge, output, attention })
     }
 
     /// The configuration.
@@ -185,11 +218,13 @@ impl GnnPolicy {
                     let hs = h.index_select(&g.senders, 0)?;
                     e = core_edge.forward(&Tensor::cat(&[&e, &hr, &hs], 1)?)?;
                     let agg = g.mean_received(&e)?;
-                    h = match self.cfg.aggregation {
-                        Aggregation::Mean => core_node.forward(&Tensor::cat(&[&agg, &h], 1)?)?,
-                        Aggregation::MeanMax => {
-                            core_node.forward(&Tensor::cat(&[&agg, &g.max_received(&e)?, &h], 1)?)?
-                        }
+                    h = match (self.cfg.aggregation, &self.attention) {
+                        (Aggregation::Mean, _) => core_node.forward(&Tensor::cat(&[&agg, &h], 1)?)?,
+                        (Aggregation::MeanMaxAttention, Some(a)) => core_node.forward(&Tensor::cat(
+                            &[&agg, &g.max_received(&e)?, &g.attention_received(&e, a)?, &h],
+                            1,
+                        )?)?,
+                        _ => core_node.forward(&Tensor::cat(&[&agg, &g.max_received(&e)?, &h], 1)?)?,
                     };
                     taps.push(self.decoder_edge.forward(&e.index_select(&g.candidates, 0)?)?);
                 }
