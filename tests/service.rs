@@ -289,6 +289,7 @@ async fn health_readiness_reflection_and_models() {
         "coverage-nl19-v3",
         "coverage-nl19-v2",
         "coverage-nl19",
+        "exploration-nl19-v3",
         "exploration-nl19-v2",
         "exploration-nl19",
         "coverage-linear19",

@@ -219,6 +219,7 @@ pub const SHIPPED_MODELS: &[ShippedModel] = &[
     shipped!("coverage-nl19-v3", TaskKind::Coverage),
     shipped!("coverage-nl19-v2", TaskKind::Coverage),
     shipped!("coverage-nl19", TaskKind::Coverage),
+    shipped!("exploration-nl19-v3", TaskKind::Exploration),
     shipped!("exploration-nl19-v2", TaskKind::Exploration),
     shipped!("exploration-nl19", TaskKind::Exploration),
     shipped!("coverage-linear19", TaskKind::Coverage),
