@@ -360,7 +360,15 @@ impl<'a> Rows<'a> {
     /// Row `q`'s attention score under the vector `a`: `a . state`.
     #[inline(always)]
     pub(super) fn score<const L: usize>(&self, q: usize, a: &[f32]) -> f32 {
-        self.state::<L>(q).iter().zip(a).map(|(x, w)| x * w).sum()
+        // Eight partial sums over fixed-length arrays: one running sum over a slice is a serial chain of
+        // dependent adds the compiler may not reorder, and it made up about half of what attention added to the
+        // time per step (perf; 0.70 against 0.64 ms a step on `arl-sub-4r` with this form).
+        let (x, a): (&[f32; L], &[f32; L]) = (self.state::<L>(q), a.try_into().expect("attention vector"));
+        let mut acc = [0.0f32; 8];
+        for i in 0..L {
+            acc[i % 8] += x[i] * a[i];
+        }
+        acc.iter().sum()
     }
 
     /// The softmax over rows `from..to` of their scores under `a` (shifted by their maximum, which the
@@ -386,22 +394,33 @@ impl<'a> Rows<'a> {
         }
     }
 
-    /// The attention-weighted sum of the states of rows `from..to` under `a` (zero for none), without a
-    /// buffer: the scores are computed twice, once for their maximum.
+    /// The attention-weighted sum of the states of rows `from..to` under `a` (zero for none), in one pass
+    /// without a buffer: the sums so far are rescaled whenever a score exceeds the largest before it, so
+    /// that every exponent stays at most 0.
     #[inline(always)]
     pub(super) fn attention<const L: usize>(&self, from: usize, to: usize, a: &[f32]) -> [f32; L] {
-        let mut out = [0.0; L];
         if to <= from {
-            return out;
+            return [0.0; L];
         }
-        let top = (from..to).map(|q| self.score::<L>(q, a)).fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0;
-        for q in from..to {
-            let w = (self.score::<L>(q, a) - top).exp();
-            sum += w;
+        let mut top = self.score::<L>(from, a);
+        let mut sum = 1.0;
+        let mut out = *self.state::<L>(from);
+        for q in from + 1..to {
+            let score = self.score::<L>(q, a);
             let state = self.state::<L>(q);
-            for o in 0..L {
-                out[o] += w * state[o];
+            if score > top {
+                let shrink = (top - score).exp();
+                sum = sum * shrink + 1.0;
+                for o in 0..L {
+                    out[o] = out[o] * shrink + state[o];
+                }
+                top = score;
+            } else {
+                let w = (score - top).exp();
+                sum += w;
+                for o in 0..L {
+                    out[o] += w * state[o];
+                }
             }
         }
         let inv = 1.0 / sum;
