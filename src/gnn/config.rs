@@ -259,6 +259,12 @@ impl GnnConfig {
         out
     }
 
+    /// Whether the model has the attention vector ([`ATTENTION`]): a non-linear core under an aggregation
+    /// with attention (the linear core aggregates by the mean alone).
+    pub fn has_attention_vector(&self) -> bool {
+        self.architecture == Architecture::NonLinear && self.aggregation.has_attention()
+    }
+
     /// Every weight tensor with its shape, in a fixed order.
     pub fn parameters(&self) -> Vec<(String, Vec<usize>)> {
         let mut out = Vec::new();
@@ -269,7 +275,7 @@ impl GnnConfig {
                 out.push((format!("{name}.{layer}.bias"), vec![self.latent]));
             }
         }
-        if self.architecture == Architecture::NonLinear && self.aggregation.has_attention() {
+        if self.has_attention_vector() {
             out.push((ATTENTION.to_string(), vec![1, self.latent]));
         }
         out.push(("output.weight".to_string(), vec![1, self.latent * (self.k + 1)]));

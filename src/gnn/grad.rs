@@ -356,24 +356,22 @@ impl<'a> Net<'a> {
                                 }
                             }
                             if !attention.is_empty() {
-                                outer_add(
-                                    &mut g_node.w[0],
-                                    2 * L,
-                                    &edge.attention::<L>(from, to, attention),
-                                    &g0,
-                                );
+                                // One softmax serves the block's input and its gradient.
+                                edge.attention_weights::<L>(from, to, attention, &mut alpha);
+                                let mut att = [0.0; L];
+                                for (q, &w) in (from..to).zip(&alpha) {
+                                    axpy(&mut att, edge.state::<L>(q), w);
+                                }
+                                outer_add(&mut g_node.w[0], 2 * L, &att, &g0);
                                 let mut d_att = [0.0; L];
                                 input_grad_add(&mut d_att, core_node.out_major[0], fan_in, 2 * L, &g0);
                                 // att = sum_q alpha_q e_q with alpha = softmax(a . e): each state gets its
                                 // weight's share of d_att, and through its score alpha_q (t_q - c) along a,
                                 // where t_q = d_att . e_q and c is t's alpha-weighted mean.
-                                edge.attention_weights::<L>(from, to, attention, &mut alpha);
-                                let dot = |q: usize| -> f32 {
-                                    edge.state::<L>(q).iter().zip(&d_att).map(|(x, y)| x * y).sum()
-                                };
-                                let c: f32 = (from..to).zip(&alpha).map(|(q, w)| w * dot(q)).sum();
+                                let c: f32 =
+                                    (from..to).zip(&alpha).map(|(q, w)| w * edge.score::<L>(q, &d_att)).sum();
                                 for (q, &w) in (from..to).zip(&alpha) {
-                                    let coef = w * (dot(q) - c);
+                                    let coef = w * (edge.score::<L>(q, &d_att) - c);
                                     let state = edge.state::<L>(q);
                                     let dst = &mut d_e[q * L..(q + 1) * L];
                                     for o in 0..L {

@@ -361,8 +361,8 @@ impl<'a> Rows<'a> {
     #[inline(always)]
     pub(super) fn score<const L: usize>(&self, q: usize, a: &[f32]) -> f32 {
         // Eight partial sums over fixed-length arrays: one running sum over a slice is a serial chain of
-        // dependent adds the compiler may not reorder, and it made up about half of what attention added to the
-        // time per step (perf; 0.70 against 0.64 ms a step on `arl-sub-4r` with this form).
+        // dependent adds the compiler may not reorder, and it made up about half of what attention added
+        // to the time per step (perf; 0.70 against 0.64 ms a step on `arl-sub-4r` with this form).
         let (x, a): (&[f32; L], &[f32; L]) = (self.state::<L>(q), a.try_into().expect("attention vector"));
         let mut acc = [0.0f32; 8];
         for i in 0..L {
@@ -562,10 +562,7 @@ impl Kernel {
             decoder_edge: stack("decoder.edge", l)?,
             output_w: get("output.weight")?,
             output_b: get("output.bias")?[0],
-            attention: match cfg.architecture == Architecture::NonLinear && cfg.aggregation.has_attention() {
-                true => get(ATTENTION)?,
-                false => Vec::new(),
-            },
+            attention: if cfg.has_attention_vector() { get(ATTENTION)? } else { Vec::new() },
             threads: 1,
         })
     }

@@ -188,9 +188,10 @@ impl GnnPolicy {
         };
         let decoder_edge = Mlp::new(l, l, n, act, vb.pp("decoder.edge"))?;
         let output = linear(l * (cfg.k + 1), 1, vb.pp("output"))?;
-        let attention = match cfg.architecture == Architecture::NonLinear && cfg.aggregation.has_attention() {
-            true => Some(vb.pp("core.attention").get((1, l), "weight")?),
-            false => None,
+        let attention = if cfg.has_attention_vector() {
+            Some(vb.pp("core.attention").get((1, l), "weight")?)
+        } else {
+            None
         };
         Ok(Self { cfg: cfg.clone(), encoder_edge, encoder_node, core, decoder_edge, output, attention })
     }
