@@ -40,11 +40,22 @@ pub enum FeatureSet {
     /// should go where the work is, given where the others are, is the decision the expert makes jointly.
     #[serde(rename = "rivals")]
     Rivals,
+    /// `distances` and three features of each waypoint's territory, the waypoints whose nearest robot is
+    /// its nearest robot (ties to the lowest robot index; none beyond [`DISTANCE_CAP`] hops): `1 / (1 +
+    /// d)` for `d` the hops to the nearest interest waypoint and to the nearest frontier waypoint of the
+    /// same territory along a path inside it, and `n / (n + 16)` for `n` the territory's interest
+    /// waypoints. Why: the students of every recipe so far cross covered ground more than the expert
+    /// (a third of their moves land on visited waypoints, a fifth of the open-loop expert's), and
+    /// splitting the work by territory is the classic team coverage rule; whether a robot's own region
+    /// still holds work, and which way it lies, is the split that a mean over 19 hops cannot compute.
+    #[serde(rename = "territory")]
+    Territory,
 }
 
 impl FeatureSet {
-    /// Both sets.
-    pub const ALL: [FeatureSet; 3] = [FeatureSet::Paper, FeatureSet::Distances, FeatureSet::Rivals];
+    /// Every set.
+    pub const ALL: [FeatureSet; 4] =
+        [FeatureSet::Paper, FeatureSet::Distances, FeatureSet::Rivals, FeatureSet::Territory];
 
     /// Node feature width.
     pub fn node_width(self) -> usize {
@@ -52,6 +63,7 @@ impl FeatureSet {
             Self::Paper => NODE_FEATURES,
             Self::Distances => NODE_FEATURES + 3,
             Self::Rivals => NODE_FEATURES + 4,
+            Self::Territory => NODE_FEATURES + EXTRA_FEATURES,
         }
     }
 
@@ -61,6 +73,7 @@ impl FeatureSet {
             Self::Paper => "paper",
             Self::Distances => "distances",
             Self::Rivals => "rivals",
+            Self::Territory => "territory",
         }
     }
 
@@ -73,10 +86,13 @@ impl FeatureSet {
     fn reach(self) -> u32 {
         match self {
             Self::Paper => 0,
-            Self::Distances | Self::Rivals => DISTANCE_CAP,
+            Self::Distances | Self::Rivals | Self::Territory => DISTANCE_CAP,
         }
     }
 }
+
+/// Most features a waypoint carries after the four flags (the `territory` set's).
+const EXTRA_FEATURES: usize = 6;
 
 /// Edge feature width.
 pub const EDGE_FEATURES: usize = 1;
@@ -184,14 +200,15 @@ impl ObsGraph {
         kept: impl Iterator<Item = u32> + Clone,
         node: impl Fn(u32) -> Option<u32>,
         features: FeatureSet,
-        extra: &[[f32; 4]],
+        extra: &[[f32; EXTRA_FEATURES]],
     ) -> Self {
         let graph = snapshot.graph();
         let r = snapshot.num_robots();
         let scale = graph.median_edge_length().filter(|&m| m > 0.0).unwrap_or(1.0);
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let width = features.node_width();
-        // Extra features after the four flags: 3 distances, and a fourth for `rivals`.
+        // Extra features after the four flags: 3 distances, then a fourth for `rivals` or three for
+        // `territory`.
         let n_extra = width - NODE_FEATURES;
         let mut node_features = Vec::with_capacity((r + kept.clone().count()) * width);
         for _ in 0..r {
@@ -282,13 +299,13 @@ fn distance_features(
     snapshot: &Snapshot,
     features: FeatureSet,
     from_robots: Option<&[u32]>,
-) -> Vec<[f32; 4]> {
+) -> Vec<[f32; EXTRA_FEATURES]> {
     if features == FeatureSet::Paper {
         return Vec::new();
     }
     let n = snapshot.len() as u32;
     let inside = |v: u32| from_robots.is_none_or(|h| h[v as usize] != u32::MAX);
-    let mut out = vec![[0.0f32; 4]; n as usize];
+    let mut out = vec![[0.0f32; EXTRA_FEATURES]; n as usize];
     let mut hops = vec![u32::MAX; n as usize];
     let interest: Vec<u32> = (0..n).filter(|&v| inside(v) && snapshot.is_interest(v)).collect();
     capped_search(snapshot, &inside, interest, &mut hops, |v, d| out[v][0] = closeness(d));
@@ -309,7 +326,84 @@ fn distance_features(
             capped_search(snapshot, &inside, robots, &mut hops, |v, d| out[v][2] = closeness(d));
         }
     }
+    if features == FeatureSet::Territory {
+        territory_features(snapshot, &inside, &mut out);
+    }
     out
+}
+
+/// The `territory` set's three features into `out[v][3..6]`: each waypoint's owner is its nearest robot
+/// within [`DISTANCE_CAP`] hops, ties to the lowest index (one breadth-first search from all robots at
+/// once); then searches from the interest and from the
+/// frontier waypoints that have an owner, stepping only between waypoints of one owner, give the hops to
+/// the territory's nearest work along a path inside it. Every waypoint these read is within
+/// [`DISTANCE_CAP`] hops of a robot, so the part of the graph [`ObsGraph::near_robots`] searches holds
+/// them all.
+fn territory_features(snapshot: &Snapshot, inside: &impl Fn(u32) -> bool, out: &mut [[f32; EXTRA_FEATURES]]) {
+    let graph = snapshot.graph();
+    let n = snapshot.len();
+    let mut owner = vec![u32::MAX; n];
+    let mut hops = vec![u32::MAX; n];
+    let mut queue: Vec<u32> = Vec::new();
+    for (r, &w) in snapshot.robot_waypoints().iter().enumerate() {
+        if owner[w as usize] == u32::MAX {
+            owner[w as usize] = r as u32;
+            hops[w as usize] = 0;
+            queue.push(w);
+        }
+    }
+    let mut head = 0;
+    while head < queue.len() {
+        let u = queue[head];
+        head += 1;
+        if hops[u as usize] >= DISTANCE_CAP {
+            continue;
+        }
+        for &w in graph.neighbours(u) {
+            if owner[w as usize] == u32::MAX && inside(w) {
+                owner[w as usize] = owner[u as usize];
+                hops[w as usize] = hops[u as usize] + 1;
+                queue.push(w);
+            } else if hops[w as usize] == hops[u as usize] + 1 {
+                // Every waypoint one hop nearer is expanded before `w` is, so `w`'s owner is final then.
+                owner[w as usize] = owner[w as usize].min(owner[u as usize]);
+            }
+        }
+    }
+    let owned = |v: u32| owner[v as usize] != u32::MAX;
+    let mut work = vec![0u32; snapshot.num_robots()];
+    for v in (0..n as u32).filter(|&v| owned(v) && snapshot.is_interest(v)) {
+        work[owner[v as usize] as usize] += 1;
+    }
+    for v in (0..n as u32).filter(|&v| owned(v)) {
+        let w = work[owner[v as usize] as usize] as f32;
+        out[v as usize][5] = w / (w + 16.0);
+    }
+    let mut search = |is_source: &dyn Fn(u32) -> bool, slot: usize| {
+        hops.fill(u32::MAX);
+        let mut queue: Vec<u32> = (0..n as u32).filter(|&v| owned(v) && is_source(v)).collect();
+        for &v in &queue {
+            hops[v as usize] = 0;
+        }
+        let mut head = 0;
+        while head < queue.len() {
+            let u = queue[head];
+            head += 1;
+            let d = hops[u as usize];
+            out[u as usize][slot] = closeness(d);
+            if d >= DISTANCE_CAP {
+                continue;
+            }
+            for &w in graph.neighbours(u) {
+                if hops[w as usize] == u32::MAX && owner[w as usize] == owner[u as usize] {
+                    hops[w as usize] = d + 1;
+                    queue.push(w);
+                }
+            }
+        }
+    };
+    search(&|v| snapshot.is_interest(v), 3);
+    search(&|v| snapshot.is_frontier(v), 4);
 }
 
 /// Breadth-first search from every robot's waypoint at once, over the waypoints `inside` admits, to
@@ -504,6 +598,95 @@ mod tests {
                 &whole.node_features[(r + v) * width..(r + v + 1) * width],
                 "cut graph, waypoint {v}"
             );
+        }
+    }
+
+    /// The `territory` features against searches from each robot and each waypoint alone, on the whole
+    /// graph; the cut graph's are checked by the logits test in `tests/gnn.rs`.
+    #[test]
+    fn territory_is_the_nearest_robots_region() {
+        let (w, h) = (26u64, 5u64);
+        let cell = |x: u64, y: u64| y * w + x;
+        let holes = [cell(6, 1), cell(6, 2), cell(6, 3), cell(15, 0), cell(15, 1), cell(15, 3)];
+        let wps: Vec<WaypointState> = (0..w * h)
+            .map(|id| WaypointState {
+                id,
+                position: [(id % w) as f64, (id / w) as f64],
+                interest: id % 5 == 0 && id % w > 8,
+                frontier: id % 11 == 0,
+            })
+            .collect();
+        let mut edges = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                if x + 1 < w {
+                    edges.push((cell(x, y), cell(x + 1, y)));
+                }
+                if y + 1 < h {
+                    edges.push((cell(x, y), cell(x, y + 1)));
+                }
+            }
+        }
+        edges.retain(|(a, b)| !holes.contains(a) && !holes.contains(b));
+        // Robots 0 and 1 tie on the waypoint between them, robots 2 and 3 on the column between them.
+        let robots = [cell(1, 0), cell(3, 0), cell(12, 2), cell(14, 2), cell(24, 4)];
+        let states: Vec<RobotState> =
+            robots.iter().enumerate().map(|(i, &c)| RobotState::at(i as u64, c)).collect();
+        let snap = Snapshot::new(&wps, &edges, &states).unwrap();
+        let graph = snap.graph();
+        let n = snap.len();
+        let search = |start: u32, allowed: &dyn Fn(u32) -> bool| {
+            let mut d = vec![u32::MAX; n];
+            d[start as usize] = 0;
+            let mut queue = std::collections::VecDeque::from([start]);
+            while let Some(u) = queue.pop_front() {
+                for &v in graph.neighbours(u) {
+                    if d[v as usize] == u32::MAX && allowed(v) {
+                        d[v as usize] = d[u as usize] + 1;
+                        queue.push_back(v);
+                    }
+                }
+            }
+            d
+        };
+        let each: Vec<Vec<u32>> = snap.robot_waypoints().iter().map(|&r| search(r, &|_| true)).collect();
+        let owner: Vec<Option<usize>> = (0..n)
+            .map(|v| {
+                let (d, r) = (0..each.len()).map(|r| (each[r][v], r)).min().unwrap();
+                (d <= DISTANCE_CAP).then_some(r)
+            })
+            .collect();
+        assert!((0..robots.len()).all(|r| owner.contains(&Some(r))));
+        // The tied column goes to the lower index.
+        assert!((0..h).all(|y| owner[cell(13, y) as usize] == Some(2)));
+        let width = FeatureSet::Territory.node_width();
+        let whole = ObsGraph::with_features(&snap, FeatureSet::Territory);
+        let r = snap.num_robots();
+        let mut some_zero = false;
+        for v in 0..n {
+            let row = &whole.node_features[(r + v) * width..(r + v + 1) * width];
+            let Some(o) = owner[v] else {
+                assert_eq!(&row[7..], &[0.0, 0.0, 0.0], "waypoint {v} has no owner");
+                continue;
+            };
+            let mine = search(v as u32, &|u| owner[u as usize] == Some(o));
+            let nearest = |is: &dyn Fn(u32) -> bool| {
+                (0..n as u32)
+                    .filter(|&u| is(u) && mine[u as usize] != u32::MAX)
+                    .map(|u| mine[u as usize])
+                    .min()
+            };
+            let expect = |d: Option<u32>| d.map_or(0.0, closeness);
+            let work = (0..n as u32).filter(|&u| owner[u as usize] == Some(o) && snap.is_interest(u)).count();
+            assert_eq!(row[7], expect(nearest(&|u| snap.is_interest(u))), "waypoint {v}");
+            assert_eq!(row[8], expect(nearest(&|u| snap.is_frontier(u))), "waypoint {v}");
+            assert_eq!(row[9], work as f32 / (work as f32 + 16.0), "waypoint {v}");
+            some_zero |= row[7] == 0.0;
+        }
+        // Robots 0 and 1 hold no interest waypoints (all are beyond the first hole).
+        assert!(some_zero);
+        for robot in 0..r {
+            assert!(whole.node_features[robot * width..(robot + 1) * width][4..].iter().all(|&x| x == 0.0));
         }
     }
 }
