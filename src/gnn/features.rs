@@ -498,6 +498,56 @@ mod tests {
     use super::*;
     use crate::core::snapshot::{RobotState, WaypointState};
 
+    /// A `w` x `h` grid snapshot with unit spacing, the `holes` cut off from their neighbours, the robots
+    /// at `robots` and each waypoint's flags from `flags(id)` (interest, frontier).
+    fn holed_grid(
+        w: u64,
+        h: u64,
+        holes: &[u64],
+        robots: &[u64],
+        flags: impl Fn(u64) -> (bool, bool),
+    ) -> Snapshot {
+        let cell = |x: u64, y: u64| y * w + x;
+        let wps: Vec<WaypointState> = (0..w * h)
+            .map(|id| {
+                let (interest, frontier) = flags(id);
+                WaypointState { id, position: [(id % w) as f64, (id / w) as f64], interest, frontier }
+            })
+            .collect();
+        let mut edges = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                if x + 1 < w {
+                    edges.push((cell(x, y), cell(x + 1, y)));
+                }
+                if y + 1 < h {
+                    edges.push((cell(x, y), cell(x, y + 1)));
+                }
+            }
+        }
+        edges.retain(|(a, b)| !holes.contains(a) && !holes.contains(b));
+        let states: Vec<RobotState> =
+            robots.iter().enumerate().map(|(i, &c)| RobotState::at(i as u64, c)).collect();
+        Snapshot::new(&wps, &edges, &states).unwrap()
+    }
+
+    /// Hops from `start` to every waypoint over the waypoints `allowed` admits (`u32::MAX`: unreached).
+    fn hops_from(snap: &Snapshot, start: u32, allowed: &dyn Fn(u32) -> bool) -> Vec<u32> {
+        let graph = snap.graph();
+        let mut d = vec![u32::MAX; snap.len()];
+        d[start as usize] = 0;
+        let mut queue = std::collections::VecDeque::from([start]);
+        while let Some(u) = queue.pop_front() {
+            for &v in graph.neighbours(u) {
+                if d[v as usize] == u32::MAX && allowed(v) {
+                    d[v as usize] = d[u as usize] + 1;
+                    queue.push_back(v);
+                }
+            }
+        }
+        d
+    }
+
     #[test]
     fn layout_and_features() {
         let wps: Vec<WaypointState> = (0..3)
@@ -526,50 +576,14 @@ mod tests {
     #[test]
     fn rivals_is_the_second_nearest_robot() {
         // A 30 x 4 grid with a few cells left out, robots spread along it.
-        let (w, h) = (30u64, 4u64);
+        let w = 30u64;
         let cell = |x: u64, y: u64| y * w + x;
         let holes = [cell(5, 1), cell(5, 2), cell(17, 0), cell(17, 1), cell(17, 2)];
-        let wps: Vec<WaypointState> = (0..w * h)
-            .map(|id| WaypointState {
-                id,
-                position: [(id % w) as f64, (id / w) as f64],
-                interest: id % 7 == 0,
-                frontier: false,
-            })
-            .collect();
-        let mut edges = Vec::new();
-        for y in 0..h {
-            for x in 0..w {
-                if x + 1 < w {
-                    edges.push((cell(x, y), cell(x + 1, y)));
-                }
-                if y + 1 < h {
-                    edges.push((cell(x, y), cell(x, y + 1)));
-                }
-            }
-        }
-        edges.retain(|(a, b)| !holes.contains(a) && !holes.contains(b));
         let robots = [cell(1, 0), cell(3, 3), cell(12, 2), cell(29, 1)];
-        let states: Vec<RobotState> =
-            robots.iter().enumerate().map(|(i, &c)| RobotState::at(i as u64, c)).collect();
-        let snap = Snapshot::new(&wps, &edges, &states).unwrap();
-        let graph = snap.graph();
+        let snap = holed_grid(w, 4, &holes, &robots, |id| (id % 7 == 0, false));
         let n = snap.len();
-        let hops_from = |start: u32| {
-            let mut d = vec![u32::MAX; n];
-            d[start as usize] = 0;
-            let mut queue = std::collections::VecDeque::from([start]);
-            while let Some(u) = queue.pop_front() {
-                for &v in graph.neighbours(u) {
-                    if d[v as usize] == u32::MAX {
-                        d[v as usize] = d[u as usize] + 1;
-                        queue.push_back(v);
-                    }
-                }
-            }
-            d
-        };
-        let each: Vec<Vec<u32>> = snap.robot_waypoints().iter().map(|&r| hops_from(r)).collect();
+        let each: Vec<Vec<u32>> =
+            snap.robot_waypoints().iter().map(|&r| hops_from(&snap, r, &|_| true)).collect();
         let expect = |v: usize| {
             let mut ds: Vec<u32> = each.iter().map(|d| d[v]).collect();
             ds.sort_unstable();
@@ -608,48 +622,12 @@ mod tests {
         let (w, h) = (26u64, 5u64);
         let cell = |x: u64, y: u64| y * w + x;
         let holes = [cell(6, 1), cell(6, 2), cell(6, 3), cell(15, 0), cell(15, 1), cell(15, 3)];
-        let wps: Vec<WaypointState> = (0..w * h)
-            .map(|id| WaypointState {
-                id,
-                position: [(id % w) as f64, (id / w) as f64],
-                interest: id % 5 == 0 && id % w > 8,
-                frontier: id % 11 == 0,
-            })
-            .collect();
-        let mut edges = Vec::new();
-        for y in 0..h {
-            for x in 0..w {
-                if x + 1 < w {
-                    edges.push((cell(x, y), cell(x + 1, y)));
-                }
-                if y + 1 < h {
-                    edges.push((cell(x, y), cell(x, y + 1)));
-                }
-            }
-        }
-        edges.retain(|(a, b)| !holes.contains(a) && !holes.contains(b));
         // Robots 0 and 1 tie on the waypoint between them, robots 2 and 3 on the column between them.
         let robots = [cell(1, 0), cell(3, 0), cell(12, 2), cell(14, 2), cell(24, 4)];
-        let states: Vec<RobotState> =
-            robots.iter().enumerate().map(|(i, &c)| RobotState::at(i as u64, c)).collect();
-        let snap = Snapshot::new(&wps, &edges, &states).unwrap();
-        let graph = snap.graph();
+        let snap = holed_grid(w, h, &holes, &robots, |id| (id % 5 == 0 && id % w > 8, id % 11 == 0));
         let n = snap.len();
-        let search = |start: u32, allowed: &dyn Fn(u32) -> bool| {
-            let mut d = vec![u32::MAX; n];
-            d[start as usize] = 0;
-            let mut queue = std::collections::VecDeque::from([start]);
-            while let Some(u) = queue.pop_front() {
-                for &v in graph.neighbours(u) {
-                    if d[v as usize] == u32::MAX && allowed(v) {
-                        d[v as usize] = d[u as usize] + 1;
-                        queue.push_back(v);
-                    }
-                }
-            }
-            d
-        };
-        let each: Vec<Vec<u32>> = snap.robot_waypoints().iter().map(|&r| search(r, &|_| true)).collect();
+        let each: Vec<Vec<u32>> =
+            snap.robot_waypoints().iter().map(|&r| hops_from(&snap, r, &|_| true)).collect();
         let owner: Vec<Option<usize>> = (0..n)
             .map(|v| {
                 let (d, r) = (0..each.len()).map(|r| (each[r][v], r)).min().unwrap();
@@ -669,7 +647,7 @@ mod tests {
                 assert_eq!(&row[7..], &[0.0, 0.0, 0.0], "waypoint {v} has no owner");
                 continue;
             };
-            let mine = search(v as u32, &|u| owner[u as usize] == Some(o));
+            let mine = hops_from(&snap, v as u32, &|u| owner[u as usize] == Some(o));
             let nearest = |is: &dyn Fn(u32) -> bool| {
                 (0..n as u32)
                     .filter(|&u| is(u) && mine[u as usize] != u32::MAX)
