@@ -308,9 +308,10 @@ fn distance_features(
     let mut out = vec![[0.0f32; EXTRA_FEATURES]; n as usize];
     let mut hops = vec![u32::MAX; n as usize];
     let interest: Vec<u32> = (0..n).filter(|&v| inside(v) && snapshot.is_interest(v)).collect();
-    capped_search(snapshot, &inside, interest, &mut hops, |v, d| out[v][0] = closeness(d));
+    let step = |_: u32, w: u32| inside(w);
+    capped_search(snapshot, &step, interest, &mut hops, |v, d| out[v][0] = closeness(d));
     let frontier: Vec<u32> = (0..n).filter(|&v| inside(v) && snapshot.is_frontier(v)).collect();
-    capped_search(snapshot, &inside, frontier, &mut hops, |v, d| out[v][1] = closeness(d));
+    capped_search(snapshot, &step, frontier, &mut hops, |v, d| out[v][1] = closeness(d));
     match from_robots {
         // The nearest robot's distance comes with the second-nearest's.
         _ if features == FeatureSet::Rivals => {
@@ -323,7 +324,7 @@ fn distance_features(
         }
         None => {
             let robots = snapshot.robot_waypoints().to_vec();
-            capped_search(snapshot, &inside, robots, &mut hops, |v, d| out[v][2] = closeness(d));
+            capped_search(snapshot, &step, robots, &mut hops, |v, d| out[v][2] = closeness(d));
         }
     }
     if features == FeatureSet::Territory {
@@ -379,31 +380,11 @@ fn territory_features(snapshot: &Snapshot, inside: &impl Fn(u32) -> bool, out: &
         let w = work[owner[v as usize] as usize] as f32;
         out[v as usize][5] = w / (w + 16.0);
     }
-    let mut search = |is_source: &dyn Fn(u32) -> bool, slot: usize| {
-        hops.fill(u32::MAX);
-        let mut queue: Vec<u32> = (0..n as u32).filter(|&v| owned(v) && is_source(v)).collect();
-        for &v in &queue {
-            hops[v as usize] = 0;
-        }
-        let mut head = 0;
-        while head < queue.len() {
-            let u = queue[head];
-            head += 1;
-            let d = hops[u as usize];
-            out[u as usize][slot] = closeness(d);
-            if d >= DISTANCE_CAP {
-                continue;
-            }
-            for &w in graph.neighbours(u) {
-                if hops[w as usize] == u32::MAX && owner[w as usize] == owner[u as usize] {
-                    hops[w as usize] = d + 1;
-                    queue.push(w);
-                }
-            }
-        }
-    };
-    search(&|v| snapshot.is_interest(v), 3);
-    search(&|v| snapshot.is_frontier(v), 4);
+    let same_owner = |u: u32, w: u32| owner[w as usize] == owner[u as usize];
+    let interest: Vec<u32> = (0..n as u32).filter(|&v| owned(v) && snapshot.is_interest(v)).collect();
+    capped_search(snapshot, &same_owner, interest, &mut hops, |v, d| out[v][3] = closeness(d));
+    let frontier: Vec<u32> = (0..n as u32).filter(|&v| owned(v) && snapshot.is_frontier(v)).collect();
+    capped_search(snapshot, &same_owner, frontier, &mut hops, |v, d| out[v][4] = closeness(d));
 }
 
 /// Breadth-first search from every robot's waypoint at once, over the waypoints `inside` admits, to
@@ -462,11 +443,12 @@ fn closeness(d: u32) -> f32 {
     if d <= DISTANCE_CAP { 1.0 / (1.0 + d as f32) } else { 0.0 }
 }
 
-/// Breadth-first search from `sources` over the waypoints `inside` admits, to [`DISTANCE_CAP`] hops:
-/// `found(v, d)` for every waypoint reached, `d` its hops from the nearest source. `hops` is scratch.
+/// Breadth-first search from `sources` to [`DISTANCE_CAP`] hops, stepping from `u` to a neighbour `w`
+/// where `step(u, w)` allows it: `found(v, d)` for every waypoint reached, `d` its hops from the nearest
+/// source. `hops` is scratch.
 fn capped_search(
     snapshot: &Snapshot,
-    inside: &impl Fn(u32) -> bool,
+    step: &impl Fn(u32, u32) -> bool,
     mut queue: Vec<u32>,
     hops: &mut [u32],
     mut found: impl FnMut(usize, u32),
@@ -485,7 +467,7 @@ fn capped_search(
             continue;
         }
         for &w in snapshot.graph().neighbours(u) {
-            if hops[w as usize] == u32::MAX && inside(w) {
+            if hops[w as usize] == u32::MAX && step(u, w) {
                 hops[w as usize] = d + 1;
                 queue.push(w);
             }
