@@ -74,8 +74,10 @@ pub(crate) struct TrainCmd {
     /// Start from this model directory's weights (same architecture, K and latent) instead of fresh ones.
     #[arg(long)]
     pub(super) init: Option<PathBuf>,
-    /// Node features: paper (the paper's four flags) or distances (also each waypoint's hop distance to
-    /// the nearest interest waypoint, frontier waypoint and robot).
+    /// Node features: paper (the paper's four flags), distances (also each waypoint's hop distance to
+    /// the nearest interest waypoint, frontier waypoint and robot), rivals (and to the second-nearest
+    /// robot), territory (distances and the nearest robot's region's work) or clock (territory and the
+    /// mission's moves left on every node).
     #[arg(long, default_value = "paper", value_parser = parse_features)]
     pub(super) features: FeatureSet,
     /// How the non-linear core aggregates a node's received edge states: mean (the paper's) or mean-max

@@ -117,6 +117,8 @@ pub struct ContinuousSimulator {
     motions: Vec<Motion>,
     tick: u32,
     ticks: u32,
+    /// The graph's median edge length, the length [`TimeOptions::moves_in`] counts moves along.
+    edge: f64,
 }
 
 impl ContinuousSimulator {
@@ -129,6 +131,7 @@ impl ContinuousSimulator {
             motions: scenario.robots().iter().map(|&r| Motion::standing(r)).collect(),
             tick: 0,
             ticks: options.ticks(),
+            edge: scenario.graph().median_edge_length().unwrap_or(1.0),
         };
         sim.sense();
         Ok(sim)
@@ -216,12 +219,15 @@ impl ContinuousSimulator {
     }
 
     /// What the controllers see: [`super::sim::Simulator::snapshot`]'s view, with each robot in transit
-    /// held at the waypoint it is committed to and the one it left beside it.
+    /// held at the waypoint it is committed to and the one it left beside it. Its moves left are those
+    /// the controllers are told: the moves along median edges in the duration less those in the time gone.
     pub fn snapshot(&mut self) -> Snapshot {
         let at: Vec<u32> = self.motions.iter().map(|m| m.to).collect();
         let left: Vec<Option<u32>> =
             self.motions.iter().map(|m| (!m.is_standing()).then_some(m.from)).collect();
-        self.field.snapshot(&at, &left)
+        let moves = |seconds: f64| self.options.moves_in(seconds, self.edge);
+        let moves_left = moves(self.options.duration).saturating_sub(moves(self.time()));
+        self.field.snapshot(&at, &left).with_moves_left(Some(moves_left))
     }
 
     /// Runs one tick. `targets[i]` is the waypoint id robot i asks for: a standing robot its own or a

@@ -460,9 +460,10 @@ impl Simulator {
 
     /// What the controllers see: in coverage the whole graph; in exploration only discovered waypoints and
     /// the edges between them, with frontier flags. Waypoint ids are the scenario's waypoint indices and
-    /// robot ids are robot indices.
+    /// robot ids are robot indices; its moves left are the horizon's.
     pub fn snapshot(&mut self) -> Snapshot {
-        self.field.snapshot(&self.positions, &[])
+        let left = self.horizon.saturating_sub(self.step);
+        self.field.snapshot(&self.positions, &[]).with_moves_left(Some(left))
     }
 
     /// Applies one step. `targets[i]` is the waypoint id robot i asks for (its own or a neighbour's).

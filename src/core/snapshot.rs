@@ -62,6 +62,8 @@ pub struct Snapshot {
     robot_at: Vec<u32>,
     /// In transit: the waypoint each robot left (empty when no robot is in transit).
     robot_left: Vec<Option<u32>>,
+    /// Moves the mission has left, when the fleet says (see [`Snapshot::moves_left`]).
+    moves_left: Option<u32>,
 }
 
 impl Snapshot {
@@ -308,7 +310,16 @@ impl Snapshot {
             }
             holder[at as usize] = i;
         }
-        Ok(Self { ids, graph, interest, frontier, robot_ids, robot_at, robot_left: Vec::new() })
+        Ok(Self {
+            ids,
+            graph,
+            interest,
+            frontier,
+            robot_ids,
+            robot_at,
+            robot_left: Vec::new(),
+            moves_left: None,
+        })
     }
 
     /// This snapshot with robots in transit: `left[i]` is the dense waypoint robot `i` left for the one it
@@ -329,6 +340,19 @@ impl Snapshot {
         }
         self.robot_left = if left.iter().any(Option::is_some) { left } else { Vec::new() };
         Ok(self)
+    }
+
+    /// This snapshot with `moves_left` moves left in its mission (`None`: not known).
+    pub fn with_moves_left(mut self, moves_left: Option<u32>) -> Self {
+        self.moves_left = moves_left;
+        self
+    }
+
+    /// Moves the mission has left (its time budget, counted in moves along median edges), when known:
+    /// the simulators know it, a fleet may say it. A planner that looks a number of moves ahead plans
+    /// for no more than this, so a policy that imitates one needs it to act as it does near the end.
+    pub fn moves_left(&self) -> Option<u32> {
+        self.moves_left
     }
 
     /// The graph over dense waypoint indices.

@@ -50,12 +50,25 @@ pub enum FeatureSet {
     /// still holds work, and which way it lies, is the split that a mean over 19 hops cannot compute.
     #[serde(rename = "territory")]
     Territory,
+    /// `territory` and, on every node, the mission's clock: `min(m, CLOCK_CAP) / CLOCK_CAP` for `m` the
+    /// snapshot's moves left ([`Snapshot::moves_left`]; 1 when it is not known, as for a mission far
+    /// from its end). Why: the expert plans `min(H, m)` moves ahead, so near the end it takes the work
+    /// it can still reach rather than the richer work beyond (dropping its clock costs it 2.7 of 91.2 on
+    /// a validation set), and a student that cannot tell the end from the middle learns an average of
+    /// the two.
+    #[serde(rename = "clock")]
+    Clock,
 }
 
 impl FeatureSet {
     /// Every set.
-    pub const ALL: [FeatureSet; 4] =
-        [FeatureSet::Paper, FeatureSet::Distances, FeatureSet::Rivals, FeatureSet::Territory];
+    pub const ALL: [FeatureSet; 5] = [
+        FeatureSet::Paper,
+        FeatureSet::Distances,
+        FeatureSet::Rivals,
+        FeatureSet::Territory,
+        FeatureSet::Clock,
+    ];
 
     /// Node feature width.
     pub fn node_width(self) -> usize {
@@ -64,6 +77,7 @@ impl FeatureSet {
             Self::Distances => NODE_FEATURES + 3,
             Self::Rivals => NODE_FEATURES + 4,
             Self::Territory => NODE_FEATURES + EXTRA_FEATURES,
+            Self::Clock => NODE_FEATURES + EXTRA_FEATURES + 1,
         }
     }
 
@@ -74,6 +88,7 @@ impl FeatureSet {
             Self::Distances => "distances",
             Self::Rivals => "rivals",
             Self::Territory => "territory",
+            Self::Clock => "clock",
         }
     }
 
@@ -86,13 +101,34 @@ impl FeatureSet {
     fn reach(self) -> u32 {
         match self {
             Self::Paper => 0,
-            Self::Distances | Self::Rivals | Self::Territory => DISTANCE_CAP,
+            Self::Distances | Self::Rivals | Self::Territory | Self::Clock => DISTANCE_CAP,
         }
     }
 }
 
-/// Most features a waypoint carries after the four flags (the `territory` set's).
+/// Most features a waypoint carries after the four flags from its searches (the `territory` set's).
 const EXTRA_FEATURES: usize = 6;
+
+/// Moves left at and beyond which the `clock` feature reads 1: above the expert's lookahead (19), so
+/// that every horizon it cuts short reads differently.
+pub const CLOCK_CAP: u32 = DISTANCE_CAP;
+
+impl FeatureSet {
+    /// Whether the set ends every node with the clock.
+    fn has_clock(self) -> bool {
+        self == Self::Clock
+    }
+
+    /// Whether the set carries the territory features.
+    fn has_territory(self) -> bool {
+        matches!(self, Self::Territory | Self::Clock)
+    }
+}
+
+/// The `clock` feature of `snapshot`.
+fn clock(snapshot: &Snapshot) -> f32 {
+    snapshot.moves_left().map_or(1.0, |m| m.min(CLOCK_CAP) as f32 / CLOCK_CAP as f32)
+}
 
 /// Edge feature width.
 pub const EDGE_FEATURES: usize = 1;
@@ -208,12 +244,14 @@ impl ObsGraph {
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let width = features.node_width();
         // Extra features after the four flags: 3 distances, then a fourth for `rivals` or three for
-        // `territory`.
-        let n_extra = width - NODE_FEATURES;
+        // `territory`; then the clock.
+        let clock = features.has_clock().then(|| clock(snapshot));
+        let n_extra = width - NODE_FEATURES - usize::from(clock.is_some());
         let mut node_features = Vec::with_capacity((r + kept.clone().count()) * width);
         for _ in 0..r {
             node_features.extend_from_slice(&[1.0, 0.0, 0.0, 0.0]);
             node_features.extend(std::iter::repeat_n(0.0, n_extra));
+            node_features.extend(clock);
         }
         for v in kept.clone() {
             node_features.extend_from_slice(&[
@@ -225,6 +263,7 @@ impl ObsGraph {
             if n_extra > 0 {
                 node_features.extend_from_slice(&extra[v as usize][..n_extra]);
             }
+            node_features.extend(clock);
         }
         let n_motion: usize = kept.clone().map(|v| graph.degree(v)).sum();
         let n_candidates: usize = snapshot.robot_waypoints().iter().map(|&w| graph.degree(w) + 1).sum();
@@ -327,7 +366,7 @@ fn distance_features(
             capped_search(snapshot, &step, robots, &mut hops, |v, d| out[v][2] = closeness(d));
         }
     }
-    if features == FeatureSet::Territory {
+    if features.has_territory() {
         territory_features(snapshot, &inside, &mut out);
     }
     out
@@ -479,6 +518,7 @@ fn capped_search(
 mod tests {
     use super::*;
     use crate::core::snapshot::{RobotState, WaypointState};
+    use std::sync::Arc;
 
     /// A `w` x `h` grid snapshot with unit spacing, the `holes` cut off from their neighbours, the robots
     /// at `robots` and each waypoint's flags from `flags(id)` (interest, frontier).
@@ -648,5 +688,52 @@ mod tests {
         for robot in 0..r {
             assert!(whole.node_features[robot * width..(robot + 1) * width][4..].iter().all(|&x| x == 0.0));
         }
+    }
+
+    /// The `clock` set is the `territory` set with the moves left, capped and scaled, on every node;
+    /// the simulators' snapshots carry their horizon's moves left.
+    #[test]
+    fn clock_is_territory_and_moves_left() {
+        let robots = [3u64, 40, 77];
+        let snap = holed_grid(20, 5, &[25, 26, 45], &robots, |id| (id % 3 == 0, id % 7 == 0));
+        let territory = ObsGraph::with_features(&snap, FeatureSet::Territory);
+        let (tw, cw) = (FeatureSet::Territory.node_width(), FeatureSet::Clock.node_width());
+        assert_eq!(cw, tw + 1);
+        for (moves_left, expect) in
+            [(None, 1.0), (Some(0), 0.0), (Some(6), 0.25), (Some(24), 1.0), (Some(500), 1.0)]
+        {
+            let snap = snap.clone().with_moves_left(moves_left);
+            for g in [
+                ObsGraph::with_features(&snap, FeatureSet::Clock),
+                ObsGraph::near_robots(&snap, 2, FeatureSet::Clock),
+            ] {
+                assert_eq!(g.node_width, cw);
+                for node in 0..g.n_nodes {
+                    assert_eq!(g.node_features[node * cw + tw], expect, "{moves_left:?}, node {node}");
+                }
+            }
+            let whole = ObsGraph::with_features(&snap, FeatureSet::Clock);
+            for node in 0..whole.n_nodes {
+                let row = &whole.node_features[node * cw..node * cw + tw];
+                assert_eq!(row, &territory.node_features[node * tw..(node + 1) * tw], "node {node}");
+            }
+            assert_eq!(ObsGraph::with_features(&snap, FeatureSet::Territory), territory);
+        }
+        let scenario = crate::core::scenario::Scenario::new(
+            "clock".into(),
+            String::new(),
+            Arc::clone(snap.graph_arc()),
+            snap.robot_waypoints().to_vec(),
+            (0..snap.len() as u32).collect(),
+            3,
+        )
+        .unwrap();
+        let mut sim = crate::core::sim::Simulator::new(&scenario, crate::core::sim::Task::Coverage).unwrap();
+        for left in [3, 2, 1] {
+            let s = sim.snapshot();
+            assert_eq!(s.moves_left(), Some(left));
+            sim.step(&s.robot_waypoints().iter().map(|&w| s.id(w)).collect::<Vec<_>>()).unwrap();
+        }
+        assert_eq!(sim.snapshot().moves_left(), Some(0));
     }
 }
