@@ -66,7 +66,7 @@ fn seeds(decoder: &str) -> Vec<Vec<u8>> {
             vec![body(&small), body(&snapshot)]
         }
         "snapshot_protobuf" => {
-            let req = |s: &pb::Snapshot| pb::NextActionsRequest { snapshot: Some(s.clone()), model: Some("coverage-nl19".into()), mission_id: None, decide_for: Vec::new() }.encode_to_vec();
+            let req = |s: &pb::Snapshot| pb::NextActionsRequest { snapshot: Some(s.clone()), model: Some("coverage-nl19".into()), mission_id: None, decide_for: Vec::new(), moves_left: None }.encode_to_vec();
             vec![req(&small), req(&snapshot)]
         }
         "config_yaml" => vec![b"addr: 127.0.0.1:8080\nworkers: 2\nmax_plan_memory: 4GiB\nmax_robots: 50\ndemo: true\nlog_format: json\n".to_vec()],

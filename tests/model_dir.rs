@@ -137,3 +137,68 @@ async fn packaged_models_are_served_after_sighup_without_a_failed_request() {
     assert!(calls.load(Ordering::SeqCst) > 10, "the clients hardly ran");
     assert_eq!(failures.load(Ordering::SeqCst), 0, "requests failed during the reloads");
 }
+
+/// A packaged model of fresh weights over `features`, trained for coverage.
+fn package_random(features: covplan::gnn::FeatureSet, to: &Path) {
+    use covplan::gnn::{Architecture, GnnConfig, random_tensors, save_model_dir};
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 3) }.with_features(features);
+    save_model_dir(to, &cfg, &random_tensors(&cfg, 5).unwrap()).unwrap();
+    std::fs::write(to.join("manifest.json"), r#"{"task": "coverage"}"#).unwrap();
+}
+
+/// Probabilities of every robot's candidates in a NextActions answer.
+fn probabilities(answer: &Value) -> Vec<f32> {
+    let actions = answer["actions"].as_array().unwrap();
+    // JSON writes an f32 in its shortest form, which reads back to the same f32.
+    let candidates = actions.iter().flat_map(|a| a["candidates"].as_array().unwrap().iter());
+    candidates.map(|c| c["probability"].as_f64().unwrap_or(0.0) as f32).collect()
+}
+
+/// NextActions' `moves_left` reaches a `clock` model, over both transports, and changes nothing for a
+/// model without the clock; ListModels says which features a model reads.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn moves_left_reaches_a_clock_model_and_no_other() {
+    use covplan::gnn::FeatureSet;
+    use covplan::service::messages::pb;
+    let repo = tempfile::tempdir().unwrap();
+    package_random(FeatureSet::Clock, &repo.path().join("timed"));
+    package_random(FeatureSet::Territory, &repo.path().join("untimed"));
+    let http = reqwest::Client::new();
+    let (served, _) =
+        serve(&["--store", "memory", "--model-dir", repo.path().to_str().unwrap()], &http).await;
+    let base = served.base.clone();
+    let list = models(&http, &base).await;
+    let features = |name: &str| {
+        list["models"].as_array().unwrap().iter().find(|m| m["name"] == name).unwrap()["features"].clone()
+    };
+    assert_eq!((features("timed"), features("untimed")), (json!("clock"), json!("territory")));
+    assert_eq!(features("coverage-nl19"), json!("paper"));
+
+    let snapshot = json_snapshot(&pb_snapshot(&sub_map(0)));
+    let ask = |model: &str, moves_left: Option<u32>| match moves_left {
+        Some(m) => json!({ "snapshot": snapshot, "model": model, "movesLeft": m }),
+        None => json!({ "snapshot": snapshot, "model": model }),
+    };
+    for model in ["timed", "untimed"] {
+        let far = probabilities(&next_actions(&http, &base, &ask(model, None)).await);
+        let also_far = probabilities(&next_actions(&http, &base, &ask(model, Some(400))).await);
+        let near = probabilities(&next_actions(&http, &base, &ask(model, Some(2))).await);
+        assert_eq!(far, also_far, "{model}: 400 moves left is as far as not knowing");
+        assert_eq!(far == near, model == "untimed", "{model}: 2 moves left against none");
+    }
+
+    // gRPC carries the field as REST does.
+    let addr = base.trim_start_matches("http://").parse().unwrap();
+    let mut grpc = common::server::grpc(addr).await;
+    let request = |moves_left| pb::NextActionsRequest {
+        snapshot: Some(pb_snapshot(&sub_map(0))),
+        model: Some("timed".into()),
+        moves_left,
+        ..Default::default()
+    };
+    let grpc_near = grpc.next_actions(request(Some(2))).await.unwrap().into_inner();
+    let rest_near = next_actions(&http, &base, &ask("timed", Some(2))).await;
+    let grpc_probabilities: Vec<f32> =
+        grpc_near.actions.iter().flat_map(|a| a.candidates.iter().map(|c| c.probability)).collect();
+    assert_eq!(grpc_probabilities, probabilities(&rest_near));
+}

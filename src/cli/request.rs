@@ -38,6 +38,7 @@ pub(crate) fn run(cmd: RequestCmd) -> anyhow::Result<()> {
         model: None,
         mission_id: cmd.mission_id,
         decide_for: Vec::new(),
+        moves_left: snapshot.moves_left(),
     };
     println!("{}", serde_json::to_string(&request)?);
     Ok(())

@@ -62,6 +62,8 @@ pub struct NextActionsSpec {
     pub mission_id: Option<String>,
     /// The robots to decide for (empty: every robot not in transit).
     pub decide_for: Vec<u64>,
+    /// Moves the mission has left, when the fleet says.
+    pub moves_left: Option<u32>,
 }
 
 /// The planner behind both transports: the engine (models, pools, budgets), the plan jobs and the
@@ -301,6 +303,7 @@ impl Planner {
             .next_actions(
                 spec.snapshot,
                 spec.decide_for,
+                spec.moves_left,
                 model,
                 deadline,
                 move |snapshot| admitting.map_or(Ok(()), |m| m.admit(snapshot, max_interest)),

@@ -311,6 +311,7 @@ mod tests {
                 model: Some("m".into()),
                 mission_id: None,
                 decide_for: decide,
+                moves_left: Some(49),
             };
             let mut bytes = request.encode_to_vec();
             if split {

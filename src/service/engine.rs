@@ -19,7 +19,9 @@ use super::store::{SharedStore, Store, StoreError, StoredSnapshot};
 use crate::clock::Deadline;
 use crate::core::snapshot::{RobotState, Snapshot, WaypointId, WaypointState};
 use crate::core::{CoreError, TaskKind};
-use crate::gnn::{Architecture, Decision, Kernel, RepositoryEntry, SHIPPED_MODELS, ShippedModel, Workspace};
+use crate::gnn::{
+    Architecture, Decision, FeatureSet, Kernel, RepositoryEntry, SHIPPED_MODELS, ShippedModel, Workspace,
+};
 use crate::routing::{self, SolveStatus, SolverOptions};
 
 /// A snapshot as the transports deliver it, before validation.
@@ -144,6 +146,8 @@ pub struct LoadedModel {
     pub k: usize,
     /// Weight count.
     pub parameters: usize,
+    /// The node features it reads.
+    pub features: FeatureSet,
     /// The manifest, as JSON.
     pub manifest: String,
     /// The kernel on one thread, for small teams.
@@ -163,6 +167,7 @@ impl LoadedModel {
             architecture: cfg.architecture,
             k: cfg.k,
             parameters: cfg.parameter_count(),
+            features: cfg.features,
             manifest: m.manifest.to_string(),
             wide: Arc::new(kernel.clone().with_threads(2)),
             kernel: Arc::new(kernel),
@@ -180,6 +185,7 @@ impl LoadedModel {
             architecture: cfg.architecture,
             k: cfg.k,
             parameters: cfg.parameter_count(),
+            features: cfg.features,
             manifest: p.manifest,
             wide: Arc::new(p.kernel.clone().with_threads(2)),
             kernel: Arc::new(p.kernel),
@@ -661,12 +667,15 @@ impl Engine {
     }
 
     /// Validates `input`, passes the snapshot to `admit` (a refusal ends the call, with nothing changed),
-    /// scores it with `loaded` and decides the move of each robot of `decide_for` (empty: of each robot
-    /// not in transit), then hands the snapshot to `commit`: all on the worker pool.
+    /// scores it with `loaded`, `moves_left` moves before the mission's end when the fleet says, and
+    /// decides the move of each robot of `decide_for` (empty: of each robot not in transit), then hands
+    /// the snapshot to `commit`: all on the worker pool.
+    #[allow(clippy::too_many_arguments)]
     pub async fn next_actions(
         &self,
         input: SnapshotInput,
         decide_for: Vec<u64>,
+        moves_left: Option<u32>,
         loaded: Arc<LoadedModel>,
         deadline: Instant,
         admit: impl FnOnce(&Snapshot) -> Result<(), ServiceError> + Send + 'static,
@@ -678,7 +687,7 @@ impl Engine {
         let limits = self.limits.clone();
         let (actions, inference) = self
             .run(deadline, move || -> Result<_, ServiceError> {
-                let snapshot = input.validate(&limits)?;
+                let snapshot = input.validate(&limits)?.with_moves_left(moves_left);
                 let deciding = deciding(&snapshot, &decide_for)?;
                 admit(&snapshot)?;
                 let kernel = if snapshot.num_robots() >= WIDE_TEAM { &wide } else { &narrow };

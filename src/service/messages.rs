@@ -267,6 +267,7 @@ pub fn next_actions_spec(req: pb::NextActionsRequest) -> Result<NextActionsSpec,
         model: req.model,
         mission_id: req.mission_id,
         decide_for: req.decide_for,
+        moves_left: req.moves_left,
     })
 }
 
@@ -460,6 +461,7 @@ pub fn models_pb(set: &ModelSet) -> pb::ListModelsResponse {
                 .into(),
                 k: m.k as u32,
                 parameters: m.parameters as u32,
+                features: m.features.name().to_string(),
                 is_default: i == default,
                 manifest_json: m.manifest.clone(),
             })
