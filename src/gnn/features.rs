@@ -104,16 +104,7 @@ impl FeatureSet {
             Self::Distances | Self::Rivals | Self::Territory | Self::Clock => DISTANCE_CAP,
         }
     }
-}
 
-/// Most features a waypoint carries after the four flags from its searches (the `territory` set's).
-const EXTRA_FEATURES: usize = 6;
-
-/// Moves left at and beyond which the `clock` feature reads 1: above the expert's lookahead (19), so
-/// that every horizon it cuts short reads differently.
-pub const CLOCK_CAP: u32 = DISTANCE_CAP;
-
-impl FeatureSet {
     /// Whether the set ends every node with the clock.
     fn has_clock(self) -> bool {
         self == Self::Clock
@@ -124,6 +115,13 @@ impl FeatureSet {
         matches!(self, Self::Territory | Self::Clock)
     }
 }
+
+/// Most features a waypoint carries after the four flags from its searches (the `territory` set's).
+const EXTRA_FEATURES: usize = 6;
+
+/// Moves left at and beyond which the `clock` feature reads 1: above the expert's lookahead (19), so
+/// that every horizon it cuts short reads differently.
+pub const CLOCK_CAP: u32 = DISTANCE_CAP;
 
 /// The `clock` feature of `snapshot`.
 fn clock(snapshot: &Snapshot) -> f32 {

@@ -301,9 +301,8 @@ impl Planner {
         let (admitting, committing) = (mission.clone(), mission);
         self.engine
             .next_actions(
-                spec.snapshot,
+                (spec.snapshot, spec.moves_left),
                 spec.decide_for,
-                spec.moves_left,
                 model,
                 deadline,
                 move |snapshot| admitting.map_or(Ok(()), |m| m.admit(snapshot, max_interest)),

@@ -666,16 +666,14 @@ impl Engine {
         self.job_pool.spawn(work);
     }
 
-    /// Validates `input`, passes the snapshot to `admit` (a refusal ends the call, with nothing changed),
-    /// scores it with `loaded`, `moves_left` moves before the mission's end when the fleet says, and
-    /// decides the move of each robot of `decide_for` (empty: of each robot not in transit), then hands
-    /// the snapshot to `commit`: all on the worker pool.
-    #[allow(clippy::too_many_arguments)]
+    /// Validates `input` (the snapshot, with its moves left when the fleet says), passes the snapshot to
+    /// `admit` (a refusal ends the call, with nothing changed), scores it with `loaded` and decides the
+    /// move of each robot of `decide_for` (empty: of each robot not in transit), then hands the snapshot
+    /// to `commit`: all on the worker pool.
     pub async fn next_actions(
         &self,
-        input: SnapshotInput,
+        (input, moves_left): (SnapshotInput, Option<u32>),
         decide_for: Vec<u64>,
-        moves_left: Option<u32>,
         loaded: Arc<LoadedModel>,
         deadline: Instant,
         admit: impl FnOnce(&Snapshot) -> Result<(), ServiceError> + Send + 'static,
