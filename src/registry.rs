@@ -49,25 +49,12 @@ pub fn build_controller(spec: &ControllerSpec) -> Result<Box<dyn Controller>, St
                 let name = spec.model.as_deref().unwrap_or("loaded");
                 return Ok(Box::new(GnnController::new(format!("gnn({name})"), kernel.clone())));
             }
-            let (name, kernel) = match spec.model.as_deref() {
-                None => {
-                    let m = ShippedModel::default_for(task);
-                    (m.name.to_string(), m.kernel())
-                }
-                Some(name) => match ShippedModel::named(name) {
-                    Some(m) => (m.name.to_string(), m.kernel()),
-                    None if Path::new(name).is_dir() => (name.to_string(), load_kernel_dir(Path::new(name))),
-                    None => {
-                        let known: Vec<&str> = SHIPPED_MODELS.iter().map(|m| m.name).collect();
-                        return Err(format!(
-                            "--model {name}: neither a shipped model ({}) nor a model directory",
-                            known.join(", ")
-                        ));
-                    }
-                },
-            };
-            let kernel = kernel.map_err(|e| e.to_string())?.with_threads(spec.solver.threads.max(1));
-            Ok(Box::new(GnnController::new(format!("gnn({name})"), kernel)))
+            let name = spec.model.clone().unwrap_or_else(|| ShippedModel::default_for(task).name.to_string());
+            let kernels = load_ensemble(&name)?
+                .into_iter()
+                .map(|kernel| kernel.with_threads(spec.solver.threads.max(1)))
+                .collect();
+            Ok(Box::new(GnnController::ensemble(format!("gnn({name})"), kernels)))
         }
         ControllerKind::Expert => {
             let lookahead = spec.lookahead.unwrap_or(RecedingHorizonExpert::DEFAULT_LOOKAHEAD);
@@ -88,4 +75,37 @@ pub fn build_controller(spec: &ControllerSpec) -> Result<Box<dyn Controller>, St
         ControllerKind::GreedyClaim => Ok(Box::new(Greedy::with_claims(spec.greedy_radius))),
         ControllerKind::Random => Ok(Box::new(RandomController::new(seed))),
     }
+}
+
+/// The members `model` names: `A+B+...` is an ensemble of those models (see
+/// [`crate::gnn::decide_ensemble_for`]), the first decoding; a shipped model or a model directory whose
+/// own name holds a `+` is one model.
+pub fn ensemble_members(model: &str) -> Vec<&str> {
+    if ShippedModel::named(model).is_some() || Path::new(model).is_dir() {
+        vec![model]
+    } else {
+        model.split('+').collect()
+    }
+}
+
+/// The kernels of the model or ensemble `model` names (see [`ensemble_members`]): each a shipped model's
+/// name or a model directory.
+pub fn load_ensemble(model: &str) -> Result<Vec<Kernel>, String> {
+    ensemble_members(model).into_iter().map(load_named).collect()
+}
+
+/// A shipped model by name, or a model directory, as the inference kernel.
+fn load_named(name: &str) -> Result<Kernel, String> {
+    let kernel = match ShippedModel::named(name) {
+        Some(m) => m.kernel(),
+        None if Path::new(name).is_dir() => load_kernel_dir(Path::new(name)),
+        None => {
+            let known: Vec<&str> = SHIPPED_MODELS.iter().map(|m| m.name).collect();
+            return Err(format!(
+                "--model {name}: neither a shipped model ({}) nor a model directory",
+                known.join(", ")
+            ));
+        }
+    };
+    kernel.map_err(|e| e.to_string())
 }

@@ -563,3 +563,71 @@ fn the_rollout_teacher_never_collects_less_than_its_policy() {
     }
     assert!(teacher_total > policy_total, "teacher {teacher_total}, policy {policy_total}");
 }
+
+/// An ensemble scores a candidate by the mean over its members of the candidate's log-probability, each
+/// member on its own observation graph; a model ensembled with itself decides as it does alone; the
+/// registry reads `A+B` as an ensemble and names a member it cannot load.
+#[test]
+fn an_ensemble_scores_by_its_members_mean_log_probability() {
+    use covplan::gnn::{decide_ensemble_for, decide_for};
+    let scenario = common::bench_scenarios("arl-sub-4r", 1).remove(0);
+    let make = |arch, k, features, seed| {
+        let cfg = tiny(arch, k).with_features(features);
+        Kernel::from_tensors(&cfg, &random_tensors(&cfg, seed).unwrap()).unwrap()
+    };
+    let a = make(Architecture::NonLinear, 3, FeatureSet::Territory, 4);
+    let b = make(Architecture::Linear, 2, FeatureSet::Distances, 5);
+    let snapshot = Simulator::new(&scenario, Task::Coverage).unwrap().snapshot();
+    let all = vec![true; snapshot.num_robots()];
+    let mut ws = Workspace::default();
+    let log_softmax = |kernel: &Kernel, ws: &mut Workspace| {
+        let g = ObsGraph::near_robots(&snapshot, kernel.config().k, kernel.config().features);
+        let logits = kernel.logits(&g, ws).to_vec();
+        let mut out = Vec::new();
+        for r in 0..g.n_robots {
+            let group = &logits[g.candidate_offsets[r] as usize..g.candidate_offsets[r + 1] as usize];
+            let log_sum = group.iter().map(|v| f64::from(*v).exp()).sum::<f64>().ln();
+            out.push(group.iter().map(|v| f64::from(*v) - log_sum).collect::<Vec<f64>>());
+        }
+        out
+    };
+    let (la, lb) = (log_softmax(&a, &mut ws), log_softmax(&b, &mut ws));
+    let both = decide_ensemble_for(&[a.clone(), b.clone()], &snapshot, &all, &mut ws);
+    let mut differs = false;
+    for r in 0..snapshot.num_robots() {
+        let got: Vec<(u32, f32, f32)> = both.candidates(r).collect();
+        assert_eq!(got.len(), la[r].len());
+        for (c, &(_, score, p)) in got.iter().enumerate() {
+            let want = (la[r][c] + lb[r][c]) / 2.0;
+            assert!((f64::from(score) - want).abs() < 1e-4, "robot {r} candidate {c}: {score} vs {want}");
+            differs |= (la[r][c] - lb[r][c]).abs() > 1e-3;
+            assert!((0.0..=1.0).contains(&p));
+        }
+        let total: f32 = got.iter().map(|c| c.2).sum();
+        assert!((total - 1.0).abs() < 1e-4, "robot {r}: probabilities sum to {total}");
+    }
+    assert!(differs, "the two members scored alike, so the mean was not tested");
+    // With itself: the same decision and probabilities as alone (its scores are log-probabilities).
+    let alone = decide_for(&a, &snapshot, &all, &mut ws);
+    let twice = decide_ensemble_for(&[a.clone(), a.clone()], &snapshot, &all, &mut ws);
+    assert_eq!(alone.targets, twice.targets);
+    for r in 0..snapshot.num_robots() {
+        for ((w1, _, p1), (w2, _, p2)) in alone.candidates(r).zip(twice.candidates(r)) {
+            assert_eq!(w1, w2);
+            assert!((p1 - p2).abs() < 1e-5, "robot {r}: {p1} vs {p2}");
+        }
+    }
+    // An ensemble controller runs checked episodes, deterministically.
+    let run = || {
+        let mut c = GnnController::ensemble("pair".into(), vec![a.clone(), b.clone()]);
+        run_episode(&scenario, Task::Coverage, &mut c, 0).unwrap()
+    };
+    let (x, y) = (run(), run());
+    assert_eq!(x.trajectory, y.trajectory);
+    assert_eq!(check_episode(&scenario, Task::Coverage, &x.trajectory).unwrap().reward, x.simulated_reward);
+    // The registry's spelling.
+    assert_eq!(covplan::registry::load_ensemble("coverage-nl19-v5+coverage-nl19-v4").unwrap().len(), 2);
+    assert_eq!(covplan::registry::load_ensemble("coverage-nl19-v5").unwrap().len(), 1);
+    let e = covplan::registry::load_ensemble("coverage-nl19-v5+no-such-model").unwrap_err();
+    assert!(e.contains("--model no-such-model"), "{e}");
+}

@@ -9,7 +9,8 @@ use anyhow::Context;
 use clap::Args;
 use covplan::core::TaskKind;
 use covplan::eval::evaluate;
-use covplan::gnn::{GnnController, load_kernel_dir, weights_version};
+use covplan::gnn::{GnnController, weights_version};
+use covplan::registry::{ensemble_members, load_ensemble};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -20,7 +21,8 @@ use super::map_source::load_scenarios;
 #[derive(Debug, Args)]
 pub(crate) struct AblationCmd {
     /// The variants: `{"variants": [{"name", "change", "coverage": DIR, "exploration": DIR}, ...]}`, model
-    /// directories relative to the working directory (run from the repository root, as the suites are).
+    /// directories relative to the working directory (run from the repository root, as the suites are);
+    /// `DIR+DIR` is an ensemble of them (see `covplan eval --model`).
     #[arg(long, default_value = "docs/results/policy-ablation.json")]
     variants: PathBuf,
     /// The shared data folder (its `bench/scenarios`).
@@ -123,8 +125,17 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
         for &(set, kind) in &sets {
             bar.inc(1);
             let Some(dir) = variant.model(kind) else { continue };
-            let weights = std::fs::read(dir.join("model.safetensors"))
-                .with_context(|| format!("variant {}: no model in {}", variant.name, dir.display()))?;
+            // `A+B` names an ensemble of model directories; its version covers every member's weights.
+            let model = dir.display().to_string();
+            let members = ensemble_members(&model);
+            let mut weights = Vec::new();
+            for member in &members {
+                let file = Path::new(member).join("model.safetensors");
+                weights.extend(
+                    std::fs::read(&file)
+                        .with_context(|| format!("variant {}: no model in {member}", variant.name))?,
+                );
+            }
             let version = weights_version(&weights);
             let same = |r: &Row| r.variant == variant.name && r.set == set && r.task == kind.name();
             if rows.iter().any(|r| same(r) && r.version == version) {
@@ -132,21 +143,23 @@ pub(crate) fn run(cmd: AblationCmd) -> anyhow::Result<()> {
             }
             bar.set_message(format!("{} on {set} ({})", variant.name, kind.name()));
             let scenarios = load_scenarios(&cmd.shared.join(format!("bench/scenarios/{set}.jsonl")))?;
-            let kernel = load_kernel_dir(dir).with_context(|| format!("variant {}", variant.name))?;
-            let mut controller = GnnController::new(variant.name.clone(), kernel);
+            let kernels =
+                load_ensemble(&model).map_err(|e| anyhow::anyhow!("variant {}: {e}", variant.name))?;
+            let mut controller = GnnController::ensemble(variant.name.clone(), kernels);
             let report = evaluate(&scenarios, kind.task(), &mut controller, 0, |_, _| {})?;
             rows.retain(|r| !same(r));
             rows.push(Row {
                 variant: variant.name.clone(),
                 set: set.to_string(),
                 task: kind.name().to_string(),
-                model: dir.display().to_string(),
+                model: model.clone(),
                 version,
                 episodes: report.episodes,
                 mean: report.mean,
                 sem: report.sem,
                 ms_per_step: report.mean_decision_ms(),
-                train_seconds: train_seconds(dir),
+                // An ensemble took its members' training.
+                train_seconds: members.iter().map(|m| train_seconds(Path::new(m))).sum(),
             });
             write_rows(&csv_path, &rows)?;
         }

@@ -36,7 +36,9 @@ pub(crate) struct EvalCmd {
     #[arg(long)]
     expert_iterations: Option<u64>,
     /// GNN: a shipped model's name (`coverage-nl19-v5`, `exploration-nl19-v3`, ..., see `models/README.md`)
-    /// or a model directory holding `config.json` and `model.safetensors`. Default: the task's shipped model.
+    /// or a model directory holding `config.json` and `model.safetensors`; `A+B` is an ensemble of both
+    /// (each candidate scored by the members' mean log-probability, the first model's decoder deciding;
+    /// each member's time per step). Default: the task's shipped model.
     #[arg(long)]
     model: Option<String>,
     /// Expert: time limit per solve in milliseconds (the best plan found by then is used).

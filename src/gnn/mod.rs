@@ -387,18 +387,25 @@ pub fn save_model_dir(
     Ok(())
 }
 
-/// A controller that moves each robot to its highest-scoring candidate (scored by the inference kernel).
+/// A controller that moves each robot to its highest-scoring candidate (scored by the inference kernel,
+/// or by an ensemble of kernels, see [`decide_ensemble_for`]).
 #[derive(Debug, Clone)]
 pub struct GnnController {
     name: String,
-    kernel: Kernel,
+    kernels: Vec<Kernel>,
     workspace: Workspace,
 }
 
 impl GnnController {
     /// Wraps `kernel` under `name`.
     pub fn new(name: String, kernel: Kernel) -> Self {
-        Self { name, kernel, workspace: Workspace::default() }
+        Self { name, kernels: vec![kernel], workspace: Workspace::default() }
+    }
+
+    /// Wraps the ensemble `kernels` (at least one; the first decodes) under `name`.
+    pub fn ensemble(name: String, kernels: Vec<Kernel>) -> Self {
+        assert!(!kernels.is_empty(), "an ensemble needs a member");
+        Self { name, kernels, workspace: Workspace::default() }
     }
 
     /// A controller over candle model weights (used during training).
@@ -417,8 +424,8 @@ impl Controller for GnnController {
     }
 
     fn next_waypoints(&mut self, snapshot: &Snapshot) -> crate::control::Result<Vec<WaypointId>> {
-        let decision = decide(&self.kernel, snapshot, &mut self.workspace);
-        Ok(decision.targets.into_iter().map(|w| snapshot.id(w)).collect())
+        let deciding = vec![true; snapshot.num_robots()];
+        self.next_waypoints_for(snapshot, &deciding)
     }
 
     fn next_waypoints_for(
@@ -426,7 +433,7 @@ impl Controller for GnnController {
         snapshot: &Snapshot,
         deciding: &[bool],
     ) -> crate::control::Result<Vec<WaypointId>> {
-        let decision = decide_for(&self.kernel, snapshot, deciding, &mut self.workspace);
+        let decision = decide_ensemble_for(&self.kernels, snapshot, deciding, &mut self.workspace);
         Ok(decision.targets.into_iter().map(|w| snapshot.id(w)).collect())
     }
 }
@@ -471,11 +478,38 @@ pub fn decide_for(
     deciding: &[bool],
     workspace: &mut Workspace,
 ) -> Decision {
+    decide_ensemble_for(std::slice::from_ref(kernel), snapshot, deciding, workspace)
+}
+
+/// [`decide_for`] by an ensemble: each member scores the snapshot on its own observation graph (its own
+/// receptive field and features; the candidates, a robot's waypoint and its neighbours, are the same for
+/// all), a candidate's score is the mean over the members of its log-probability among its robot's
+/// candidates (the normalised product of the members' distributions, so that a candidate every member
+/// rates well wins over one that a single member is sure of), and the first member's decoder decodes. One
+/// member's scores are its logits, unchanged.
+pub fn decide_ensemble_for(
+    kernels: &[Kernel],
+    snapshot: &Snapshot,
+    deciding: &[bool],
+    workspace: &mut Workspace,
+) -> Decision {
+    let (first, rest) = kernels.split_first().expect("an ensemble has a first member");
     // Only what the model's receptive field reaches: the same logits, without the rest of a large map.
-    let graph = ObsGraph::near_robots(snapshot, kernel.config().k, kernel.config().features);
-    let scores = kernel.logits(&graph, workspace).to_vec();
+    let graph = ObsGraph::near_robots(snapshot, first.config().k, first.config().features);
+    let mut scores = first.logits(&graph, workspace).to_vec();
+    if !rest.is_empty() {
+        let mut sum = log_probabilities(&graph, &scores);
+        for kernel in rest {
+            let own = ObsGraph::near_robots(snapshot, kernel.config().k, kernel.config().features);
+            debug_assert_eq!(own.candidate_waypoints, graph.candidate_waypoints);
+            let logp = log_probabilities(&own, kernel.logits(&own, workspace));
+            sum.iter_mut().zip(logp).for_each(|(s, l)| *s += l);
+        }
+        let n = kernels.len() as f32;
+        scores = sum.into_iter().map(|s| s / n).collect();
+    }
     let probabilities = candidate_probabilities(&graph, &scores);
-    let mut targets = decode_by(kernel.config().decoder, &graph, &scores, &probabilities, Some(deciding));
+    let mut targets = decode_by(first.config().decoder, &graph, &scores, &probabilities, Some(deciding));
     let held_by_rule = crate::core::sim::resolve_moves(snapshot.robot_waypoints(), &mut targets);
     let held_back = (0..graph.n_robots)
         .map(|r| {
@@ -492,6 +526,18 @@ pub fn decide_for(
         scores,
         probabilities,
     }
+}
+
+/// The log-softmax of the candidate logits within each robot's candidates, per candidate.
+fn log_probabilities(graph: &ObsGraph, scores: &[f32]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(scores.len());
+    for r in 0..graph.n_robots {
+        let group = &scores[graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize];
+        let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let log_sum = group.iter().map(|&v| (v - max).exp()).sum::<f32>().ln();
+        out.extend(group.iter().map(|&v| v - max - log_sum));
+    }
+    out
 }
 
 /// The softmax of the candidate logits within each robot's candidates, per candidate.
