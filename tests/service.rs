@@ -290,13 +290,14 @@ async fn health_readiness_reflection_and_models() {
         "coverage-nl19-v3",
         "coverage-nl19-v2",
         "coverage-nl19",
+        "exploration-nl24-v4",
         "exploration-nl19-v3",
         "exploration-nl19-v2",
         "exploration-nl19",
         "coverage-linear19",
     ] {
         let m = models.iter().find(|m| m.name == name).unwrap_or_else(|| panic!("{name} missing"));
-        assert_eq!(m.k, 19);
+        assert_eq!(m.k, if name.contains("nl24") { 24 } else { 19 }, "{name}");
         assert!(serde_json::from_str::<serde_json::Value>(&m.manifest_json).is_ok());
     }
 
