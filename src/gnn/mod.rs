@@ -531,24 +531,24 @@ pub fn decide_ensemble_for(
 
 /// The log-softmax of the candidate logits within each robot's candidates, per candidate.
 fn log_probabilities(graph: &ObsGraph, scores: &[f32]) -> Vec<f32> {
-    let mut out = Vec::with_capacity(scores.len());
-    for r in 0..graph.n_robots {
-        let group = &scores[graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize];
-        let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-        let log_sum = group.iter().map(|&v| (v - max).exp()).sum::<f32>().ln();
-        out.extend(group.iter().map(|&v| v - max - log_sum));
-    }
-    out
+    per_candidate_group(graph, scores, |v, max, sum| v - max - sum.ln())
 }
 
 /// The softmax of the candidate logits within each robot's candidates, per candidate.
 pub fn candidate_probabilities(graph: &ObsGraph, scores: &[f32]) -> Vec<f32> {
+    per_candidate_group(graph, scores, |v, max, sum| (v - max).exp() / sum)
+}
+
+/// `f(logit, max, sum)` per candidate, where `max` is the largest logit among its robot's candidates and
+/// `sum` their sum of `exp(logit - max)`: the one softmax pass both the probabilities and the
+/// log-probabilities read.
+fn per_candidate_group(graph: &ObsGraph, scores: &[f32], f: impl Fn(f32, f32, f32) -> f32) -> Vec<f32> {
     let mut out = Vec::with_capacity(scores.len());
     for r in 0..graph.n_robots {
         let group = &scores[graph.candidate_offsets[r] as usize..graph.candidate_offsets[r + 1] as usize];
         let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
         let sum: f32 = group.iter().map(|&v| (v - max).exp()).sum();
-        out.extend(group.iter().map(|&v| (v - max).exp() / sum));
+        out.extend(group.iter().map(|&v| f(v, max, sum)));
     }
     out
 }
