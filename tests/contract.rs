@@ -216,7 +216,7 @@ async fn rest_takes_message_to_json_bodies_on_every_route() {
     let first = &actions["actions"][0];
     assert_eq!(first["robot"], snap.robots[0].id.to_string(), "uint64 answers are strings: {first}");
     assert!(first["nextWaypoint"].is_string() && first["heldBack"].is_boolean(), "{first}");
-    assert_eq!(actions["model"], "coverage-nl19-v5");
+    assert_eq!(actions["model"], "coverage-nl24-v6");
 
     let plan = ok(post(
         "/v1/plans",

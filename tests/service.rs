@@ -60,7 +60,7 @@ async fn next_actions_over_grpc_and_rest_agree_and_are_conflict_free() {
     for index in [0, 7] {
         let snapshot = pb_snapshot(&sub_map(index));
         let reply = client.next_actions(request(&snapshot)).await.unwrap().into_inner();
-        assert_eq!(reply.model, "coverage-nl19-v5");
+        assert_eq!(reply.model, "coverage-nl24-v6");
         assert_eq!(reply.model_version.len(), 12);
         assert_eq!(reply.actions.len(), snapshot.robots.len());
         // Each move is to a candidate (own waypoint or a neighbour), and the simulator's rule holds none back.
@@ -285,6 +285,7 @@ async fn health_readiness_reflection_and_models() {
     let models = client.list_models(pb::ListModelsRequest {}).await.unwrap().into_inner().models;
     assert_eq!(models.iter().filter(|m| m.is_default).count(), 1);
     for name in [
+        "coverage-nl24-v6",
         "coverage-nl19-v5",
         "coverage-nl19-v4",
         "coverage-nl19-v3",
@@ -700,7 +701,7 @@ async fn missions_follow_next_actions_and_stream_every_step() {
         .unwrap()
         .into_inner();
     assert_eq!(mission.id, "site-a");
-    assert_eq!(mission.model, "coverage-nl19-v5");
+    assert_eq!(mission.model, "coverage-nl24-v6");
     let state = mission.state.unwrap();
     assert_eq!((state.step, state.visited, state.status()), (0, 0, pb::MissionStatus::Active));
     let mut watch = client
@@ -1190,7 +1191,7 @@ async fn deadlines_metrics_openapi_and_health_transitions() {
         "covplan_requests_total{operation=\"NextActions\",transport=\"grpc\",code=\"Ok\"} 1",
         "covplan_requests_total{operation=\"POST /v1/next-actions\",transport=\"http\",code=\"400\"} 2",
         "covplan_request_duration_seconds_bucket{",
-        "covplan_inference_duration_seconds_count{model=\"coverage-nl19-v5\"}",
+        "covplan_inference_duration_seconds_count{model=\"coverage-nl24-v6\"}",
         "covplan_queue_depth",
         "covplan_plan_jobs_active 0",
         "covplan_missions 0",

@@ -215,6 +215,7 @@ macro_rules! shipped {
 
 /// Every shipped model; the first of a task is that task's default.
 pub const SHIPPED_MODELS: &[ShippedModel] = &[
+    shipped!("coverage-nl24-v6", TaskKind::Coverage),
     shipped!("coverage-nl19-v5", TaskKind::Coverage),
     shipped!("coverage-nl19-v4", TaskKind::Coverage),
     shipped!("coverage-nl19-v3", TaskKind::Coverage),
