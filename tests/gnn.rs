@@ -410,7 +410,7 @@ fn shipped_models_load_and_match_their_manifests() {
     use covplan::gnn::{SHIPPED_MODELS, ShippedModel};
     use sha2::{Digest, Sha256};
     assert_eq!(ShippedModel::default_for(TaskKind::Coverage).name, "coverage-nl24-v6");
-    assert_eq!(ShippedModel::default_for(TaskKind::Exploration).name, "exploration-nl24-v4");
+    assert_eq!(ShippedModel::default_for(TaskKind::Exploration).name, "exploration-nl24-v5");
     for m in SHIPPED_MODELS {
         let kernel = m.kernel().unwrap();
         let manifest: serde_json::Value = serde_json::from_str(m.manifest).unwrap();

@@ -291,6 +291,7 @@ async fn health_readiness_reflection_and_models() {
         "coverage-nl19-v3",
         "coverage-nl19-v2",
         "coverage-nl19",
+        "exploration-nl24-v5",
         "exploration-nl24-v4",
         "exploration-nl19-v3",
         "exploration-nl19-v2",

@@ -35,7 +35,7 @@ pub(crate) struct EvalCmd {
     /// Expert: ruin-and-recreate iterations per solve (default: scaled to the instance).
     #[arg(long)]
     expert_iterations: Option<u64>,
-    /// GNN: a shipped model's name (`coverage-nl24-v6`, `exploration-nl24-v4`, ..., see `models/README.md`)
+    /// GNN: a shipped model's name (`coverage-nl24-v6`, `exploration-nl24-v5`, ..., see `models/README.md`)
     /// or a model directory holding `config.json` and `model.safetensors`; `A+B` is an ensemble of both
     /// (each candidate scored by the members' mean log-probability, the first model's decoder deciding;
     /// each member's time per step). Default: the task's shipped model.

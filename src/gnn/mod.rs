@@ -221,6 +221,7 @@ pub const SHIPPED_MODELS: &[ShippedModel] = &[
     shipped!("coverage-nl19-v3", TaskKind::Coverage),
     shipped!("coverage-nl19-v2", TaskKind::Coverage),
     shipped!("coverage-nl19", TaskKind::Coverage),
+    shipped!("exploration-nl24-v5", TaskKind::Exploration),
     shipped!("exploration-nl24-v4", TaskKind::Exploration),
     shipped!("exploration-nl19-v3", TaskKind::Exploration),
     shipped!("exploration-nl19-v2", TaskKind::Exploration),
