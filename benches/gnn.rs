@@ -5,7 +5,8 @@
 //! hand-written backward pass against candle's autograd. Run with `cargo bench --bench gnn`; ratios of
 //! medians are printed after the timings, two threads also after an idle rest (as between a service's
 //! requests). The hand-written step is timed for both aggregations (mean, mean-max), interleaved.
-//! `GNN_BENCH_TRAINING_ONLY=1` times only the hand-written steps.
+//! `GNN_BENCH_TRAINING_ONLY=1` times only the hand-written steps, `GNN_BENCH_INFERENCE_ONLY=1` only the
+//! inference passes.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -81,42 +82,52 @@ fn main() {
             break;
         }
         let g = graph(set);
-        let (mut ws1, mut ws2, mut ws3) = (Workspace::default(), Workspace::default(), Workspace::default());
-        // The third variant is the second after 5 ms idle, as between a service's requests: the pool's
-        // workers are parked by then, and waking one is part of the pass.
+        let mut ws = [(); 4].map(|_| Workspace::default());
+        let [ws1, ws2, ws3, ws4] = &mut ws;
+        // The last two variants rest 5 ms before each call, as between a service's requests: the pool's
+        // workers are parked by then, and waking one is part of the pass. One thread rests too, so that
+        // the rested ratio compares passes that start alike (a rested core may also run faster).
+        let rest = Duration::from_millis(5);
         let medians = interleaved_medians(
             &mut [
                 (Duration::ZERO, &mut || {
-                    black_box(kernel.logits(&g, &mut ws1).len());
+                    black_box(kernel.logits(&g, ws1).len());
                 }),
                 (Duration::ZERO, &mut || {
-                    black_box(two.logits(&g, &mut ws2).len());
+                    black_box(two.logits(&g, ws2).len());
                 }),
-                (Duration::from_millis(5), &mut || {
-                    black_box(two.logits(&g, &mut ws3).len());
+                (rest, &mut || {
+                    black_box(kernel.logits(&g, ws3).len());
+                }),
+                (rest, &mut || {
+                    black_box(two.logits(&g, ws4).len());
                 }),
             ],
             4,
             runs / 4,
         );
-        let (fast, fast2, rested) = (medians[0], medians[1], medians[2]);
+        let (fast, fast2, rested1, rested2) = (medians[0], medians[1], medians[2], medians[3]);
         let tensors = GraphTensors::batch(&[&g], &Device::Cpu).expect("tensors");
         let slow = median(|| drop(black_box(policy.forward(&tensors).expect("forward"))), runs.min(20));
         println!(
-            "{set}: {} nodes, {} edges, {} robots: kernel {:.3} ms (1 thread), {:.3} ms (2 threads, {:.2}x), {:.3} ms (2 threads after 5 ms idle, {:.2}x); candle op-by-op {:.3} ms; ratio {:.1}x",
+            "{set}: {} nodes, {} edges, {} robots: kernel {:.3} ms (1 thread), {:.3} ms (2 threads, {:.2}x); after 5 ms idle {:.3} ms (1 thread), {:.3} ms (2 threads, {:.2}x); candle op-by-op {:.3} ms; ratio {:.1}x",
             g.n_nodes,
             g.n_edges(),
             g.n_robots,
             fast.as_secs_f64() * 1e3,
             fast2.as_secs_f64() * 1e3,
             fast.as_secs_f64() / fast2.as_secs_f64(),
-            rested.as_secs_f64() * 1e3,
-            fast.as_secs_f64() / rested.as_secs_f64(),
+            rested1.as_secs_f64() * 1e3,
+            rested2.as_secs_f64() * 1e3,
+            rested1.as_secs_f64() / rested2.as_secs_f64(),
             slow.as_secs_f64() * 1e3,
             slow.as_secs_f64() / fast.as_secs_f64().min(fast2.as_secs_f64())
         );
     }
 
+    if std::env::var_os("GNN_BENCH_INFERENCE_ONLY").is_some() {
+        return;
+    }
     // Training step: loss, gradients and one AdamW update for a batch of 32 arl-sub-4r graphs (labels: the
     // own waypoint), the hand-written backward pass against candle's autograd, from the same weights.
     let batch = graphs("arl-sub-4r", 32);
