@@ -49,7 +49,7 @@ pub(crate) struct FitCmd {
     /// Receptive field of the model (message-passing steps).
     #[arg(long, default_value_t = 19)]
     k: usize,
-    /// Node features of the model: paper, distances, rivals, territory or clock (see `covplan train --features`).
+    /// Node features of the model: paper, distances, rivals, territory, clock or neighbours (see `covplan train --features`).
     #[arg(long, default_value = "paper", value_parser = super::train::parse_features)]
     features: covplan::gnn::FeatureSet,
     /// Behaviour-cloning epochs before DAgger.

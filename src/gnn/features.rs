@@ -58,16 +58,27 @@ pub enum FeatureSet {
     /// the two.
     #[serde(rename = "clock")]
     Clock,
+    /// `territory` and two features of the neighbouring territories: `n / (n + 16)` for `n` the interest
+    /// waypoints of the territory of the waypoint's nearest robot other than its owner (0 when none is
+    /// within [`DISTANCE_CAP`] hops), and `1 / (1 + d)` for `d` the hops to the nearest interest waypoint
+    /// of another territory than its own (or of none). Why: with its own territory's features alone a
+    /// robot whose region is spent cannot tell a neighbour that has more work than it can do from one
+    /// that is nearly done, nor which way the work it could take over lies; splitting the team's work
+    /// unevenly is where the students' gap to the expert grows with the team (`arl-full-10r`,
+    /// 100 robots).
+    #[serde(rename = "neighbours")]
+    Neighbours,
 }
 
 impl FeatureSet {
     /// Every set.
-    pub const ALL: [FeatureSet; 5] = [
+    pub const ALL: [FeatureSet; 6] = [
         FeatureSet::Paper,
         FeatureSet::Distances,
         FeatureSet::Rivals,
         FeatureSet::Territory,
         FeatureSet::Clock,
+        FeatureSet::Neighbours,
     ];
 
     /// Node feature width.
@@ -76,8 +87,9 @@ impl FeatureSet {
             Self::Paper => NODE_FEATURES,
             Self::Distances => NODE_FEATURES + 3,
             Self::Rivals => NODE_FEATURES + 4,
-            Self::Territory => NODE_FEATURES + EXTRA_FEATURES,
-            Self::Clock => NODE_FEATURES + EXTRA_FEATURES + 1,
+            Self::Territory => NODE_FEATURES + TERRITORY_FEATURES,
+            Self::Clock => NODE_FEATURES + TERRITORY_FEATURES + 1,
+            Self::Neighbours => NODE_FEATURES + EXTRA_FEATURES,
         }
     }
 
@@ -89,6 +101,7 @@ impl FeatureSet {
             Self::Rivals => "rivals",
             Self::Territory => "territory",
             Self::Clock => "clock",
+            Self::Neighbours => "neighbours",
         }
     }
 
@@ -101,7 +114,7 @@ impl FeatureSet {
     fn reach(self) -> u32 {
         match self {
             Self::Paper => 0,
-            Self::Distances | Self::Rivals | Self::Territory | Self::Clock => DISTANCE_CAP,
+            Self::Distances | Self::Rivals | Self::Territory | Self::Clock | Self::Neighbours => DISTANCE_CAP,
         }
     }
 
@@ -112,12 +125,15 @@ impl FeatureSet {
 
     /// Whether the set carries the territory features.
     fn has_territory(self) -> bool {
-        matches!(self, Self::Territory | Self::Clock)
+        matches!(self, Self::Territory | Self::Clock | Self::Neighbours)
     }
 }
 
-/// Most features a waypoint carries after the four flags from its searches (the `territory` set's).
-const EXTRA_FEATURES: usize = 6;
+/// Features a waypoint carries after the four flags from the `territory` set's searches.
+const TERRITORY_FEATURES: usize = 6;
+
+/// Most features a waypoint carries after the four flags from its searches (the `neighbours` set's).
+const EXTRA_FEATURES: usize = TERRITORY_FEATURES + 2;
 
 /// Moves left at and beyond which the `clock` feature reads 1: above the expert's lookahead (19), so
 /// that every horizon it cuts short reads differently.
@@ -241,8 +257,8 @@ impl ObsGraph {
         let scale = graph.median_edge_length().filter(|&m| m > 0.0).unwrap_or(1.0);
         let flag = |b: bool| if b { 1.0 } else { 0.0 };
         let width = features.node_width();
-        // Extra features after the four flags: 3 distances, then a fourth for `rivals` or three for
-        // `territory`; then the clock.
+        // Extra features after the four flags: 3 distances, then a fourth for `rivals`, three for
+        // `territory` or five for `neighbours`; then the clock.
         let clock = features.has_clock().then(|| clock(snapshot));
         let n_extra = width - NODE_FEATURES - usize::from(clock.is_some());
         let mut node_features = Vec::with_capacity((r + kept.clone().count()) * width);
@@ -352,7 +368,9 @@ fn distance_features(
     match from_robots {
         // The nearest robot's distance comes with the second-nearest's.
         _ if features == FeatureSet::Rivals => {
-            two_nearest_search(snapshot, &inside, |v, rank, d| out[v][2 + rank] = closeness(d));
+            let robots: Vec<(u32, u32)> =
+                snapshot.robot_waypoints().iter().enumerate().map(|(r, &w)| (w, r as u32)).collect();
+            two_nearest_search(snapshot, &inside, &robots, |v, rank, _, d| out[v][2 + rank] = closeness(d));
         }
         Some(from_robots) => {
             for (row, &d) in out.iter_mut().zip(from_robots) {
@@ -365,7 +383,7 @@ fn distance_features(
         }
     }
     if features.has_territory() {
-        territory_features(snapshot, &inside, &mut out);
+        territory_features(snapshot, &inside, features == FeatureSet::Neighbours, &mut out);
     }
     out
 }
@@ -376,8 +394,17 @@ fn distance_features(
 /// frontier waypoints that have an owner, stepping only between waypoints of one owner, give the hops to
 /// the territory's nearest work along a path inside it. Every waypoint these read is within
 /// [`DISTANCE_CAP`] hops of a robot, so the part of the graph [`ObsGraph::near_robots`] searches holds
-/// them all.
-fn territory_features(snapshot: &Snapshot, inside: &impl Fn(u32) -> bool, out: &mut [[f32; EXTRA_FEATURES]]) {
+/// them all. With `neighbours`, also the `neighbours` set's two into `out[v][6..8]`: one more search
+/// from every robot finds each waypoint's nearest robot other than its owner, and one from every
+/// interest waypoint, labelled by its owner, the nearest interest waypoint of another territory; the
+/// latter reads interest waypoints up to [`DISTANCE_CAP`] hops beyond the robots' reach, which the part
+/// [`ObsGraph::near_robots`] searches (twice that from a robot) holds too.
+fn territory_features(
+    snapshot: &Snapshot,
+    inside: &impl Fn(u32) -> bool,
+    neighbours: bool,
+    out: &mut [[f32; EXTRA_FEATURES]],
+) {
     let graph = snapshot.graph();
     let n = snapshot.len();
     let mut owner = vec![u32::MAX; n];
@@ -422,58 +449,88 @@ fn territory_features(snapshot: &Snapshot, inside: &impl Fn(u32) -> bool, out: &
     capped_search(snapshot, &same_owner, interest, &mut hops, |v, d| out[v][3] = closeness(d));
     let frontier: Vec<u32> = (0..n as u32).filter(|&v| owned(v) && snapshot.is_frontier(v)).collect();
     capped_search(snapshot, &same_owner, frontier, &mut hops, |v, d| out[v][4] = closeness(d));
+    if !neighbours {
+        return;
+    }
+    let robots: Vec<(u32, u32)> =
+        snapshot.robot_waypoints().iter().enumerate().map(|(r, &w)| (w, r as u32)).collect();
+    let mut other = vec![u32::MAX; n];
+    two_nearest_search(snapshot, inside, &robots, |v, _, robot, _| {
+        if robot != owner[v] && other[v] == u32::MAX {
+            other[v] = robot;
+        }
+    });
+    for (row, robot) in out.iter_mut().zip(other) {
+        if robot != u32::MAX {
+            let w = work[robot as usize] as f32;
+            row[6] = w / (w + 16.0);
+        }
+    }
+    // Interest waypoints beyond every robot's reach belong to no territory: one label for them all.
+    let interest: Vec<(u32, u32)> = (0..n as u32)
+        .filter(|&v| inside(v) && snapshot.is_interest(v))
+        .map(|v| (v, owner[v as usize]))
+        .collect();
+    let mut foreign = vec![u32::MAX; n];
+    two_nearest_search(snapshot, inside, &interest, |v, _, label, d| {
+        if label != owner[v] && foreign[v] == u32::MAX {
+            foreign[v] = d;
+        }
+    });
+    for (row, d) in out.iter_mut().zip(foreign) {
+        row[7] = closeness(d);
+    }
 }
 
-/// Breadth-first search from every robot's waypoint at once, over the waypoints `inside` admits, to
-/// [`DISTANCE_CAP`] hops, where a waypoint takes the first two distinct robots that reach it:
-/// `found(v, rank, d)` for every waypoint a robot reaches, `d` its hops from the nearest robot (`rank`
-/// 0) and, when a second one reaches it, from the second-nearest (`rank` 1). Breadth-first order makes the
-/// first two arrivals from distinct robots the two nearest, so the cost is at most two searches'.
+/// Breadth-first search from labelled `sources` (waypoint, label) at once, over the waypoints `inside`
+/// admits, to [`DISTANCE_CAP`] hops, where a waypoint takes the first two distinct labels that reach it:
+/// `found(v, rank, label, d)` for every waypoint a source reaches, `d` its hops from the nearest source
+/// (`rank` 0) and, when a source of another label reaches it, from the nearest of those (`rank` 1).
+/// Breadth-first order makes the first two arrivals of distinct labels the two nearest, so the cost is at
+/// most two searches'. With the robots' waypoints labelled by robot these are the two nearest robots.
 fn two_nearest_search(
     snapshot: &Snapshot,
     inside: &impl Fn(u32) -> bool,
-    mut found: impl FnMut(usize, usize, u32),
+    sources: &[(u32, u32)],
+    mut found: impl FnMut(usize, usize, u32, u32),
 ) {
     let n = snapshot.len();
-    // Per waypoint the robots (indices) that reached it, at most two.
-    let mut reached: Vec<[u32; 2]> = vec![[u32::MAX; 2]; n];
+    // Per waypoint the labels that reached it, at most two.
+    let mut reached: Vec<[u32; 2]> = vec![[NO_LABEL; 2]; n];
     let mut queue: Vec<(u32, u32, u32)> = Vec::new();
-    for (r, &w) in snapshot.robot_waypoints().iter().enumerate() {
+    let mut arrive = |w: u32, label: u32, d: u32, queue: &mut Vec<(u32, u32, u32)>| {
         let slot = &mut reached[w as usize];
-        if slot[0] == u32::MAX {
-            slot[0] = r as u32;
-            found(w as usize, 0, 0);
-        } else if slot[1] == u32::MAX {
-            slot[1] = r as u32;
-            found(w as usize, 1, 0);
-        }
-        queue.push((w, r as u32, 0));
+        let rank = if slot[0] == NO_LABEL {
+            0
+        } else if slot[1] == NO_LABEL && slot[0] != label {
+            1
+        } else {
+            return;
+        };
+        slot[rank] = label;
+        found(w as usize, rank, label, d);
+        queue.push((w, label, d));
+    };
+    for &(w, label) in sources {
+        arrive(w, label, 0, &mut queue);
     }
     let mut head = 0;
     while head < queue.len() {
-        let (u, robot, d) = queue[head];
+        let (u, label, d) = queue[head];
         head += 1;
         if d >= DISTANCE_CAP {
             continue;
         }
         for &w in snapshot.graph().neighbours(u) {
-            if !inside(w) {
-                continue;
+            if inside(w) {
+                arrive(w, label, d + 1, &mut queue);
             }
-            let slot = &mut reached[w as usize];
-            if slot[0] == u32::MAX {
-                slot[0] = robot;
-                found(w as usize, 0, d + 1);
-            } else if slot[1] == u32::MAX && slot[0] != robot {
-                slot[1] = robot;
-                found(w as usize, 1, d + 1);
-            } else {
-                continue;
-            }
-            queue.push((w, robot, d + 1));
         }
     }
 }
+
+/// A label no source carries in [`two_nearest_search`].
+const NO_LABEL: u32 = u32::MAX - 1;
 
 /// `1 / (1 + d)` within [`DISTANCE_CAP`] hops, 0 beyond.
 fn closeness(d: u32) -> f32 {
@@ -686,6 +743,63 @@ mod tests {
         for robot in 0..r {
             assert!(whole.node_features[robot * width..(robot + 1) * width][4..].iter().all(|&x| x == 0.0));
         }
+    }
+
+    /// The `neighbours` features against searches from each robot and each waypoint alone, on the whole
+    /// graph (the cut graph's are checked by the logits test in `tests/gnn.rs`); its first features are
+    /// the `territory` set's.
+    #[test]
+    fn neighbours_are_the_next_territories() {
+        let (w, h) = (30u64, 5u64);
+        let cell = |x: u64, y: u64| y * w + x;
+        let holes = [cell(6, 1), cell(6, 2), cell(6, 3), cell(15, 0), cell(15, 1), cell(15, 3), cell(22, 2)];
+        let robots = [cell(1, 0), cell(3, 0), cell(12, 2), cell(14, 2), cell(24, 4)];
+        // Interest waypoints only right of the first hole, so robots 0 and 1 hold none; the holes are
+        // waypoints without edges, which no robot reaches.
+        let snap = holed_grid(w, h, &holes, &robots, |id| (id % 4 == 0 && id % w > 8, id % 11 == 0));
+        let n = snap.len();
+        let each: Vec<Vec<u32>> =
+            snap.robot_waypoints().iter().map(|&r| hops_from(&snap, r, &|_| true)).collect();
+        let owner: Vec<Option<usize>> = (0..n)
+            .map(|v| {
+                let (d, r) = (0..each.len()).map(|r| (each[r][v], r)).min().unwrap();
+                (d <= DISTANCE_CAP).then_some(r)
+            })
+            .collect();
+        let work: Vec<usize> = (0..robots.len())
+            .map(|r| (0..n as u32).filter(|&u| owner[u as usize] == Some(r) && snap.is_interest(u)).count())
+            .collect();
+        let fraction = |r: usize| work[r] as f32 / (work[r] as f32 + 16.0);
+        let (width, tw) = (FeatureSet::Neighbours.node_width(), FeatureSet::Territory.node_width());
+        let whole = ObsGraph::with_features(&snap, FeatureSet::Neighbours);
+        let territory = ObsGraph::with_features(&snap, FeatureSet::Territory);
+        let r = snap.num_robots();
+        let (mut rich_neighbour, mut no_foreign) = (false, false);
+        for v in 0..n {
+            let row = &whole.node_features[(r + v) * width..(r + v + 1) * width];
+            assert_eq!(&row[..tw], &territory.node_features[(r + v) * tw..(r + v + 1) * tw], "waypoint {v}");
+            // The nearest robot other than the owner (any of those tied for it).
+            let others: Vec<usize> = (0..robots.len()).filter(|&o| Some(o) != owner[v]).collect();
+            let d = others.iter().map(|&o| each[o][v]).min().unwrap();
+            if d <= DISTANCE_CAP {
+                let allowed: Vec<f32> =
+                    others.iter().filter(|&&o| each[o][v] == d).map(|&o| fraction(o)).collect();
+                assert!(allowed.contains(&row[tw]), "waypoint {v}: {} not in {allowed:?}", row[tw]);
+                rich_neighbour |= row[tw] > 0.0 && owner[v].is_some_and(|o| work[o] == 0);
+            } else {
+                assert_eq!(row[tw], 0.0, "waypoint {v}");
+            }
+            let from = hops_from(&snap, v as u32, &|_| true);
+            let foreign = (0..n as u32)
+                .filter(|&u| snap.is_interest(u) && owner[u as usize] != owner[v])
+                .map(|u| from[u as usize])
+                .min();
+            assert_eq!(row[tw + 1], foreign.map_or(0.0, closeness), "waypoint {v}");
+            no_foreign |= row[tw + 1] == 0.0;
+        }
+        // Some waypoint of a spent territory borders one with work, and some has no foreign work near.
+        assert!(rich_neighbour && no_foreign);
+        assert!(owner.contains(&None));
     }
 
     /// The `clock` set is the `territory` set with the moves left, capped and scaled, on every node;
