@@ -149,6 +149,65 @@ fn two_small_epochs(cfg: GnnConfig) -> TrainOptions {
     TrainOptions { epochs: 2, batch: 4, lr: 1e-2, val_fraction: 0.25, ..TrainOptions::paper(cfg) }
 }
 
+/// The tensors of a safetensors file, flattened, by name.
+fn weights(path: &std::path::Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(name, t)| (name, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect()
+}
+
+/// With `ema` the policy is the moving average of the weights: the optimiser's steps are the same as
+/// without one, the best model is the average (not the raw weights), a resumed run reads the average
+/// back, and a decay outside [0, 1) is refused.
+#[test]
+fn a_moving_average_of_the_weights_is_the_policy_and_resumes() {
+    let data = demos(8);
+    let options = TrainOptions { ema: 0.9, ..two_small_epochs(tiny_nl2()) };
+    let whole = tempfile::tempdir().unwrap();
+    let history = train(&data, &options, whole.path(), &mut ()).unwrap();
+    let checkpoint = |dir: &tempfile::TempDir, file: &str| weights(&dir.path().join("checkpoint").join(file));
+    // A resume goes on from the checkpoint's average: one that cannot be read fails the run, naming it.
+    let halves = tempfile::tempdir().unwrap();
+    let first = train(&data, &TrainOptions { epochs: 1, ..options.clone() }, halves.path(), &mut ()).unwrap();
+    assert_eq!(first[0].val_reward, history[0].val_reward);
+    let average_file = halves.path().join("checkpoint/average.safetensors");
+    std::fs::write(&average_file, b"not weights").unwrap();
+    let err = train(&data, &options, halves.path(), &mut ()).unwrap_err().to_string();
+    assert!(err.contains("average.safetensors") && err.contains("average"), "{err}");
+
+    let raw = tempfile::tempdir().unwrap();
+    let raw_history =
+        train(&data, &TrainOptions { ema: 0.0, ..options.clone() }, raw.path(), &mut ()).unwrap();
+    // Behaviour cloning's steps do not read the average: the raw weights and losses are the same.
+    assert_eq!(
+        raw_history.iter().map(|r| r.train_loss).collect::<Vec<_>>(),
+        history.iter().map(|r| r.train_loss).collect::<Vec<_>>()
+    );
+    assert_eq!(checkpoint(&raw, "model.safetensors"), checkpoint(&whole, "model.safetensors"));
+    assert!(!raw.path().join("checkpoint/average.safetensors").exists());
+    let average = checkpoint(&whole, "average.safetensors");
+    assert_ne!(average, checkpoint(&whole, "model.safetensors"));
+    let best_epoch = history
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.val_reward.total_cmp(&b.1.val_reward).then(b.0.cmp(&a.0)))
+        .unwrap()
+        .0;
+    if best_epoch + 1 == history.len() {
+        assert_eq!(weights(&whole.path().join("best/model.safetensors")), average);
+    }
+
+    for decay in [1.0, -0.1, f64::NAN] {
+        let dir = tempfile::tempdir().unwrap();
+        let err = train(&data, &TrainOptions { ema: decay, ..options.clone() }, dir.path(), &mut ())
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("ema: "), "{err}");
+    }
+}
+
 /// A model with the distance features trains, saves its feature set in `config.json` and drives episodes
 /// (the controller observes with the model's feature set); a paper-feature model cannot warm-start it.
 #[test]

@@ -156,6 +156,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         privileged: false,
         dagger_lookahead: RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
         init: None,
+        ema: 0.0,
         dagger_cap: 0,
         dagger_teacher: super::train::TeacherArg::Expert,
         rollout_alternatives: 2,

@@ -126,6 +126,9 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
     if let Some(init) = &options.init {
         command += &format!(" --init {}", init.display());
     }
+    if options.ema > 0.0 {
+        command += &format!(" --ema {}", options.ema);
+    }
     if options.dagger_rounds > 0 {
         command += &format!(
             " --dagger {} --dagger-epochs {} --dagger-episodes {} --dagger-lookahead {}{}",

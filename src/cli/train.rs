@@ -74,10 +74,15 @@ pub(crate) struct TrainCmd {
     /// Start from this model directory's weights (same architecture, K and latent) instead of fresh ones.
     #[arg(long)]
     pub(super) init: Option<PathBuf>,
+    /// Decay of a moving average of the weights, in [0, 1) (0: none): with one, validation, DAgger's
+    /// rollouts and the best model use the average of the weights over about `1 / (1 - DECAY)` updates.
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) ema: f64,
     /// Node features: paper (the paper's four flags), distances (also each waypoint's hop distance to
     /// the nearest interest waypoint, frontier waypoint and robot), rivals (and to the second-nearest
-    /// robot), territory (distances and the nearest robot's region's work) or clock (territory and the
-    /// mission's moves left on every node).
+    /// robot), territory (distances and the nearest robot's region's work), clock (territory and the
+    /// mission's moves left on every node) or neighbours (territory and the work of the neighbouring
+    /// regions).
     #[arg(long, default_value = "paper", value_parser = parse_features)]
     pub(super) features: FeatureSet,
     /// How the non-linear core aggregates a node's received edge states: mean (the paper's) or mean-max
@@ -163,6 +168,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         dagger_lookahead: cmd.dagger_lookahead,
         init: cmd.init.clone(),
         dagger_cap: cmd.dagger_cap,
+        ema: cmd.ema,
         dagger_teacher: match cmd.dagger_teacher {
             TeacherArg::Rollout => {
                 DaggerTeacher::Rollout { alternatives: cmd.rollout_alternatives, margin: cmd.rollout_margin }

@@ -81,6 +81,12 @@ pub struct TrainOptions {
     /// Who labels the DAgger states.
     #[serde(default)]
     pub dagger_teacher: DaggerTeacher,
+    /// Decay of an exponential moving average of the weights (0: none). With one, the average is the
+    /// policy: validation, DAgger's rollouts and the best model use it, while the optimiser steps the
+    /// raw weights. Why: the validation reward of the raw weights swings by several points from epoch to
+    /// epoch as the last batches pull them about, and the best epoch is picked by it.
+    #[serde(default)]
+    pub ema: f64,
 }
 
 /// Who labels the states of a DAgger round.
@@ -150,6 +156,7 @@ impl TrainOptions {
             init: None,
             dagger_cap: 0,
             dagger_teacher: DaggerTeacher::Expert,
+            ema: 0.0,
         }
     }
 
@@ -344,6 +351,11 @@ impl Checkpoint {
         Ok(TrainState { options: options.clone(), ..state })
     }
 
+    /// Where the moving average of the weights is kept.
+    fn average_path(&self) -> PathBuf {
+        self.dir.join("average.safetensors")
+    }
+
     /// Writes the weights of `varmap` and `state`.
     pub(super) fn save(&self, varmap: &VarMap, state: &impl Serialize) -> Result<()> {
         std::fs::create_dir_all(&self.dir).map_err(|e| io_error(&self.dir, e))?;
@@ -380,16 +392,16 @@ fn resumed_dagger_samples(
     Ok((samples, newest))
 }
 
-/// One DAgger round before an epoch: rolls the current weights out, has the expert label the states,
-/// writes the rollouts to their file and returns their samples and the policy's mean reward.
+/// One DAgger round before an epoch: rolls the policy's weights `tensors` out, has the expert label the
+/// states, writes the rollouts to their file and returns their samples and the policy's mean reward.
 fn dagger_step(
     out: &Path,
     split: &Split<'_>,
     options: &TrainOptions,
     round: usize,
-    varmap: &VarMap,
+    tensors: &std::collections::HashMap<String, Tensor>,
 ) -> Result<(Vec<Sample>, usize, f64)> {
-    let kernel = Kernel::from_tensors(&options.config, &current_tensors(varmap)?)?;
+    let kernel = Kernel::from_tensors(&options.config, tensors)?;
     let rollouts = dagger_round(&split.train, options, round, kernel)?;
     let path = dagger_path(out, round);
     let lines: String = rollouts.iter().map(|d| demonstration_to_json_line(d) + "\n").collect();
@@ -405,11 +417,83 @@ fn dagger_step(
     Ok((samples, rollouts.len(), mean))
 }
 
-/// The weights, the candle model over them and the optimiser.
+/// The weights, the candle model over them, the optimiser and the weights' moving average.
 struct Learner {
     varmap: VarMap,
     policy: GnnPolicy,
     optimizer: AdamW,
+    average: Option<Average>,
+}
+
+impl Learner {
+    /// The policy's weights: the moving average when the run keeps one, else the raw weights.
+    fn policy_tensors(&self) -> Result<std::collections::HashMap<String, Tensor>> {
+        match &self.average {
+            Some(average) => average.tensors(),
+            None => current_tensors(&self.varmap),
+        }
+    }
+}
+
+/// An exponential moving average of the weights ([`TrainOptions::ema`]).
+struct Average {
+    decay: f64,
+    /// Per variable its shape and averaged values.
+    values: std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+}
+
+impl Average {
+    /// Starts at `tensors`.
+    fn of(decay: f64, tensors: &std::collections::HashMap<String, Tensor>) -> Result<Self> {
+        let mut values = std::collections::BTreeMap::new();
+        for (name, t) in tensors {
+            values.insert(name.clone(), (t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?));
+        }
+        Ok(Self { decay, values })
+    }
+
+    /// The effective decay after `steps` updates: `min(decay, (1 + steps) / (10 + steps))`, so that the
+    /// first updates are not averaged with the random initial weights for thousands of steps.
+    fn decay_after(&self, steps: usize) -> f32 {
+        self.decay.min((1 + steps) as f64 / (10 + steps) as f64) as f32
+    }
+
+    /// Folds the weights of `varmap` after update number `steps` into the average.
+    fn update(&mut self, varmap: &VarMap, steps: usize) -> Result<()> {
+        let d = self.decay_after(steps);
+        let data = varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
+        for (name, var) in data.iter() {
+            let (_, avg) = self
+                .values
+                .get_mut(name)
+                .ok_or_else(|| TrainError::Invalid(format!("no average for {name}")))?;
+            for (a, x) in avg.iter_mut().zip(var.as_tensor().flatten_all()?.to_vec1::<f32>()?) {
+                *a = d * *a + (1.0 - d) * x;
+            }
+        }
+        Ok(())
+    }
+
+    /// The average as tensors.
+    fn tensors(&self) -> Result<std::collections::HashMap<String, Tensor>> {
+        let mut out = std::collections::HashMap::new();
+        for (name, (shape, values)) in &self.values {
+            out.insert(name.clone(), Tensor::from_vec(values.clone(), shape.as_slice(), &Device::Cpu)?);
+        }
+        Ok(out)
+    }
+
+    /// Writes the average to `path`.
+    fn save(&self, path: &Path) -> Result<()> {
+        candle_core::safetensors::save(&self.tensors()?, path).map_err(|e| io_error(path, e))
+    }
+
+    /// The average in `path`.
+    fn load(decay: f64, path: &Path) -> Result<Self> {
+        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| io_error(path, format!("loading the weights' average: {e}")))?;
+        Self::of(decay, &tensors)
+    }
 }
 
 /// Which samples a DAgger epoch trains on under `cap` (0: all): the `newest` last ones, then a seeded
@@ -459,14 +543,21 @@ fn epoch_step(
         };
         loss_sum += value;
         state.steps += 1;
+        if let Some(average) = &mut learner.average {
+            average.update(&learner.varmap, state.steps)?;
+        }
         observer.batch(b + 1, batches.len(), value);
     }
     Ok(loss_sum / batches.len().max(1) as f64)
 }
 
-/// The validation loss and the validation reward in the simulator, of the current weights.
-fn validation_step(varmap: &VarMap, split: &Split<'_>, options: &TrainOptions) -> Result<(f64, f64)> {
-    let kernel = Kernel::from_tensors(&options.config, &current_tensors(varmap)?)?;
+/// The validation loss and the validation reward in the simulator, of the policy's weights `tensors`.
+fn validation_step(
+    tensors: &std::collections::HashMap<String, Tensor>,
+    split: &Split<'_>,
+    options: &TrainOptions,
+) -> Result<(f64, f64)> {
+    let kernel = Kernel::from_tensors(&options.config, tensors)?;
     let val_batches: Vec<Vec<(&ObsGraph, &[u32])>> = split
         .val_samples
         .chunks(options.batch)
@@ -493,6 +584,9 @@ pub fn train(
     options.config.validate().map_err(TrainError::Invalid)?;
     if options.batch == 0 {
         return Err(TrainError::Invalid("batch must be at least 1".into()));
+    }
+    if !(0.0..1.0).contains(&options.ema) {
+        return Err(TrainError::Invalid(format!("ema: the decay must be in [0, 1), not {}", options.ema)));
     }
     if demos.is_empty() {
         return Err(TrainError::Invalid("no demonstrations to train on".into()));
@@ -540,12 +634,21 @@ pub fn train(
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let policy = GnnPolicy::new(&options.config, vb)?;
     let optimizer = adam(&varmap, options.lr)?;
-    let mut learner = Learner { varmap, policy, optimizer };
+    // The average resumes from its file; a run that had none (or a fresh one) starts it at the weights.
+    let average = match options.ema {
+        0.0 => None,
+        decay if state.epochs_done > 0 && checkpoint.average_path().exists() => {
+            Some(Average::load(decay, &checkpoint.average_path())?)
+        }
+        decay => Some(Average::of(decay, &current_tensors(&varmap)?)?),
+    };
+    let mut learner = Learner { varmap, policy, optimizer, average };
 
     for epoch in state.epochs_done..options.total_epochs() {
         let started = Instant::now();
         if let Some(round) = options.round_starting_at(epoch) {
-            let (samples, episodes, mean) = dagger_step(out, &split, options, round, &learner.varmap)?;
+            let (samples, episodes, mean) =
+                dagger_step(out, &split, options, round, &learner.policy_tensors()?)?;
             newest = samples.len();
             train_samples.extend(samples);
             state.phase_start = state.steps;
@@ -553,7 +656,8 @@ pub fn train(
         }
         let train_loss =
             epoch_step(&mut learner, &train_samples, newest, options, epoch, &mut state, observer)?;
-        let (val_loss, val_reward) = validation_step(&learner.varmap, &split, options)?;
+        let policy_tensors = learner.policy_tensors()?;
+        let (val_loss, val_reward) = validation_step(&policy_tensors, &split, options)?;
         state.seconds += started.elapsed().as_secs_f64();
         let epoch_report = EpochReport {
             epoch: epoch + 1,
@@ -566,10 +670,15 @@ pub fn train(
         let improved = val_reward > state.best_val_reward;
         if improved {
             state.best_val_reward = val_reward;
-            save_model_dir(&out.join("best"), &options.config, &current_tensors(&learner.varmap)?)?;
+            save_model_dir(&out.join("best"), &options.config, &policy_tensors)?;
         }
         state.epochs_done = epoch + 1;
         state.history.push(epoch_report.clone());
+        // The average first: a checkpoint whose state is written has its average on disk.
+        if let Some(average) = &learner.average {
+            std::fs::create_dir_all(&checkpoint.dir).map_err(|e| io_error(&checkpoint.dir, e))?;
+            average.save(&checkpoint.average_path())?;
+        }
         checkpoint.save(&learner.varmap, &state)?;
         observer.epoch(&epoch_report, improved);
     }
@@ -711,4 +820,45 @@ pub fn batch_loss(policy: &GnnPolicy, samples: &[&Sample], dev: &Device) -> cand
     let picked = Tensor::from_vec(picked.clone(), picked.len(), dev)?;
     let log_probs = grouped_log_softmax(&logits, &group, n_groups)?;
     log_probs.index_select(&picked, 0)?.mean_all()?.neg()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The average follows `a = d a + (1 - d) w` with the warm-up's decay, and its file holds it exactly.
+    #[test]
+    fn the_average_folds_in_each_update_and_round_trips() {
+        let start = std::collections::HashMap::from([(
+            "w".to_string(),
+            Tensor::from_vec(vec![0.0f32, 2.0, -4.0, 8.0], (2, 2), &Device::Cpu).unwrap(),
+        )]);
+        let mut average = Average::of(0.9, &start).unwrap();
+        // Early updates take the warm-up's lower decay, later ones the asked-for one.
+        assert_eq!(average.decay_after(1), 2.0 / 11.0);
+        assert_eq!(average.decay_after(1000), 0.9);
+        let varmap = varmap_of(&std::collections::HashMap::from([(
+            "w".to_string(),
+            Tensor::from_vec(vec![1.0f32, 1.0, 1.0, 1.0], (2, 2), &Device::Cpu).unwrap(),
+        )]))
+        .unwrap();
+        average.update(&varmap, 1000).unwrap();
+        let d = 0.9f32;
+        let expect: Vec<f32> = [0.0f32, 2.0, -4.0, 8.0].iter().map(|a| d * a + (1.0 - d) * 1.0).collect();
+        let tensors = average.tensors().unwrap();
+        assert_eq!(tensors["w"].dims(), &[2, 2]);
+        assert_eq!(tensors["w"].flatten_all().unwrap().to_vec1::<f32>().unwrap(), expect);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("average.safetensors");
+        average.save(&path).unwrap();
+        let back = Average::load(0.9, &path).unwrap();
+        assert_eq!(back.values, average.values);
+        // A variable the average does not hold is an error, not a silent skip.
+        let other = varmap_of(&std::collections::HashMap::from([(
+            "v".to_string(),
+            Tensor::from_vec(vec![1.0f32], 1, &Device::Cpu).unwrap(),
+        )]))
+        .unwrap();
+        assert!(average.update(&other, 1000).unwrap_err().to_string().contains("no average for v"));
+    }
 }
