@@ -625,6 +625,20 @@ mod tests {
         d
     }
 
+    /// Hops from each robot to every waypoint, and each waypoint's owner by those searches: its nearest
+    /// robot within [`DISTANCE_CAP`] hops, ties to the lowest index.
+    fn owners(snap: &Snapshot) -> (Vec<Vec<u32>>, Vec<Option<usize>>) {
+        let each: Vec<Vec<u32>> =
+            snap.robot_waypoints().iter().map(|&r| hops_from(snap, r, &|_| true)).collect();
+        let owner = (0..snap.len())
+            .map(|v| {
+                let (d, r) = (0..each.len()).map(|r| (each[r][v], r)).min().unwrap();
+                (d <= DISTANCE_CAP).then_some(r)
+            })
+            .collect();
+        (each, owner)
+    }
+
     #[test]
     fn layout_and_features() {
         let wps: Vec<WaypointState> = (0..3)
@@ -703,14 +717,7 @@ mod tests {
         let robots = [cell(1, 0), cell(3, 0), cell(12, 2), cell(14, 2), cell(24, 4)];
         let snap = holed_grid(w, h, &holes, &robots, |id| (id % 5 == 0 && id % w > 8, id % 11 == 0));
         let n = snap.len();
-        let each: Vec<Vec<u32>> =
-            snap.robot_waypoints().iter().map(|&r| hops_from(&snap, r, &|_| true)).collect();
-        let owner: Vec<Option<usize>> = (0..n)
-            .map(|v| {
-                let (d, r) = (0..each.len()).map(|r| (each[r][v], r)).min().unwrap();
-                (d <= DISTANCE_CAP).then_some(r)
-            })
-            .collect();
+        let (_, owner) = owners(&snap);
         assert!((0..robots.len()).all(|r| owner.contains(&Some(r))));
         // The tied column goes to the lower index.
         assert!((0..h).all(|y| owner[cell(13, y) as usize] == Some(2)));
@@ -758,14 +765,7 @@ mod tests {
         // waypoints without edges, which no robot reaches.
         let snap = holed_grid(w, h, &holes, &robots, |id| (id % 4 == 0 && id % w > 8, id % 11 == 0));
         let n = snap.len();
-        let each: Vec<Vec<u32>> =
-            snap.robot_waypoints().iter().map(|&r| hops_from(&snap, r, &|_| true)).collect();
-        let owner: Vec<Option<usize>> = (0..n)
-            .map(|v| {
-                let (d, r) = (0..each.len()).map(|r| (each[r][v], r)).min().unwrap();
-                (d <= DISTANCE_CAP).then_some(r)
-            })
-            .collect();
+        let (each, owner) = owners(&snap);
         let work: Vec<usize> = (0..robots.len())
             .map(|r| (0..n as u32).filter(|&u| owner[u as usize] == Some(r) && snap.is_interest(u)).count())
             .collect();
