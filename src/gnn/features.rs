@@ -368,8 +368,7 @@ fn distance_features(
     match from_robots {
         // The nearest robot's distance comes with the second-nearest's.
         _ if features == FeatureSet::Rivals => {
-            let robots: Vec<(u32, u32)> =
-                snapshot.robot_waypoints().iter().enumerate().map(|(r, &w)| (w, r as u32)).collect();
+            let robots = robot_sources(snapshot);
             two_nearest_search(snapshot, &inside, &robots, |v, rank, _, d| out[v][2 + rank] = closeness(d));
         }
         Some(from_robots) => {
@@ -441,8 +440,7 @@ fn territory_features(
         work[owner[v as usize] as usize] += 1;
     }
     for v in (0..n as u32).filter(|&v| owned(v)) {
-        let w = work[owner[v as usize] as usize] as f32;
-        out[v as usize][5] = w / (w + 16.0);
+        out[v as usize][5] = work_share(work[owner[v as usize] as usize]);
     }
     let same_owner = |u: u32, w: u32| owner[w as usize] == owner[u as usize];
     let interest: Vec<u32> = (0..n as u32).filter(|&v| owned(v) && snapshot.is_interest(v)).collect();
@@ -452,18 +450,15 @@ fn territory_features(
     if !neighbours {
         return;
     }
-    let robots: Vec<(u32, u32)> =
-        snapshot.robot_waypoints().iter().enumerate().map(|(r, &w)| (w, r as u32)).collect();
     let mut other = vec![u32::MAX; n];
-    two_nearest_search(snapshot, inside, &robots, |v, _, robot, _| {
+    two_nearest_search(snapshot, inside, &robot_sources(snapshot), |v, _, robot, _| {
         if robot != owner[v] && other[v] == u32::MAX {
             other[v] = robot;
         }
     });
     for (row, robot) in out.iter_mut().zip(other) {
         if robot != u32::MAX {
-            let w = work[robot as usize] as f32;
-            row[6] = w / (w + 16.0);
+            row[6] = work_share(work[robot as usize]);
         }
     }
     // Interest waypoints beyond every robot's reach belong to no territory: one label for them all.
@@ -531,6 +526,16 @@ fn two_nearest_search(
 
 /// A label no source carries in [`two_nearest_search`].
 const NO_LABEL: u32 = u32::MAX - 1;
+
+/// The robots' waypoints as [`two_nearest_search`]'s sources, each labelled by its robot.
+fn robot_sources(snapshot: &Snapshot) -> Vec<(u32, u32)> {
+    snapshot.robot_waypoints().iter().enumerate().map(|(r, &w)| (w, r as u32)).collect()
+}
+
+/// `n / (n + 16)` for a territory of `n` interest waypoints.
+fn work_share(n: u32) -> f32 {
+    n as f32 / (n as f32 + 16.0)
+}
 
 /// `1 / (1 + d)` within [`DISTANCE_CAP`] hops, 0 beyond.
 fn closeness(d: u32) -> f32 {

@@ -356,6 +356,12 @@ impl Checkpoint {
         self.dir.join("average.safetensors")
     }
 
+    /// Writes the moving average of the weights.
+    fn save_average(&self, average: &Average) -> Result<()> {
+        std::fs::create_dir_all(&self.dir).map_err(|e| io_error(&self.dir, e))?;
+        average.save(&self.average_path())
+    }
+
     /// Writes the weights of `varmap` and `state`.
     pub(super) fn save(&self, varmap: &VarMap, state: &impl Serialize) -> Result<()> {
         std::fs::create_dir_all(&self.dir).map_err(|e| io_error(&self.dir, e))?;
@@ -676,8 +682,7 @@ pub fn train(
         state.history.push(epoch_report.clone());
         // The average first: a checkpoint whose state is written has its average on disk.
         if let Some(average) = &learner.average {
-            std::fs::create_dir_all(&checkpoint.dir).map_err(|e| io_error(&checkpoint.dir, e))?;
-            average.save(&checkpoint.average_path())?;
+            checkpoint.save_average(average)?;
         }
         checkpoint.save(&learner.varmap, &state)?;
         observer.epoch(&epoch_report, improved);
