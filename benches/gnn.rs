@@ -15,7 +15,7 @@ use candle_core::{DType, Device, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use covplan::core::{Simulator, Task};
 use covplan::gnn::{
-    Aggregation, Architecture, GnnConfig, GnnPolicy, GraphTensors, Kernel, ObsGraph, Workspace,
+    Aggregation, Architecture, GnnConfig, GnnPolicy, GraphTensors, Kernel, Loss, ObsGraph, Workspace,
     policy_from_tensors, random_tensors,
 };
 use covplan::train::Sample;
@@ -150,10 +150,13 @@ fn main() {
     let steps = interleaved_medians(
         &mut [
             (Duration::ZERO, &mut || {
-                black_box(training_step(&cfg, &varmap, &refs, &mut opt).expect("step"));
+                black_box(training_step(&cfg, &varmap, &refs, Loss::Independent, &mut opt).expect("step"));
             }),
             (Duration::ZERO, &mut || {
-                black_box(training_step(&cfg_max, &varmap_max, &refs, &mut opt_max).expect("step"));
+                black_box(
+                    training_step(&cfg_max, &varmap_max, &refs, Loss::Independent, &mut opt_max)
+                        .expect("step"),
+                );
             }),
         ],
         5,

@@ -405,6 +405,50 @@ fn weighted_gradients_scale_each_graphs_cross_entropy_by_its_weight() {
 }
 
 #[test]
+fn the_team_loss_gradients_match_finite_differences_of_its_weights() {
+    use covplan::gnn::Loss;
+    use covplan::gnn::grad::{objective_loss_and_grads, weighted_loss_and_grads};
+    // Robots at 2 and 4 both see waypoint 3, so the team loss couples them; both stay (a legal joint move).
+    let shared = ObsGraph::from_snapshot(&line_snapshot(9, &[0, 8], &[2, 4]));
+    let apart = ObsGraph::from_snapshot(&line_snapshot(9, &[3, 7], &[1, 5]));
+    let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 3) };
+    let flat: HashMap<String, Vec<f32>> = random_tensors(&cfg, 7)
+        .unwrap()
+        .iter()
+        .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
+        .collect();
+    let labels = [0u32, 0];
+    let team = |params: &HashMap<String, Vec<f32>>, g: &ObsGraph| {
+        objective_loss_and_grads(&cfg, params, &[(g, &labels[..])], &[1.0], Loss::Team).unwrap()
+    };
+    // Robots that share no waypoint: the two losses are one.
+    let (tl, tg) = team(&flat, &apart);
+    let (il, ig) = weighted_loss_and_grads(&cfg, &flat, &[(&apart, &labels[..])], &[1.0]).unwrap();
+    assert!((tl - il).abs() < 1e-6, "{tl} vs {il}");
+    assert!(tg.iter().all(|(name, g)| g == &ig[name]), "the gradients differ");
+    // Coupled robots: the losses differ, and the team loss's gradients are its own loss's slopes.
+    let (loss, grads) = team(&flat, &shared);
+    let (independent, _) = weighted_loss_and_grads(&cfg, &flat, &[(&shared, &labels[..])], &[1.0]).unwrap();
+    assert!((loss - independent).abs() > 1e-4, "the team loss ignored the shared waypoint");
+    for name in ["output.weight", "decoder.edge.0.weight"] {
+        let Some(values) = flat.get(name) else { panic!("no weight {name}") };
+        for i in (0..values.len()).step_by(values.len().div_ceil(6)) {
+            let shifted = |delta: f32| {
+                let mut p = flat.clone();
+                p.get_mut(name).unwrap()[i] += delta;
+                f64::from(team(&p, &shared).0)
+            };
+            let numeric = (shifted(1e-2) - shifted(-1e-2)) / 2e-2;
+            let analytic = f64::from(grads[name][i]);
+            assert!(
+                (numeric - analytic).abs() <= 2e-3 + 2e-2 * analytic.abs(),
+                "{name}[{i}]: {numeric} vs {analytic}"
+            );
+        }
+    }
+}
+
+#[test]
 fn shipped_models_load_and_match_their_manifests() {
     use covplan::core::TaskKind;
     use covplan::gnn::{SHIPPED_MODELS, ShippedModel};

@@ -164,6 +164,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         features: cmd.features,
         aggregation: covplan::gnn::Aggregation::Mean,
         decoder: covplan::gnn::Decoder::Greedy,
+        loss: covplan::gnn::Loss::Independent,
         latent: 16,
         mlp_layers: 3,
         limit: None,

@@ -123,6 +123,9 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
     if options.config.decoder != covplan::gnn::Decoder::Greedy {
         command += &format!(" --decoder {}", options.config.decoder.name());
     }
+    if options.loss != covplan::gnn::Loss::Independent {
+        command += &format!(" --loss {}", options.loss.name());
+    }
     if let Some(init) = &options.init {
         command += &format!(" --init {}", init.display());
     }

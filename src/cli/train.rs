@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use covplan::gnn::{Aggregation, Architecture, Decoder, FeatureSet, GnnConfig};
+use covplan::gnn::{Aggregation, Architecture, Decoder, FeatureSet, GnnConfig, Loss};
 use covplan::routing::RecedingHorizonExpert;
 use covplan::train::{
     DaggerTeacher, Demonstration, EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train,
@@ -94,6 +94,11 @@ pub(crate) struct TrainCmd {
     /// targets).
     #[arg(long, default_value = "greedy", value_parser = parse_decoder)]
     pub(super) decoder: Decoder,
+    /// What the updates minimise: independent (each robot's cross-entropy over its candidates, the
+    /// paper's) or team (the cross-entropy of the team's moves over the joint moves the move rule allows,
+    /// the distribution `--decoder joint` decodes).
+    #[arg(long, default_value = "independent", value_parser = parse_loss)]
+    pub(super) loss: Loss,
     /// Latent width (the kernel runs 4, 8, 16, 32 and 64).
     #[arg(long, default_value_t = 16)]
     pub(super) latent: usize,
@@ -134,6 +139,10 @@ fn parse_decoder(text: &str) -> Result<Decoder, String> {
     parse_named(text, &Decoder::ALL, Decoder::name)
 }
 
+fn parse_loss(text: &str) -> Result<Loss, String> {
+    parse_named(text, &Loss::ALL, Loss::name)
+}
+
 fn parse_aggregation(text: &str) -> Result<Aggregation, String> {
     parse_named(text, &Aggregation::ALL, Aggregation::name)
 }
@@ -169,6 +178,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         init: cmd.init.clone(),
         dagger_cap: cmd.dagger_cap,
         ema: cmd.ema,
+        loss: cmd.loss,
         dagger_teacher: match cmd.dagger_teacher {
             TeacherArg::Rollout => {
                 DaggerTeacher::Rollout { alternatives: cmd.rollout_alternatives, margin: cmd.rollout_margin }

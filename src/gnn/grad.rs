@@ -17,6 +17,7 @@ use rayon::prelude::*;
 use super::config::ATTENTION;
 use super::features::{EDGE_FEATURES, ObsGraph};
 use super::kernel::{KERNEL_LATENTS, Kernel, Stack, Workspace, axpy, by_latent, transpose};
+use super::team_loss::{Loss, robot_cross_entropy, team_cross_entropy};
 use super::{GnnConfig, GnnError};
 
 pub use super::FlatParams;
@@ -211,28 +212,34 @@ fn cross_entropy(
     offsets: &[u32],
     labels: &[u32],
     scale: f32,
-    d: Option<&mut Vec<f32>>,
+    mut d: Option<&mut Vec<f32>>,
 ) -> f64 {
-    let mut loss = 0.0;
-    let mut grads = d;
-    if let Some(d) = grads.as_deref_mut() {
+    if let Some(d) = d.as_deref_mut() {
         d.clear();
         d.resize(logits.len(), 0.0);
     }
+    let mut loss = 0.0;
     for (r, &label) in labels.iter().enumerate() {
         let (lo, hi) = (offsets[r] as usize, offsets[r + 1] as usize);
-        let group = &logits[lo..hi];
-        let max = group.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-        let sum: f32 = group.iter().map(|&v| (v - max).exp()).sum();
-        loss += f64::from(max + sum.ln() - group[label as usize]);
-        if let Some(d) = grads.as_deref_mut() {
-            for (c, &v) in group.iter().enumerate() {
-                d[lo + c] = (v - max).exp() / sum * scale;
-            }
-            d[lo + label as usize] -= scale;
-        }
+        let grad = d.as_deref_mut().map(|d| &mut d[lo..hi]);
+        loss += robot_cross_entropy(&logits[lo..hi], label as usize, scale, grad);
     }
     loss
+}
+
+/// `loss` of one graph's `logits` against `labels`, with the gradient of `scale` times it in `d`.
+fn graph_loss(
+    loss: Loss,
+    g: &ObsGraph,
+    logits: &[f32],
+    labels: &[u32],
+    scale: f32,
+    d: Option<&mut Vec<f32>>,
+) -> f64 {
+    match loss {
+        Loss::Independent => cross_entropy(logits, &g.candidate_offsets, labels, scale, d),
+        Loss::Team => team_cross_entropy(g, logits, labels, scale, d).0,
+    }
 }
 
 /// Buffers of one graph's pass, reused across graphs: the kernel's forward buffers (kept rows) and the
@@ -487,11 +494,12 @@ impl<'a> Net<'a> {
         g: &ObsGraph,
         labels: &[u32],
         scale: f32,
+        objective: Loss,
         ws: &mut GradWorkspace,
     ) -> (f64, Grads) {
         self.kernel.forward::<L, true>(g, &mut ws.fwd);
         let mut d_logit = std::mem::take(&mut ws.d_logit);
-        let loss = cross_entropy(&ws.fwd.logits, &g.candidate_offsets, labels, scale, Some(&mut d_logit));
+        let loss = graph_loss(objective, g, &ws.fwd.logits, labels, scale, Some(&mut d_logit));
         ws.d_logit = d_logit;
         let mut grads = Grads::zeros(self.kernel);
         self.backward::<L>(g, ws, &mut grads);
@@ -505,12 +513,13 @@ impl<'a> Net<'a> {
         graphs: &[(&ObsGraph, &[u32])],
         weights: &[f32],
         scale: f32,
+        objective: Loss,
     ) -> (f64, Grads) {
         let parts: Vec<(f64, Grads)> = graphs
             .par_iter()
             .zip(weights)
             .map_init(GradWorkspace::default, |ws, ((g, labels), &w)| {
-                let (loss, grads) = self.graph::<L>(g, labels, scale * w, ws);
+                let (loss, grads) = self.graph::<L>(g, labels, scale * w, objective, ws);
                 (loss * f64::from(w), grads)
             })
             .collect();
@@ -565,6 +574,18 @@ pub fn weighted_loss_and_grads(
     graphs: &[(&ObsGraph, &[u32])],
     weights: &[f32],
 ) -> Result<(f32, FlatParams), GnnError> {
+    objective_loss_and_grads(cfg, params, graphs, weights, Loss::Independent)
+}
+
+/// [`weighted_loss_and_grads`] of the loss `objective` (per robot, or over the team's joint moves), per
+/// robot of the batch.
+pub fn objective_loss_and_grads(
+    cfg: &GnnConfig,
+    params: &FlatParams,
+    graphs: &[(&ObsGraph, &[u32])],
+    weights: &[f32],
+    objective: Loss,
+) -> Result<(f32, FlatParams), GnnError> {
     let kernel = Kernel::from_flat(cfg, params)?;
     if weights.len() != graphs.len() {
         return Err(GnnError::Config {
@@ -579,7 +600,7 @@ pub fn weighted_loss_and_grads(
     let scale = 1.0 / robots.max(1) as f32;
     let net = Net::new(&kernel, params);
     debug_assert!(KERNEL_LATENTS.contains(&cfg.latent));
-    let (loss, grads) = by_latent!(cfg.latent, L => net.batch::<L>(graphs, weights, scale));
+    let (loss, grads) = by_latent!(cfg.latent, L => net.batch::<L>(graphs, weights, scale, objective));
     let mut out = FlatParams::new();
     let l = cfg.latent;
     grads.encoder_edge.export(net.encoder_edge.name, l, &mut out);
@@ -597,8 +618,8 @@ pub fn weighted_loss_and_grads(
     Ok(((loss * f64::from(scale)) as f32, out))
 }
 
-/// Mean per-robot cross-entropy of `graphs` under `kernel` (forward only, graphs in parallel).
-pub fn batch_loss(kernel: &Kernel, graphs: &[(&ObsGraph, &[u32])]) -> Result<f32, GnnError> {
+/// Mean per robot of the loss `objective` of `graphs` under `kernel` (forward only, graphs in parallel).
+pub fn batch_loss(kernel: &Kernel, graphs: &[(&ObsGraph, &[u32])], objective: Loss) -> Result<f32, GnnError> {
     for (i, (g, labels)) in graphs.iter().enumerate() {
         check_labels(g, labels, i, kernel.config())?;
     }
@@ -606,7 +627,7 @@ pub fn batch_loss(kernel: &Kernel, graphs: &[(&ObsGraph, &[u32])]) -> Result<f32
     let sums: Vec<f64> = graphs
         .par_iter()
         .map_init(Workspace::default, |ws, (g, labels)| {
-            cross_entropy(kernel.logits(g, ws), &g.candidate_offsets, labels, 1.0, None)
+            graph_loss(objective, g, kernel.logits(g, ws), labels, 1.0, None)
         })
         .collect();
     Ok((sums.iter().sum::<f64>() / robots.max(1) as f64) as f32)

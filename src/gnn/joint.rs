@@ -70,25 +70,9 @@ fn decode_joint_within(
                 .collect()
         })
         .collect();
-    let mut parent: Vec<usize> = (0..robots).collect();
-    let mut first_with: std::collections::HashMap<u32, usize> = std::collections::HashMap::new();
-    for (r, opts) in options.iter().enumerate() {
-        for &(w, _) in opts {
-            match first_with.get(&w) {
-                Some(&other) => union(&mut parent, r, other),
-                None => {
-                    first_with.insert(w, r);
-                }
-            }
-        }
-    }
-    let mut members: std::collections::BTreeMap<usize, Vec<usize>> = std::collections::BTreeMap::new();
-    for r in 0..robots {
-        let root = find(&mut parent, r);
-        members.entry(root).or_default().push(r);
-    }
+    let lists: Vec<Vec<u32>> = options.iter().map(|o| o.iter().map(|&(w, _)| w).collect()).collect();
     let mut targets = greedy;
-    for team in members.values().filter(|t| t.len() >= 2 && t.len() <= MAX_JOINT_COMPONENT) {
+    for team in components(&lists).iter().filter(|t| t.len() >= 2 && t.len() <= MAX_JOINT_COMPONENT) {
         if let Some(assigned) = solve_component(team, &options, &mut budget) {
             for (&r, w) in team.iter().zip(assigned) {
                 targets[r] = w;
@@ -148,6 +132,30 @@ fn solve_component(team: &[usize], options: &[Vec<(u32, i64)>], budget: &mut u64
         best = solved;
     }
     Some(best.1.into_iter().map(|c| columns[c]).collect())
+}
+
+/// The robots (indices into `waypoints`, each robot's candidate waypoints) grouped into components that
+/// share no waypoint, directly or through others: each in index order, the components by their first
+/// robot.
+pub(super) fn components(waypoints: &[Vec<u32>]) -> Vec<Vec<usize>> {
+    let mut parent: Vec<usize> = (0..waypoints.len()).collect();
+    let mut first_with: std::collections::HashMap<u32, usize> = std::collections::HashMap::new();
+    for (r, list) in waypoints.iter().enumerate() {
+        for &w in list {
+            match first_with.get(&w) {
+                Some(&other) => union(&mut parent, r, other),
+                None => {
+                    first_with.insert(w, r);
+                }
+            }
+        }
+    }
+    let mut members: std::collections::BTreeMap<usize, Vec<usize>> = std::collections::BTreeMap::new();
+    for r in 0..waypoints.len() {
+        let root = find(&mut parent, r);
+        members.entry(root).or_default().push(r);
+    }
+    members.into_values().collect()
 }
 
 fn find(parent: &mut [usize], mut x: usize) -> usize {

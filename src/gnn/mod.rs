@@ -11,6 +11,7 @@ mod joint;
 pub mod kernel;
 pub mod model;
 pub mod rollout;
+pub mod team_loss;
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -25,6 +26,7 @@ pub use joint::MAX_JOINT_COMPONENT;
 pub use kernel::{Kernel, Workspace};
 pub use model::{GnnPolicy, GraphTensors};
 pub use rollout::RolloutTeacher;
+pub use team_loss::Loss;
 
 use crate::control::Controller;
 use crate::core::TaskKind;

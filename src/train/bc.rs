@@ -22,7 +22,7 @@ use crate::eval::evaluate;
 use crate::gnn::grad::{self, FlatParams};
 use crate::gnn::model::grouped_log_softmax;
 use crate::gnn::{
-    GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, ObsGraph, RolloutTeacher,
+    GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, Loss, ObsGraph, RolloutTeacher,
     load_checked_tensors, random_tensors, save_model_dir,
 };
 use crate::routing::{RecedingHorizonExpert, SolverOptions};
@@ -87,6 +87,10 @@ pub struct TrainOptions {
     /// epoch as the last batches pull them about, and the best epoch is picked by it.
     #[serde(default)]
     pub ema: f64,
+    /// What the updates minimise: each robot's cross-entropy, or the team's over its conflict-free joint
+    /// moves ([`Loss::Team`], the distribution the joint decoder maximises).
+    #[serde(default)]
+    pub loss: Loss,
 }
 
 /// Who labels the states of a DAgger round.
@@ -157,6 +161,7 @@ impl TrainOptions {
             dagger_cap: 0,
             dagger_teacher: DaggerTeacher::Expert,
             ema: 0.0,
+            loss: Loss::Independent,
         }
     }
 
@@ -545,7 +550,7 @@ fn epoch_step(
             learner.optimizer.backward_step(&loss)?;
             f64::from(loss.to_scalar::<f32>()?)
         } else {
-            training_step(&options.config, &learner.varmap, &batch, &mut learner.optimizer)?
+            training_step(&options.config, &learner.varmap, &batch, options.loss, &mut learner.optimizer)?
         };
         loss_sum += value;
         state.steps += 1;
@@ -571,7 +576,7 @@ fn validation_step(
         .collect();
     let mut val_loss = 0.0;
     for chunk in &val_batches {
-        val_loss += f64::from(grad::batch_loss(&kernel, chunk)?);
+        val_loss += f64::from(grad::batch_loss(&kernel, chunk, options.loss)?);
     }
     let mut controller = GnnController::new("validation".into(), kernel);
     let reward = evaluate(&split.val_scenarios, split.task, &mut controller, options.seed, |_, _| {})?.mean;
@@ -596,6 +601,12 @@ pub fn train(
     }
     if demos.is_empty() {
         return Err(TrainError::Invalid("no demonstrations to train on".into()));
+    }
+    if options.autograd && options.loss != Loss::Independent {
+        return Err(TrainError::Invalid(format!(
+            "loss: the {} loss has only the hand-written backward pass; drop --autograd",
+            options.loss.name()
+        )));
     }
     if let DaggerTeacher::Rollout { alternatives, margin } = options.dagger_teacher {
         if alternatives == 0 || margin == 0 {
@@ -747,10 +758,11 @@ pub fn training_step(
     cfg: &GnnConfig,
     varmap: &VarMap,
     samples: &[&Sample],
+    loss: Loss,
     optimizer: &mut AdamW,
 ) -> Result<f64> {
     let batch: Vec<(&ObsGraph, &[u32])> = samples.iter().map(|s| (&s.graph, s.labels.as_slice())).collect();
-    weighted_training_step(cfg, varmap, &batch, &vec![1.0; batch.len()], optimizer)
+    weighted_training_step(cfg, varmap, &batch, &vec![1.0; batch.len()], loss, optimizer)
 }
 
 /// One update with graph `i`'s cross-entropy weighted by `weights[i]` ([`grad::weighted_loss_and_grads`]);
@@ -760,6 +772,7 @@ pub fn weighted_training_step(
     varmap: &VarMap,
     batch: &[(&ObsGraph, &[u32])],
     weights: &[f32],
+    loss: Loss,
     optimizer: &mut AdamW,
 ) -> Result<f64> {
     let data = varmap.data().lock().map_err(|_| TrainError::Invalid("weight store poisoned".into()))?;
@@ -767,7 +780,7 @@ pub fn weighted_training_step(
     for (name, var) in data.iter() {
         params.insert(name.clone(), var.as_tensor().flatten_all()?.to_vec1::<f32>()?);
     }
-    let (loss, grads) = grad::weighted_loss_and_grads(cfg, &params, batch, weights)?;
+    let (loss, grads) = grad::objective_loss_and_grads(cfg, &params, batch, weights, loss)?;
     let mut store = GradStore::default();
     for (name, var) in data.iter() {
         let g = grads.get(name).ok_or_else(|| TrainError::Invalid(format!("no gradient for {name}")))?;

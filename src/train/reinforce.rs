@@ -26,7 +26,7 @@ use crate::core::rng::{derive_seed, seeded};
 use crate::core::{Scenario, Simulator, Task};
 use crate::eval::{evaluate, run_episode};
 use crate::gnn::{
-    GnnConfig, GnnController, Kernel, ObsGraph, Workspace, candidate_probabilities, decode_by,
+    GnnConfig, GnnController, Kernel, Loss, ObsGraph, Workspace, candidate_probabilities, decode_by,
     load_checked_tensors, save_model_dir,
 };
 
@@ -382,7 +382,7 @@ pub fn finetune(
                     weights.push(options.anchor_weight);
                 }
             }
-            weighted_training_step(&config, &varmap, &graphs, &weights, &mut optimizer)?;
+            weighted_training_step(&config, &varmap, &graphs, &weights, Loss::Independent, &mut optimizer)?;
         }
         let val_reward = validate(&config, &varmap, val, task, options.seed)?;
         let report = IterationReport {

@@ -1,0 +1,300 @@
+//! The training loss over the team's moves: the cross-entropy of the expert's moves of the whole team
+//! under the distribution the joint decoder maximises, where the default loss scores each robot's move
+//! on its own.
+//!
+//! Why: the per-robot loss asks every robot's softmax to avoid the waypoints the others will take, which
+//! a robot can only guess, and then the decoder resolves the conflicts the guesses leave. Under the team
+//! loss a joint move has probability proportional to `exp` of the sum of its robots' logits, over the
+//! joint moves the move rule allows (no two robots on one waypoint, no swap along an edge), so the rule is
+//! part of the model: a contested waypoint may score high for both robots, and the loss teaches which
+//! of them should have it given that the other cannot. The joint decoder takes exactly this
+//! distribution's most likely move, so training and decoding agree.
+//!
+//! Robots interact only through shared candidate waypoints, so the distribution factors over the
+//! components the joint decoder also splits the team into, and each component's normaliser and
+//! marginals come from enumerating its joint moves. A component with more joint moves than
+//! [`MAX_ENUMERATED`], or whose expert move breaks the rule (which the simulator's own moves never do),
+//! is scored robot by robot, as under the default loss.
+
+use serde::{Deserialize, Serialize};
+
+use super::ObsGraph;
+use super::joint::components;
+
+/// What training minimises.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Loss {
+    /// Each robot's cross-entropy against its own softmax over its candidates (the paper's).
+    #[default]
+    Independent,
+    /// The team's cross-entropy over the conflict-free joint moves ([`team_cross_entropy`]).
+    Team,
+}
+
+impl Loss {
+    /// Both.
+    pub const ALL: [Loss; 2] = [Loss::Independent, Loss::Team];
+
+    /// Its one spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Independent => "independent",
+            Self::Team => "team",
+        }
+    }
+
+    /// The loss of that spelling.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|l| l.name() == name)
+    }
+}
+
+/// The most joint moves (the product of the robots' candidate counts) one component enumerates. Four
+/// robots with 9 candidates each are 6561; the bound keeps a graph's loss within a fraction of its
+/// backward pass while a cluster of robots at the start of an episode falls back to the per-robot loss.
+pub const MAX_ENUMERATED: usize = 1 << 14;
+
+/// One robot's cross-entropy of `logits` (its candidates) against `label`; with `d`, writes the gradient of
+/// `scale` times it at each logit.
+pub(super) fn robot_cross_entropy(logits: &[f32], label: usize, scale: f32, d: Option<&mut [f32]>) -> f64 {
+    let max = logits.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let sum: f32 = logits.iter().map(|&v| (v - max).exp()).sum();
+    if let Some(d) = d {
+        for (dc, &v) in d.iter_mut().zip(logits) {
+            *dc = (v - max).exp() / sum * scale;
+        }
+        d[label] -= scale;
+    }
+    f64::from(max + sum.ln() - logits[label])
+}
+
+/// The team loss of one graph: the sum over its components of `-log P(labels)`, `P` the distribution
+/// over the component's conflict-free joint moves with weights `exp(sum of logits)`; with `d`, writes the
+/// gradient of `scale` times it at each logit (each candidate's marginal probability, less one on the
+/// label's). Returns the loss, and how many robots were scored on their own because their component was
+/// too large or its labels broke the move rule (singletons, which the two losses score alike, are not
+/// counted).
+pub(super) fn team_cross_entropy(
+    g: &ObsGraph,
+    logits: &[f32],
+    labels: &[u32],
+    scale: f32,
+    mut d: Option<&mut Vec<f32>>,
+) -> (f64, usize) {
+    if let Some(d) = d.as_deref_mut() {
+        d.clear();
+        d.resize(logits.len(), 0.0);
+    }
+    let offsets = &g.candidate_offsets;
+    let range = |r: usize| offsets[r] as usize..offsets[r + 1] as usize;
+    let mut loss = 0.0;
+    let mut fallback = 0;
+    let options: Vec<Vec<u32>> =
+        (0..labels.len()).map(|r| g.candidate_waypoints[range(r)].to_vec()).collect();
+    for team in components(&options) {
+        let joint_moves =
+            team.iter().try_fold(1usize, |n, &r| n.checked_mul(range(r).len())).unwrap_or(usize::MAX);
+        let chosen: Vec<usize> = team.iter().map(|&r| labels[r] as usize).collect();
+        if team.len() >= 2 && joint_moves <= MAX_ENUMERATED && allowed(g, &team, &chosen) {
+            loss += component_loss(g, logits, &team, &chosen, scale, d.as_deref_mut());
+            continue;
+        }
+        if team.len() >= 2 {
+            fallback += team.len();
+        }
+        for &r in &team {
+            let grad = d.as_deref_mut().map(|d| &mut d[range(r)]);
+            loss += robot_cross_entropy(&logits[range(r)], labels[r] as usize, scale, grad);
+        }
+    }
+    (loss, fallback)
+}
+
+/// Whether the moves `chosen` (a candidate index per robot of `team`) keep the move rule: no waypoint
+/// taken twice and no two robots swapping.
+fn allowed(g: &ObsGraph, team: &[usize], chosen: &[usize]) -> bool {
+    let at = |r: usize| g.candidate_waypoints[g.candidate_offsets[r] as usize];
+    let to = |i: usize| g.candidate_waypoints[g.candidate_offsets[team[i]] as usize + chosen[i]];
+    (0..team.len()).all(|i| (0..i).all(|j| !conflict(to(j), at(team[j]), to(i), at(team[i]))))
+}
+
+/// Whether a robot at `at_a` moving to `to_a` and one at `at_b` moving to `to_b` break the move rule.
+fn conflict(to_a: u32, at_a: u32, to_b: u32, at_b: u32) -> bool {
+    to_a == to_b || (to_a == at_b && to_b == at_a)
+}
+
+/// `-log P(chosen)` over the joint moves of `team`, enumerated depth first; adds the gradient of `scale`
+/// times it to `d`.
+fn component_loss(
+    g: &ObsGraph,
+    logits: &[f32],
+    team: &[usize],
+    chosen: &[usize],
+    scale: f32,
+    d: Option<&mut Vec<f32>>,
+) -> f64 {
+    let offsets = &g.candidate_offsets;
+    let lo = |i: usize| offsets[team[i]] as usize;
+    let count = |i: usize| offsets[team[i] + 1] as usize - lo(i);
+    let at: Vec<u32> = (0..team.len()).map(|i| g.candidate_waypoints[lo(i)]).collect();
+    // Scores relative to the sum of the robots' best logits, which no joint move exceeds: every weight is
+    // at most 1 and none overflows.
+    let best: f64 = (0..team.len())
+        .map(|i| f64::from(logits[lo(i)..lo(i) + count(i)].iter().fold(f32::MIN, |m, &v| m.max(v))))
+        .sum();
+    let mut z = 0.0f64;
+    let mut marginal: Vec<Vec<f64>> = (0..team.len()).map(|i| vec![0.0; count(i)]).collect();
+    let mut pick = vec![0usize; team.len()];
+    let mut score = vec![0.0f64; team.len() + 1];
+    // Iterative depth-first enumeration: `depth` robots have a move in `pick`; `pick[depth]` is the next
+    // candidate to try for robot `depth`.
+    let mut depth = 0;
+    loop {
+        if pick[depth] == count(depth) {
+            if depth == 0 {
+                break;
+            }
+            pick[depth] = 0;
+            depth -= 1;
+            pick[depth] += 1;
+            continue;
+        }
+        let c = lo(depth) + pick[depth];
+        let to = g.candidate_waypoints[c];
+        let clash =
+            (0..depth).any(|j| conflict(g.candidate_waypoints[lo(j) + pick[j]], at[j], to, at[depth]));
+        if clash {
+            pick[depth] += 1;
+            continue;
+        }
+        score[depth + 1] = score[depth] + f64::from(logits[c]);
+        if depth + 1 < team.len() {
+            depth += 1;
+            continue;
+        }
+        let weight = (score[depth + 1] - best).exp();
+        z += weight;
+        for (i, m) in marginal.iter_mut().enumerate() {
+            m[pick[i]] += weight;
+        }
+        pick[depth] += 1;
+    }
+    if let Some(d) = d {
+        for (i, m) in marginal.iter().enumerate() {
+            for (k, &p) in m.iter().enumerate() {
+                d[lo(i) + k] = (p / z) as f32 * scale;
+            }
+            d[lo(i) + chosen[i]] -= scale;
+        }
+    }
+    let label_score: f64 = (0..team.len()).map(|i| f64::from(logits[lo(i) + chosen[i]])).sum();
+    z.ln() + best - label_score
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A graph of `robots`' candidates (waypoint lists, each robot's own waypoint first) with nothing else.
+    fn graph(robots: &[&[u32]]) -> ObsGraph {
+        let mut offsets = vec![0u32];
+        let mut waypoints = Vec::new();
+        for r in robots {
+            waypoints.extend_from_slice(r);
+            offsets.push(waypoints.len() as u32);
+        }
+        ObsGraph {
+            n_robots: robots.len(),
+            n_nodes: robots.len(),
+            node_width: 0,
+            node_features: Vec::new(),
+            senders: Vec::new(),
+            receivers: Vec::new(),
+            edge_features: Vec::new(),
+            candidate_edges: Vec::new(),
+            candidate_offsets: offsets,
+            candidate_waypoints: waypoints,
+        }
+    }
+
+    fn logits_of(n: usize, seed: u32) -> Vec<f32> {
+        (0..n).map(|i| (((i as u32 * 7 + seed * 13) % 11) as f32 - 5.0) * 0.4).collect()
+    }
+
+    #[test]
+    fn robots_that_share_no_waypoint_are_scored_as_by_the_independent_loss() {
+        let g = graph(&[&[0, 1, 2], &[5, 6], &[9, 10, 11, 12]]);
+        let logits = logits_of(9, 1);
+        let labels = [2, 0, 3];
+        let mut d = Vec::new();
+        let (loss, fallback) = team_cross_entropy(&g, &logits, &labels, 0.5, Some(&mut d));
+        assert_eq!(fallback, 0);
+        let mut expected = 0.0;
+        let mut d_expected = vec![0.0; 9];
+        for (r, &label) in labels.iter().enumerate() {
+            let (lo, hi) = (g.candidate_offsets[r] as usize, g.candidate_offsets[r + 1] as usize);
+            expected +=
+                robot_cross_entropy(&logits[lo..hi], label as usize, 0.5, Some(&mut d_expected[lo..hi]));
+        }
+        assert!((loss - expected).abs() < 1e-9, "{loss} against {expected}");
+        assert_eq!(d, d_expected);
+    }
+
+    #[test]
+    fn the_team_loss_normalises_over_conflict_free_joint_moves_only() {
+        // Robot 0 at waypoint 0 may go to 1; robot 1 at 1 may go to 0 or 2. Of the six joint moves three
+        // keep the rule: both stay, 0 stays and 1 goes to 2, 0 goes to 1 and 1 to 2; (stay, 0) and
+        // (1, stay) put two robots on one waypoint and (1, 0) is a swap.
+        let g = graph(&[&[0, 1], &[1, 0, 2]]);
+        let logits = [0.3f32, -0.2, 0.5, 1.1, -0.7];
+        let s = |a: usize, b: usize| f64::from(logits[a] + logits[2 + b]);
+        let z = s(0, 0).exp() + s(0, 2).exp() + s(1, 2).exp();
+        let mut d = Vec::new();
+        let (loss, fallback) = team_cross_entropy(&g, &logits, &[1, 2], 1.0, Some(&mut d));
+        assert_eq!(fallback, 0);
+        assert!((loss - (z.ln() - s(1, 2))).abs() < 1e-6, "{loss}");
+        // Gradient: marginals less the labels'.
+        let p = |a: usize, b: usize| s(a, b).exp() / z;
+        let expected = [p(0, 0) + p(0, 2), p(1, 2) - 1.0, p(0, 0), 0.0, p(0, 2) + p(1, 2) - 1.0];
+        for (got, want) in d.iter().zip(expected) {
+            assert!((f64::from(*got) - want).abs() < 1e-6, "{d:?} against {expected:?}");
+        }
+        // A labelled swap breaks the rule: both robots are scored on their own.
+        let (_, fallback) = team_cross_entropy(&g, &logits, &[1, 1], 1.0, None);
+        assert_eq!(fallback, 2);
+    }
+
+    #[test]
+    fn the_gradient_matches_finite_differences() {
+        // Three robots sharing waypoints in a chain, so that one component holds them all.
+        let g = graph(&[&[0, 1, 2], &[3, 2, 4], &[5, 4, 1, 6]]);
+        let logits = logits_of(10, 3);
+        let labels = [1, 2, 0];
+        let mut d = Vec::new();
+        let (loss, _) = team_cross_entropy(&g, &logits, &labels, 1.0, Some(&mut d));
+        assert!(loss > 0.0);
+        for c in 0..logits.len() {
+            let mut up = logits.clone();
+            up[c] += 1e-2;
+            let mut down = logits.clone();
+            down[c] -= 1e-2;
+            let numeric = (team_cross_entropy(&g, &up, &labels, 1.0, None).0
+                - team_cross_entropy(&g, &down, &labels, 1.0, None).0)
+                / 2e-2;
+            assert!((numeric - f64::from(d[c])).abs() < 1e-3, "candidate {c}: {numeric} against {}", d[c]);
+        }
+    }
+
+    #[test]
+    fn a_component_past_the_enumeration_bound_is_scored_robot_by_robot() {
+        // Eight robots all sharing waypoint 100, with 4 candidates each: 65536 joint moves.
+        let lists: Vec<Vec<u32>> = (0..8u32).map(|r| vec![r * 10, 100, r * 10 + 1, r * 10 + 2]).collect();
+        let refs: Vec<&[u32]> = lists.iter().map(|l| l.as_slice()).collect();
+        let g = graph(&refs);
+        let logits = logits_of(32, 2);
+        let labels = [0u32; 8];
+        let (_, fallback) = team_cross_entropy(&g, &logits, &labels, 1.0, None);
+        assert_eq!(fallback, 8);
+    }
+}
