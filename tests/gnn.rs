@@ -326,8 +326,7 @@ fn hand_written_gradients_match_candle_autograd() {
         let refs: Vec<&Sample> = samples.iter().collect();
         let loss = batch_loss(&policy, &refs, &Device::Cpu).unwrap();
         let candle_grads = loss.backward().unwrap();
-        let flat: HashMap<String, Vec<f32>> =
-            tensors.iter().map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap())).collect();
+        let flat = flat_of(&tensors);
         let batch: Vec<(&ObsGraph, &[u32])> =
             samples.iter().map(|s| (&s.graph, s.labels.as_slice())).collect();
         let (my_loss, my_grads) = loss_and_grads(&cfg, &flat, &batch).unwrap();
@@ -367,6 +366,16 @@ fn hand_written_gradients_match_candle_autograd() {
     }
 }
 
+/// `tensors` as flat vectors by name, as the hand-written backward pass takes them.
+fn flat_of(tensors: &HashMap<String, Tensor>) -> HashMap<String, Vec<f32>> {
+    tensors.iter().map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap())).collect()
+}
+
+/// Seeded random weights of `cfg`, flat.
+fn flat_random(cfg: &GnnConfig, seed: u64) -> HashMap<String, Vec<f32>> {
+    flat_of(&random_tensors(cfg, seed).unwrap())
+}
+
 #[test]
 fn weighted_gradients_scale_each_graphs_cross_entropy_by_its_weight() {
     use covplan::gnn::grad::{loss_and_grads, weighted_loss_and_grads};
@@ -377,11 +386,7 @@ fn weighted_gradients_scale_each_graphs_cross_entropy_by_its_weight() {
     let batch: Vec<(&ObsGraph, &[u32])> =
         graphs.iter().zip(&labels).map(|(g, l)| (g, l.as_slice())).collect();
     let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 3) };
-    let flat: HashMap<String, Vec<f32>> = random_tensors(&cfg, 5)
-        .unwrap()
-        .iter()
-        .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
-        .collect();
+    let flat = flat_random(&cfg, 5);
     let close = |a: f32, b: f32| (a - b).abs() <= 1e-5 * (1.0 + b.abs());
     let (loss, grads) = loss_and_grads(&cfg, &flat, &batch).unwrap();
     // Every weight 2 (or -1): twice (minus) the plain loss and gradients.
@@ -412,11 +417,7 @@ fn the_team_loss_gradients_match_finite_differences_of_its_weights() {
     let shared = ObsGraph::from_snapshot(&line_snapshot(9, &[0, 8], &[2, 4]));
     let apart = ObsGraph::from_snapshot(&line_snapshot(9, &[3, 7], &[1, 5]));
     let cfg = GnnConfig { latent: 8, ..GnnConfig::paper(Architecture::NonLinear, 3) };
-    let flat: HashMap<String, Vec<f32>> = random_tensors(&cfg, 7)
-        .unwrap()
-        .iter()
-        .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
-        .collect();
+    let flat = flat_random(&cfg, 7);
     let labels = [0u32, 0];
     let team = |params: &HashMap<String, Vec<f32>>, g: &ObsGraph| {
         objective_loss_and_grads(&cfg, params, &[(g, &labels[..])], &[1.0], Loss::Team).unwrap()

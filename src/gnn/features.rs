@@ -172,6 +172,27 @@ pub struct ObsGraph {
     pub candidate_waypoints: Vec<u32>,
 }
 
+#[cfg(test)]
+impl ObsGraph {
+    /// A graph of robots' candidates only (`offsets` into `waypoints`, each robot's own waypoint first),
+    /// with no features or edges: for tests of what reads only the candidates (decoders, the team loss).
+    pub(crate) fn of_candidates(offsets: Vec<u32>, waypoints: Vec<u32>) -> Self {
+        let robots = offsets.len().saturating_sub(1);
+        Self {
+            n_robots: robots,
+            n_nodes: robots,
+            node_width: 0,
+            node_features: Vec::new(),
+            senders: Vec::new(),
+            receivers: Vec::new(),
+            edge_features: Vec::new(),
+            candidate_edges: Vec::new(),
+            candidate_offsets: offsets,
+            candidate_waypoints: waypoints,
+        }
+    }
+}
+
 impl ObsGraph {
     /// Builds the observation graph of `snapshot` with the paper's features.
     pub fn from_snapshot(snapshot: &Snapshot) -> Self {

@@ -205,18 +205,7 @@ mod tests {
             waypoints.extend(mine);
             offsets.push(waypoints.len() as u32);
         }
-        let graph = ObsGraph {
-            n_robots: robots,
-            n_nodes: robots,
-            node_width: 0,
-            node_features: Vec::new(),
-            senders: Vec::new(),
-            receivers: Vec::new(),
-            edge_features: Vec::new(),
-            candidate_edges: Vec::new(),
-            candidate_offsets: offsets,
-            candidate_waypoints: waypoints,
-        };
+        let graph = ObsGraph::of_candidates(offsets, waypoints);
         (graph, probabilities)
     }
 

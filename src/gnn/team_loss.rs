@@ -204,18 +204,7 @@ mod tests {
             waypoints.extend_from_slice(r);
             offsets.push(waypoints.len() as u32);
         }
-        ObsGraph {
-            n_robots: robots.len(),
-            n_nodes: robots.len(),
-            node_width: 0,
-            node_features: Vec::new(),
-            senders: Vec::new(),
-            receivers: Vec::new(),
-            edge_features: Vec::new(),
-            candidate_edges: Vec::new(),
-            candidate_offsets: offsets,
-            candidate_waypoints: waypoints,
-        }
+        ObsGraph::of_candidates(offsets, waypoints)
     }
 
     fn logits_of(n: usize, seed: u32) -> Vec<f32> {
