@@ -70,9 +70,9 @@ fn decode_joint_within(
                 .collect()
         })
         .collect();
-    let lists: Vec<Vec<u32>> = options.iter().map(|o| o.iter().map(|&(w, _)| w).collect()).collect();
+    let teams = components(robots, |r| options[r].iter().map(|&(w, _)| w));
     let mut targets = greedy;
-    for team in components(&lists).iter().filter(|t| t.len() >= 2 && t.len() <= MAX_JOINT_COMPONENT) {
+    for team in teams.iter().filter(|t| t.len() >= 2 && t.len() <= MAX_JOINT_COMPONENT) {
         if let Some(assigned) = solve_component(team, &options, &mut budget) {
             for (&r, w) in team.iter().zip(assigned) {
                 targets[r] = w;
@@ -134,14 +134,17 @@ fn solve_component(team: &[usize], options: &[Vec<(u32, i64)>], budget: &mut u64
     Some(best.1.into_iter().map(|c| columns[c]).collect())
 }
 
-/// The robots (indices into `waypoints`, each robot's candidate waypoints) grouped into components that
-/// share no waypoint, directly or through others: each in index order, the components by their first
-/// robot.
-pub(super) fn components(waypoints: &[Vec<u32>]) -> Vec<Vec<usize>> {
-    let mut parent: Vec<usize> = (0..waypoints.len()).collect();
+/// The robots `0..robots` (robot r may take the waypoints `waypoints_of(r)`) grouped into components
+/// that share no waypoint, directly or through others: each in index order, the components by their
+/// first robot. The lists are read in place, as the decoder and the team loss hold them.
+pub(super) fn components<I: IntoIterator<Item = u32>>(
+    robots: usize,
+    waypoints_of: impl Fn(usize) -> I,
+) -> Vec<Vec<usize>> {
+    let mut parent: Vec<usize> = (0..robots).collect();
     let mut first_with: std::collections::HashMap<u32, usize> = std::collections::HashMap::new();
-    for (r, list) in waypoints.iter().enumerate() {
-        for &w in list {
+    for r in 0..robots {
+        for w in waypoints_of(r) {
             match first_with.get(&w) {
                 Some(&other) => union(&mut parent, r, other),
                 None => {
@@ -151,7 +154,7 @@ pub(super) fn components(waypoints: &[Vec<u32>]) -> Vec<Vec<usize>> {
         }
     }
     let mut members: std::collections::BTreeMap<usize, Vec<usize>> = std::collections::BTreeMap::new();
-    for r in 0..waypoints.len() {
+    for r in 0..robots {
         let root = find(&mut parent, r);
         members.entry(root).or_default().push(r);
     }

@@ -90,9 +90,7 @@ pub(super) fn team_cross_entropy(
     let range = |r: usize| offsets[r] as usize..offsets[r + 1] as usize;
     let mut loss = 0.0;
     let mut fallback = 0;
-    let options: Vec<Vec<u32>> =
-        (0..labels.len()).map(|r| g.candidate_waypoints[range(r)].to_vec()).collect();
-    for team in components(&options) {
+    for team in components(labels.len(), |r| g.candidate_waypoints[range(r)].iter().copied()) {
         let joint_moves =
             team.iter().try_fold(1usize, |n, &r| n.checked_mul(range(r).len())).unwrap_or(usize::MAX);
         let chosen: Vec<usize> = team.iter().map(|&r| labels[r] as usize).collect();
