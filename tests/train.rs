@@ -3,7 +3,7 @@
 
 use covplan::core::sim::{EpisodeOptions, generate_scenario};
 use covplan::core::{Scenario, Task};
-use covplan::gnn::{Architecture, FeatureSet, GnnConfig, load_model_dir};
+use covplan::gnn::{Architecture, Decoder, FeatureSet, GnnConfig, Loss, load_model_dir};
 use covplan::routing::{OpenLoopExpert, SolverOptions};
 mod common;
 use common::grid_graph;
@@ -206,6 +206,35 @@ fn a_moving_average_of_the_weights_is_the_policy_and_resumes() {
             .to_string();
         assert!(err.starts_with("ema: "), "{err}");
     }
+}
+
+/// The team loss trains with the hand-written gradients and every epoch says what share of the robots in
+/// shared groups it scored on their own; the per-robot loss has no such share, and candle's autograd,
+/// which has no team loss, is refused.
+#[test]
+fn the_team_loss_trains_and_reports_its_fall_back() {
+    let data = demos(12);
+    let cfg = GnnConfig { decoder: Decoder::Joint, ..tiny_nl2() };
+    let options = TrainOptions {
+        epochs: 4,
+        batch: 8,
+        lr: 1e-2,
+        val_fraction: 0.25,
+        loss: Loss::Team,
+        ..TrainOptions::paper(cfg.clone())
+    };
+    let history = train(&data, &options, tempfile::tempdir().unwrap().path(), &mut ()).unwrap();
+    assert!(history[3].train_loss < history[0].train_loss, "{history:?}");
+    for report in &history {
+        let share = report.team_fallback.expect("the team loss reports its fall-back");
+        assert!((0.0..=1.0).contains(&share), "{report:?}");
+    }
+    let plain = TrainOptions { epochs: 1, loss: Loss::Independent, ..options.clone() };
+    let history = train(&data, &plain, tempfile::tempdir().unwrap().path(), &mut ()).unwrap();
+    assert_eq!(history[0].team_fallback, None);
+    let autograd = TrainOptions { autograd: true, ..options };
+    let err = train(&data, &autograd, tempfile::tempdir().unwrap().path(), &mut ()).unwrap_err().to_string();
+    assert!(err.contains("drop --autograd"), "{err}");
 }
 
 /// A model with the distance features trains, saves its feature set in `config.json` and drives episodes

@@ -221,14 +221,18 @@ impl TrainObserver for BarObserver<'_> {
     fn epoch(&mut self, r: &EpochReport, best: bool) {
         self.bar.suspend(|| {
             eprintln!(
-                "epoch {:3}: train loss {:.4}, val loss {:.4}, val reward {:.2}{}, {:.1} s, {} updates",
+                "epoch {:3}: train loss {:.4}, val loss {:.4}, val reward {:.2}{}, {:.1} s, {} updates{}",
                 r.epoch,
                 r.train_loss,
                 r.val_loss,
                 r.val_reward,
                 if best { " (best)" } else { "" },
                 r.seconds,
-                r.steps
+                r.steps,
+                r.team_fallback.map_or(String::new(), |f| format!(
+                    ", {:.1} % of the robots in shared groups scored on their own",
+                    100.0 * f
+                ))
             )
         });
     }

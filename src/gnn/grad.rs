@@ -238,7 +238,7 @@ fn graph_loss(
 ) -> f64 {
     match loss {
         Loss::Independent => cross_entropy(logits, &g.candidate_offsets, labels, scale, d),
-        Loss::Team => team_cross_entropy(g, logits, labels, scale, d).0,
+        Loss::Team => team_cross_entropy(g, logits, labels, scale, d),
     }
 }
 

@@ -72,16 +72,15 @@ pub(super) fn robot_cross_entropy(logits: &[f32], label: usize, scale: f32, d: O
 /// The team loss of one graph: the sum over its components of `-log P(labels)`, `P` the distribution
 /// over the component's conflict-free joint moves with weights `exp(sum of logits)`; with `d`, writes the
 /// gradient of `scale` times it at each logit (each candidate's marginal probability, less one on the
-/// label's). Returns the loss, and how many robots were scored on their own because their component was
-/// too large or its labels broke the move rule (singletons, which the two losses score alike, are not
-/// counted).
+/// label's). A component [`scored_jointly`] rejects is scored robot by robot ([`team_coverage`] counts
+/// how often).
 pub(super) fn team_cross_entropy(
     g: &ObsGraph,
     logits: &[f32],
     labels: &[u32],
     scale: f32,
     mut d: Option<&mut Vec<f32>>,
-) -> (f64, usize) {
+) -> f64 {
     if let Some(d) = d.as_deref_mut() {
         d.clear();
         d.resize(logits.len(), 0.0);
@@ -89,24 +88,64 @@ pub(super) fn team_cross_entropy(
     let offsets = &g.candidate_offsets;
     let range = |r: usize| offsets[r] as usize..offsets[r + 1] as usize;
     let mut loss = 0.0;
-    let mut fallback = 0;
     for team in components(labels.len(), |r| g.candidate_waypoints[range(r)].iter().copied()) {
-        let joint_moves =
-            team.iter().try_fold(1usize, |n, &r| n.checked_mul(range(r).len())).unwrap_or(usize::MAX);
         let chosen: Vec<usize> = team.iter().map(|&r| labels[r] as usize).collect();
-        if team.len() >= 2 && joint_moves <= MAX_ENUMERATED && allowed(g, &team, &chosen) {
+        if scored_jointly(g, &team, &chosen) {
             loss += component_loss(g, logits, &team, &chosen, scale, d.as_deref_mut());
             continue;
-        }
-        if team.len() >= 2 {
-            fallback += team.len();
         }
         for &r in &team {
             let grad = d.as_deref_mut().map(|d| &mut d[range(r)]);
             loss += robot_cross_entropy(&logits[range(r)], labels[r] as usize, scale, grad);
         }
     }
-    (loss, fallback)
+    loss
+}
+
+/// Whether the team loss enumerates the component `team` with the labels `chosen` (a candidate index per
+/// robot): two robots or more, at most [`MAX_ENUMERATED`] joint moves, and labels that keep the move rule.
+fn scored_jointly(g: &ObsGraph, team: &[usize], chosen: &[usize]) -> bool {
+    let count = |r: usize| (g.candidate_offsets[r + 1] - g.candidate_offsets[r]) as usize;
+    let joint_moves = team.iter().try_fold(1usize, |n, &r| n.checked_mul(count(r))).unwrap_or(usize::MAX);
+    team.len() >= 2 && joint_moves <= MAX_ENUMERATED && allowed(g, team, chosen)
+}
+
+/// How the team loss scores a set of labelled graphs: the robots in components of two or more, and how
+/// many of them it scores on their own ([`team_cross_entropy`]'s fall-back), so that a training run can
+/// say how often [`MAX_ENUMERATED`] or a rule-breaking label turns the team loss into the per-robot one.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TeamCoverage {
+    /// Robots that share a candidate waypoint with another robot, directly or through others.
+    pub shared: usize,
+    /// Of those, the robots scored on their own.
+    pub fallback: usize,
+}
+
+impl TeamCoverage {
+    /// The fall-back's share of the shared robots (0 when none share).
+    pub fn fallback_fraction(&self) -> f64 {
+        if self.shared == 0 { 0.0 } else { self.fallback as f64 / self.shared as f64 }
+    }
+}
+
+/// [`TeamCoverage`] of `graphs`, each with its labels (a candidate index per robot). It depends only on
+/// the graphs and labels, not on any weights.
+pub fn team_coverage<'a>(graphs: impl IntoIterator<Item = (&'a ObsGraph, &'a [u32])>) -> TeamCoverage {
+    let mut out = TeamCoverage::default();
+    for (g, labels) in graphs {
+        let range = |r: usize| g.candidate_offsets[r] as usize..g.candidate_offsets[r + 1] as usize;
+        for team in components(labels.len(), |r| g.candidate_waypoints[range(r)].iter().copied()) {
+            if team.len() < 2 {
+                continue;
+            }
+            out.shared += team.len();
+            let chosen: Vec<usize> = team.iter().map(|&r| labels[r] as usize).collect();
+            if !scored_jointly(g, &team, &chosen) {
+                out.fallback += team.len();
+            }
+        }
+    }
+    out
 }
 
 /// Whether the moves `chosen` (a candidate index per robot of `team`) keep the move rule: no waypoint
@@ -215,8 +254,8 @@ mod tests {
         let logits = logits_of(9, 1);
         let labels = [2, 0, 3];
         let mut d = Vec::new();
-        let (loss, fallback) = team_cross_entropy(&g, &logits, &labels, 0.5, Some(&mut d));
-        assert_eq!(fallback, 0);
+        let loss = team_cross_entropy(&g, &logits, &labels, 0.5, Some(&mut d));
+        assert_eq!(team_coverage([(&g, &labels[..])]), TeamCoverage::default());
         let mut expected = 0.0;
         let mut d_expected = vec![0.0; 9];
         for (r, &label) in labels.iter().enumerate() {
@@ -238,8 +277,8 @@ mod tests {
         let s = |a: usize, b: usize| f64::from(logits[a] + logits[2 + b]);
         let z = s(0, 0).exp() + s(0, 2).exp() + s(1, 2).exp();
         let mut d = Vec::new();
-        let (loss, fallback) = team_cross_entropy(&g, &logits, &[1, 2], 1.0, Some(&mut d));
-        assert_eq!(fallback, 0);
+        let loss = team_cross_entropy(&g, &logits, &[1, 2], 1.0, Some(&mut d));
+        assert_eq!(team_coverage([(&g, &[1u32, 2][..])]), TeamCoverage { shared: 2, fallback: 0 });
         assert!((loss - (z.ln() - s(1, 2))).abs() < 1e-6, "{loss}");
         // Gradient: marginals less the labels'.
         let p = |a: usize, b: usize| s(a, b).exp() / z;
@@ -248,8 +287,7 @@ mod tests {
             assert!((f64::from(*got) - want).abs() < 1e-6, "{d:?} against {expected:?}");
         }
         // A labelled swap breaks the rule: both robots are scored on their own.
-        let (_, fallback) = team_cross_entropy(&g, &logits, &[1, 1], 1.0, None);
-        assert_eq!(fallback, 2);
+        assert_eq!(team_coverage([(&g, &[1u32, 1][..])]), TeamCoverage { shared: 2, fallback: 2 });
     }
 
     #[test]
@@ -259,15 +297,15 @@ mod tests {
         let logits = logits_of(10, 3);
         let labels = [1, 2, 0];
         let mut d = Vec::new();
-        let (loss, _) = team_cross_entropy(&g, &logits, &labels, 1.0, Some(&mut d));
+        let loss = team_cross_entropy(&g, &logits, &labels, 1.0, Some(&mut d));
         assert!(loss > 0.0);
         for c in 0..logits.len() {
             let mut up = logits.clone();
             up[c] += 1e-2;
             let mut down = logits.clone();
             down[c] -= 1e-2;
-            let numeric = (team_cross_entropy(&g, &up, &labels, 1.0, None).0
-                - team_cross_entropy(&g, &down, &labels, 1.0, None).0)
+            let numeric = (team_cross_entropy(&g, &up, &labels, 1.0, None)
+                - team_cross_entropy(&g, &down, &labels, 1.0, None))
                 / 2e-2;
             assert!((numeric - f64::from(d[c])).abs() < 1e-3, "candidate {c}: {numeric} against {}", d[c]);
         }
@@ -281,7 +319,12 @@ mod tests {
         let g = graph(&refs);
         let logits = logits_of(32, 2);
         let labels = [0u32; 8];
-        let (_, fallback) = team_cross_entropy(&g, &logits, &labels, 1.0, None);
-        assert_eq!(fallback, 8);
+        let coverage = team_coverage([(&g, &labels[..])]);
+        assert_eq!(coverage, TeamCoverage { shared: 8, fallback: 8 });
+        assert_eq!(coverage.fallback_fraction(), 1.0);
+        // Robots scored robot by robot get the per-robot loss.
+        let range = |r: usize| 4 * r..4 * r + 4;
+        let expected: f64 = (0..8).map(|r| robot_cross_entropy(&logits[range(r)], 0, 1.0, None)).sum();
+        assert!((team_cross_entropy(&g, &logits, &labels, 1.0, None) - expected).abs() < 1e-9);
     }
 }

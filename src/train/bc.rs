@@ -21,6 +21,7 @@ use crate::core::rng::{derive_seed, seeded};
 use crate::eval::evaluate;
 use crate::gnn::grad::{self, FlatParams};
 use crate::gnn::model::grouped_log_softmax;
+use crate::gnn::team_loss::team_coverage;
 use crate::gnn::{
     GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, Loss, ObsGraph, RolloutTeacher,
     load_checked_tensors, random_tensors, save_model_dir,
@@ -193,6 +194,11 @@ pub struct EpochReport {
     pub seconds: f64,
     /// Updates so far.
     pub steps: usize,
+    /// Under the team loss: the share of the training samples' robots in groups that share candidates
+    /// which the loss scored on their own (a group past its enumeration bound, or a label that breaks the
+    /// move rule), over every sample the run has so far.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub team_fallback: Option<f64>,
 }
 
 /// The resumable state written next to each checkpoint.
@@ -683,6 +689,10 @@ pub fn train(
             val_reward,
             seconds: started.elapsed().as_secs_f64(),
             steps: state.steps,
+            team_fallback: (options.loss == Loss::Team).then(|| {
+                team_coverage(train_samples.iter().map(|s| (&s.graph, s.labels.as_slice())))
+                    .fallback_fraction()
+            }),
         };
         let improved = val_reward > state.best_val_reward;
         if improved {
