@@ -614,7 +614,9 @@ fn fit_records_trains_packages_and_compares_on_a_users_map_and_resumes() {
         "--out",
         path_str(&out),
     ];
-    let first = covplan(&args);
+    // Run from the user's directory, no checkout of covplan's: the manifest still names covplan's commit.
+    let first =
+        Command::new(env!("CARGO_BIN_EXE_covplan")).args(args).current_dir(dir.path()).output().unwrap();
     assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
     let report: Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     let names: Vec<&str> =
@@ -628,6 +630,14 @@ fn fit_records_trains_packages_and_compares_on_a_users_map_and_resumes() {
     let manifest: Value =
         serde_json::from_slice(&std::fs::read(out.join("model/manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["task"], "coverage");
+    let head = Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map_or("unknown".to_string(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    assert_eq!(manifest["commit"], head.as_str());
     covplan::gnn::load_model_dir(&out.join("model")).unwrap();
     // Episodes as drawn (robot starts and interest waypoints), without their names.
     let drawn = |v: &Value| format!("{} {}", v["robots"], v["interest"]);

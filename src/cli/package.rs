@@ -41,16 +41,6 @@ pub(crate) struct PackageCmd {
     pub(super) out: PathBuf,
 }
 
-fn git_commit() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_else(|| "unknown".to_string())
-}
-
 fn read(path: &Path) -> anyhow::Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))
 }
@@ -176,7 +166,7 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
             "best_validation_reward": state.best_val_reward,
             "history": state.history,
         },
-        "commit": git_commit(),
+        "commit": env!("COVPLAN_BUILD_COMMIT"),
         "evaluation": evaluations,
         "sha256": {
             "config.json": sha256_hex(&config),
