@@ -43,9 +43,11 @@ fn build_commit() {
     if commit.is_none() {
         return;
     }
-    // Rerun when HEAD moves: HEAD itself (a checkout) and the branch it names (a commit), loose or packed.
-    // Only files that exist, since cargo reruns a build script on every build for a missing one.
-    let mut watched = vec!["HEAD".to_string(), "packed-refs".to_string()];
+    // Rerun when HEAD moves: HEAD itself (a checkout), the branch it names (a commit) and HEAD's reflog,
+    // which every move appends to even when the branch is only in packed-refs and a commit creates its
+    // loose file (a file not yet there cannot be watched). Only files that exist, since cargo reruns a
+    // build script on every build for a missing one.
+    let mut watched = vec!["HEAD".to_string(), "logs/HEAD".to_string()];
     watched.extend(git(&["symbolic-ref", "-q", "HEAD"]));
     for name in watched {
         if let Some(path) = git(&["rev-parse", "--path-format=absolute", "--git-path", &name])
