@@ -209,8 +209,8 @@ fn a_moving_average_of_the_weights_is_the_policy_and_resumes() {
 }
 
 /// The team loss trains with the hand-written gradients and every epoch says what share of the robots in
-/// shared groups it scored on their own; the per-robot loss has no such share, and candle's autograd,
-/// which has no team loss, is refused.
+/// shared groups were in groups it scored robot by robot, and how many of those for rule-breaking labels;
+/// the per-robot loss has no such share, and candle's autograd, which has no team loss, is refused.
 #[test]
 fn the_team_loss_trains_and_reports_its_fall_back() {
     let data = demos(12);
@@ -228,10 +228,13 @@ fn the_team_loss_trains_and_reports_its_fall_back() {
     for report in &history {
         let share = report.team_fallback.expect("the team loss reports its fall-back");
         assert!((0.0..=1.0).contains(&share), "{report:?}");
+        let rule = report.team_rule_breaking.expect("and the part of it from rule-breaking labels");
+        assert!((0.0..=share).contains(&rule), "{report:?}");
     }
     let plain = TrainOptions { epochs: 1, loss: Loss::Independent, ..options.clone() };
     let history = train(&data, &plain, tempfile::tempdir().unwrap().path(), &mut ()).unwrap();
     assert_eq!(history[0].team_fallback, None);
+    assert_eq!(history[0].team_rule_breaking, None);
     let autograd = TrainOptions { autograd: true, ..options };
     let err = train(&data, &autograd, tempfile::tempdir().unwrap().path(), &mut ()).unwrap_err().to_string();
     assert!(err.contains("drop --autograd"), "{err}");

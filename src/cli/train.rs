@@ -95,8 +95,10 @@ pub(crate) struct TrainCmd {
     #[arg(long, default_value = "greedy", value_parser = parse_decoder)]
     pub(super) decoder: Decoder,
     /// What the updates minimise: independent (each robot's cross-entropy over its candidates, the
-    /// paper's) or team (the cross-entropy of the team's moves over the joint moves the move rule allows,
-    /// the distribution `--decoder joint` decodes).
+    /// paper's), team (the cross-entropy of the team's moves over the joint moves the move rule allows,
+    /// the distribution `--decoder joint` decodes) or team-partial (team, except that where labels break
+    /// the move rule the robots of the conflicting labels are scored on their own and the rest of their
+    /// group jointly, the conflicting robots' moves summed out, instead of the whole group on its own).
     #[arg(long, default_value = "independent", value_parser = parse_loss)]
     pub(super) loss: Loss,
     /// Latent width (the kernel runs 4, 8, 16, 32 and 64).
@@ -230,8 +232,10 @@ impl TrainObserver for BarObserver<'_> {
                 r.seconds,
                 r.steps,
                 r.team_fallback.map_or(String::new(), |f| format!(
-                    ", {:.1} % of the robots in shared groups scored on their own",
-                    100.0 * f
+                    ", {:.1} % of the robots in shared groups past the enumeration bound or with labels \
+                     that break the move rule ({:.1} % the rule)",
+                    100.0 * f,
+                    100.0 * r.team_rule_breaking.unwrap_or(0.0)
                 ))
             )
         });

@@ -238,7 +238,8 @@ fn graph_loss(
 ) -> f64 {
     match loss {
         Loss::Independent => cross_entropy(logits, &g.candidate_offsets, labels, scale, d),
-        Loss::Team => team_cross_entropy(g, logits, labels, scale, d),
+        Loss::Team => team_cross_entropy(g, logits, labels, scale, false, d),
+        Loss::TeamPartial => team_cross_entropy(g, logits, labels, scale, true, d),
     }
 }
 

@@ -30,18 +30,31 @@ pub enum Loss {
     Independent,
     /// The team's cross-entropy over the conflict-free joint moves ([`team_cross_entropy`]).
     Team,
+    /// [`Loss::Team`], except where a component's labels break the move rule: there the robots of the
+    /// conflicting labels are scored on their own and the component's other robots jointly, the
+    /// conflicting robots' moves summed out of their joint probability (where the team loss scores the
+    /// whole component robot by robot). Why: a fifth of the shared robots' expert labels break the rule
+    /// (two robots' plans entering one waypoint, or crossing an edge, in the same move), and under the
+    /// team loss all their teammates lose the joint term with them.
+    TeamPartial,
 }
 
 impl Loss {
     /// Both.
-    pub const ALL: [Loss; 2] = [Loss::Independent, Loss::Team];
+    pub const ALL: [Loss; 3] = [Loss::Independent, Loss::Team, Loss::TeamPartial];
 
     /// Its one spelling.
     pub fn name(self) -> &'static str {
         match self {
             Self::Independent => "independent",
             Self::Team => "team",
+            Self::TeamPartial => "team-partial",
         }
+    }
+
+    /// Whether the loss scores the team's joint moves (the joint decoder's distribution).
+    pub fn is_team(self) -> bool {
+        self != Self::Independent
     }
 
     /// The loss of that spelling.
@@ -73,12 +86,15 @@ pub(super) fn robot_cross_entropy(logits: &[f32], label: usize, scale: f32, d: O
 /// over the component's conflict-free joint moves with weights `exp(sum of logits)`; with `d`, writes the
 /// gradient of `scale` times it at each logit (each candidate's marginal probability, less one on the
 /// label's). A component [`scored_jointly`] rejects is scored robot by robot ([`team_coverage`] counts
-/// how often).
+/// how often); with `partial` ([`Loss::TeamPartial`]) a component within the bound whose labels break the
+/// rule is scored by [`partial_component_loss`] instead, when some conflict-free joint move agrees with
+/// its other robots' labels.
 pub(super) fn team_cross_entropy(
     g: &ObsGraph,
     logits: &[f32],
     labels: &[u32],
     scale: f32,
+    partial: bool,
     mut d: Option<&mut Vec<f32>>,
 ) -> f64 {
     if let Some(d) = d.as_deref_mut() {
@@ -94,6 +110,14 @@ pub(super) fn team_cross_entropy(
             loss += component_loss(g, logits, &team, &chosen, scale, d.as_deref_mut());
             continue;
         }
+        if partial
+            && team.len() >= 2
+            && within_bound(g, &team)
+            && let Some(l) = partial_component_loss(g, logits, &team, &chosen, scale, d.as_deref_mut())
+        {
+            loss += l;
+            continue;
+        }
         for &r in &team {
             let grad = d.as_deref_mut().map(|d| &mut d[range(r)]);
             loss += robot_cross_entropy(&logits[range(r)], labels[r] as usize, scale, grad);
@@ -105,9 +129,14 @@ pub(super) fn team_cross_entropy(
 /// Whether the team loss enumerates the component `team` with the labels `chosen` (a candidate index per
 /// robot): two robots or more, at most [`MAX_ENUMERATED`] joint moves, and labels that keep the move rule.
 fn scored_jointly(g: &ObsGraph, team: &[usize], chosen: &[usize]) -> bool {
+    team.len() >= 2 && within_bound(g, team) && allowed(g, team, chosen)
+}
+
+/// Whether the component `team` has at most [`MAX_ENUMERATED`] joint moves.
+fn within_bound(g: &ObsGraph, team: &[usize]) -> bool {
     let count = |r: usize| (g.candidate_offsets[r + 1] - g.candidate_offsets[r]) as usize;
     let joint_moves = team.iter().try_fold(1usize, |n, &r| n.checked_mul(count(r))).unwrap_or(usize::MAX);
-    team.len() >= 2 && joint_moves <= MAX_ENUMERATED && allowed(g, team, chosen)
+    joint_moves <= MAX_ENUMERATED
 }
 
 /// How the team loss scores a set of labelled graphs: the robots in components of two or more, and how
@@ -117,14 +146,26 @@ fn scored_jointly(g: &ObsGraph, team: &[usize], chosen: &[usize]) -> bool {
 pub struct TeamCoverage {
     /// Robots that share a candidate waypoint with another robot, directly or through others.
     pub shared: usize,
-    /// Of those, the robots scored on their own.
+    /// Of those, the robots [`Loss::Team`] scores on their own.
     pub fallback: usize,
+    /// Of the fall-back, the robots of components within [`MAX_ENUMERATED`] whose labels break the move
+    /// rule (the rest are past the bound).
+    pub rule_breaking: usize,
 }
 
 impl TeamCoverage {
     /// The fall-back's share of the shared robots (0 when none share).
     pub fn fallback_fraction(&self) -> f64 {
-        if self.shared == 0 { 0.0 } else { self.fallback as f64 / self.shared as f64 }
+        self.share(self.fallback)
+    }
+
+    /// The rule-breaking labels' share of the shared robots (0 when none share).
+    pub fn rule_breaking_fraction(&self) -> f64 {
+        self.share(self.rule_breaking)
+    }
+
+    fn share(&self, robots: usize) -> f64 {
+        if self.shared == 0 { 0.0 } else { robots as f64 / self.shared as f64 }
     }
 }
 
@@ -140,8 +181,11 @@ pub fn team_coverage<'a>(graphs: impl IntoIterator<Item = (&'a ObsGraph, &'a [u3
             }
             out.shared += team.len();
             let chosen: Vec<usize> = team.iter().map(|&r| labels[r] as usize).collect();
-            if !scored_jointly(g, &team, &chosen) {
+            if !within_bound(g, &team) {
                 out.fallback += team.len();
+            } else if !allowed(g, &team, &chosen) {
+                out.fallback += team.len();
+                out.rule_breaking += team.len();
             }
         }
     }
@@ -173,10 +217,84 @@ fn component_loss(
 ) -> f64 {
     let offsets = &g.candidate_offsets;
     let lo = |i: usize| offsets[team[i]] as usize;
+    let (z, best, marginal) = enumerate(g, logits, team, |_| true);
+    if let Some(d) = d {
+        for (i, m) in marginal.iter().enumerate() {
+            for (k, &p) in m.iter().enumerate() {
+                d[lo(i) + k] = (p / z) as f32 * scale;
+            }
+            d[lo(i) + chosen[i]] -= scale;
+        }
+    }
+    let label_score: f64 = (0..team.len()).map(|i| f64::from(logits[lo(i) + chosen[i]])).sum();
+    z.ln() + best - label_score
+}
+
+/// The [`Loss::TeamPartial`] loss of a component whose labels `chosen` break the move rule: each robot
+/// of a conflicting pair of labels is scored on its own, and the others by `-log` of the probability that
+/// they take their labels, summing over the conflicting robots' moves (the conflict-free joint moves
+/// that agree with the others' labels, against all of them). Adds the gradient of `scale` times it to
+/// `d`. None when no conflict-free joint move agrees with the others' labels.
+fn partial_component_loss(
+    g: &ObsGraph,
+    logits: &[f32],
+    team: &[usize],
+    chosen: &[usize],
+    scale: f32,
+    d: Option<&mut Vec<f32>>,
+) -> Option<f64> {
+    let offsets = &g.candidate_offsets;
+    let lo = |i: usize| offsets[team[i]] as usize;
+    let hi = |i: usize| offsets[team[i] + 1] as usize;
+    let at = |i: usize| g.candidate_waypoints[lo(i)];
+    let to = |i: usize| g.candidate_waypoints[lo(i) + chosen[i]];
+    let n = team.len();
+    let free: Vec<bool> =
+        (0..n).map(|i| (0..n).any(|j| j != i && conflict(to(j), at(j), to(i), at(i)))).collect();
+    let (z, _, marginal) = enumerate(g, logits, team, |_| true);
+    let (z_agree, _, agree) =
+        enumerate(g, logits, team, |pick| (0..n).all(|i| free[i] || pick[i] == chosen[i]));
+    if z_agree <= 0.0 {
+        return None;
+    }
+    let mut loss = z.ln() - z_agree.ln();
+    let mut own = Vec::new();
+    let mut d = d;
+    for i in 0..n {
+        if let Some(d) = d.as_deref_mut() {
+            for k in 0..hi(i) - lo(i) {
+                d[lo(i) + k] = ((marginal[i][k] / z - agree[i][k] / z_agree) as f32) * scale;
+            }
+        }
+        if free[i] {
+            own.clear();
+            own.resize(hi(i) - lo(i), 0.0);
+            let grad = d.is_some().then_some(own.as_mut_slice());
+            loss += robot_cross_entropy(&logits[lo(i)..hi(i)], chosen[i], scale, grad);
+            if let Some(d) = d.as_deref_mut() {
+                for (dk, ok) in d[lo(i)..hi(i)].iter_mut().zip(&own) {
+                    *dk += ok;
+                }
+            }
+        }
+    }
+    Some(loss)
+}
+
+/// The conflict-free joint moves of `team` that `keep` accepts (given a candidate index per robot),
+/// enumerated depth first: their total weight `exp(sum of logits - best)`, `best` (the sum of the robots'
+/// best logits, which no joint move exceeds, so that no weight overflows) and each candidate's share of
+/// the weight (unnormalised marginals, per robot of `team`).
+fn enumerate(
+    g: &ObsGraph,
+    logits: &[f32],
+    team: &[usize],
+    keep: impl Fn(&[usize]) -> bool,
+) -> (f64, f64, Vec<Vec<f64>>) {
+    let offsets = &g.candidate_offsets;
+    let lo = |i: usize| offsets[team[i]] as usize;
     let count = |i: usize| offsets[team[i] + 1] as usize - lo(i);
     let at: Vec<u32> = (0..team.len()).map(|i| g.candidate_waypoints[lo(i)]).collect();
-    // Scores relative to the sum of the robots' best logits, which no joint move exceeds: every weight is
-    // at most 1 and none overflows.
     let best: f64 = (0..team.len())
         .map(|i| f64::from(logits[lo(i)..lo(i) + count(i)].iter().fold(f32::MIN, |m, &v| m.max(v))))
         .sum();
@@ -210,23 +328,16 @@ fn component_loss(
             depth += 1;
             continue;
         }
-        let weight = (score[depth + 1] - best).exp();
-        z += weight;
-        for (i, m) in marginal.iter_mut().enumerate() {
-            m[pick[i]] += weight;
+        if keep(&pick) {
+            let weight = (score[depth + 1] - best).exp();
+            z += weight;
+            for (i, m) in marginal.iter_mut().enumerate() {
+                m[pick[i]] += weight;
+            }
         }
         pick[depth] += 1;
     }
-    if let Some(d) = d {
-        for (i, m) in marginal.iter().enumerate() {
-            for (k, &p) in m.iter().enumerate() {
-                d[lo(i) + k] = (p / z) as f32 * scale;
-            }
-            d[lo(i) + chosen[i]] -= scale;
-        }
-    }
-    let label_score: f64 = (0..team.len()).map(|i| f64::from(logits[lo(i) + chosen[i]])).sum();
-    z.ln() + best - label_score
+    (z, best, marginal)
 }
 
 #[cfg(test)]
@@ -254,7 +365,7 @@ mod tests {
         let logits = logits_of(9, 1);
         let labels = [2, 0, 3];
         let mut d = Vec::new();
-        let loss = team_cross_entropy(&g, &logits, &labels, 0.5, Some(&mut d));
+        let loss = team_cross_entropy(&g, &logits, &labels, 0.5, false, Some(&mut d));
         assert_eq!(team_coverage([(&g, &labels[..])]), TeamCoverage::default());
         let mut expected = 0.0;
         let mut d_expected = vec![0.0; 9];
@@ -277,8 +388,11 @@ mod tests {
         let s = |a: usize, b: usize| f64::from(logits[a] + logits[2 + b]);
         let z = s(0, 0).exp() + s(0, 2).exp() + s(1, 2).exp();
         let mut d = Vec::new();
-        let loss = team_cross_entropy(&g, &logits, &[1, 2], 1.0, Some(&mut d));
-        assert_eq!(team_coverage([(&g, &[1u32, 2][..])]), TeamCoverage { shared: 2, fallback: 0 });
+        let loss = team_cross_entropy(&g, &logits, &[1, 2], 1.0, false, Some(&mut d));
+        assert_eq!(
+            team_coverage([(&g, &[1u32, 2][..])]),
+            TeamCoverage { shared: 2, fallback: 0, rule_breaking: 0 }
+        );
         assert!((loss - (z.ln() - s(1, 2))).abs() < 1e-6, "{loss}");
         // Gradient: marginals less the labels'.
         let p = |a: usize, b: usize| s(a, b).exp() / z;
@@ -287,7 +401,9 @@ mod tests {
             assert!((f64::from(*got) - want).abs() < 1e-6, "{d:?} against {expected:?}");
         }
         // A labelled swap breaks the rule: both robots are scored on their own.
-        assert_eq!(team_coverage([(&g, &[1u32, 1][..])]), TeamCoverage { shared: 2, fallback: 2 });
+        let swap = team_coverage([(&g, &[1u32, 1][..])]);
+        assert_eq!(swap, TeamCoverage { shared: 2, fallback: 2, rule_breaking: 2 });
+        assert_eq!(swap.rule_breaking_fraction(), 1.0);
     }
 
     #[test]
@@ -297,15 +413,15 @@ mod tests {
         let logits = logits_of(10, 3);
         let labels = [1, 2, 0];
         let mut d = Vec::new();
-        let loss = team_cross_entropy(&g, &logits, &labels, 1.0, Some(&mut d));
+        let loss = team_cross_entropy(&g, &logits, &labels, 1.0, false, Some(&mut d));
         assert!(loss > 0.0);
         for c in 0..logits.len() {
             let mut up = logits.clone();
             up[c] += 1e-2;
             let mut down = logits.clone();
             down[c] -= 1e-2;
-            let numeric = (team_cross_entropy(&g, &up, &labels, 1.0, None)
-                - team_cross_entropy(&g, &down, &labels, 1.0, None))
+            let numeric = (team_cross_entropy(&g, &up, &labels, 1.0, false, None)
+                - team_cross_entropy(&g, &down, &labels, 1.0, false, None))
                 / 2e-2;
             assert!((numeric - f64::from(d[c])).abs() < 1e-3, "candidate {c}: {numeric} against {}", d[c]);
         }
@@ -320,11 +436,78 @@ mod tests {
         let logits = logits_of(32, 2);
         let labels = [0u32; 8];
         let coverage = team_coverage([(&g, &labels[..])]);
-        assert_eq!(coverage, TeamCoverage { shared: 8, fallback: 8 });
+        assert_eq!(coverage, TeamCoverage { shared: 8, fallback: 8, rule_breaking: 0 });
         assert_eq!(coverage.fallback_fraction(), 1.0);
+        assert_eq!(coverage.rule_breaking_fraction(), 0.0);
         // Robots scored robot by robot get the per-robot loss.
         let range = |r: usize| 4 * r..4 * r + 4;
         let expected: f64 = (0..8).map(|r| robot_cross_entropy(&logits[range(r)], 0, 1.0, None)).sum();
-        assert!((team_cross_entropy(&g, &logits, &labels, 1.0, None) - expected).abs() < 1e-9);
+        assert!((team_cross_entropy(&g, &logits, &labels, 1.0, false, None) - expected).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_partial_loss_scores_conflicting_robots_alone_and_sums_them_out_of_the_rest() {
+        // Robots 0 and 1 both labelled onto waypoint 2 (a rule-breaking pair); robot 2 at waypoint 4,
+        // which robot 1 could also reach, labelled to 6: one component, and only robot 2's label keeps
+        // the rule with everyone's.
+        let g = graph(&[&[0, 2, 3], &[1, 2, 4], &[4, 5, 6]]);
+        let logits = logits_of(9, 5);
+        let labels = [1u32, 1, 2];
+        assert_eq!(team_coverage([(&g, &labels[..])]).rule_breaking, 3);
+        let mut d = Vec::new();
+        let loss = team_cross_entropy(&g, &logits, &labels, 1.0, true, Some(&mut d));
+        // By hand: robots 0 and 1 on their own, and -log P(robot 2 takes its label) under the joint
+        // distribution, summing over the others' moves.
+        let (mut z, mut z2) = (0.0f64, 0.0f64);
+        for a in 0..3 {
+            for b in 0..3 {
+                for c in 0..3 {
+                    let (ta, tb, tc) = (
+                        g.candidate_waypoints[a],
+                        g.candidate_waypoints[3 + b],
+                        g.candidate_waypoints[6 + c],
+                    );
+                    let clash = conflict(ta, 0, tb, 1) || conflict(ta, 0, tc, 4) || conflict(tb, 1, tc, 4);
+                    if clash {
+                        continue;
+                    }
+                    let w = f64::from(logits[a] + logits[3 + b] + logits[6 + c]).exp();
+                    z += w;
+                    if c == 2 {
+                        z2 += w;
+                    }
+                }
+            }
+        }
+        let own: f64 = [(0..3, 1), (3..6, 1)]
+            .into_iter()
+            .map(|(range, label)| robot_cross_entropy(&logits[range], label, 1.0, None))
+            .sum();
+        assert!((loss - (own + z.ln() - z2.ln())).abs() < 1e-6, "{loss} against {}", own + z.ln() - z2.ln());
+        // The team loss falls back for the whole component, robot 2 included.
+        let fallback = team_cross_entropy(&g, &logits, &labels, 1.0, false, None);
+        let alone: f64 = [(0..3, 1), (3..6, 1), (6..9, 2)]
+            .into_iter()
+            .map(|(range, label)| robot_cross_entropy(&logits[range], label, 1.0, None))
+            .sum();
+        assert!((fallback - alone).abs() < 1e-9);
+        // The gradient against finite differences.
+        for c in 0..logits.len() {
+            let mut up = logits.clone();
+            up[c] += 1e-2;
+            let mut down = logits.clone();
+            down[c] -= 1e-2;
+            let numeric = (team_cross_entropy(&g, &up, &labels, 1.0, true, None)
+                - team_cross_entropy(&g, &down, &labels, 1.0, true, None))
+                / 2e-2;
+            assert!((numeric - f64::from(d[c])).abs() < 1e-3, "candidate {c}: {numeric} against {}", d[c]);
+        }
+        // Labels that keep the rule: the partial loss is the team loss, to the bit.
+        let keep = [0u32, 2, 2];
+        let mut d_team = Vec::new();
+        let mut d_partial = Vec::new();
+        let team = team_cross_entropy(&g, &logits, &keep, 1.0, false, Some(&mut d_team));
+        assert_eq!(team, team_cross_entropy(&g, &logits, &keep, 1.0, true, Some(&mut d_partial)));
+        assert_eq!(d_team, d_partial);
     }
 }

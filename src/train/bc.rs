@@ -194,11 +194,15 @@ pub struct EpochReport {
     pub seconds: f64,
     /// Updates so far.
     pub steps: usize,
-    /// Under the team loss: the share of the training samples' robots in groups that share candidates
-    /// which the loss scored on their own (a group past its enumeration bound, or a label that breaks the
-    /// move rule), over every sample the run has so far.
+    /// Under a team loss: the share of the training samples' robots in groups that share candidates
+    /// which are past the enumeration bound or whose labels break the move rule (the groups
+    /// [`Loss::Team`] scores robot by robot), over every sample the run has so far.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub team_fallback: Option<f64>,
+    /// Under a team loss: the part of `team_fallback` from labels that break the move rule (the rest is
+    /// groups past the enumeration bound), as a share of the same robots.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub team_rule_breaking: Option<f64>,
 }
 
 /// The resumable state written next to each checkpoint.
@@ -682,6 +686,10 @@ pub fn train(
         let policy_tensors = learner.policy_tensors()?;
         let (val_loss, val_reward) = validation_step(&policy_tensors, &split, options)?;
         state.seconds += started.elapsed().as_secs_f64();
+        let team = options
+            .loss
+            .is_team()
+            .then(|| team_coverage(train_samples.iter().map(|s| (&s.graph, s.labels.as_slice()))));
         let epoch_report = EpochReport {
             epoch: epoch + 1,
             train_loss,
@@ -689,10 +697,8 @@ pub fn train(
             val_reward,
             seconds: started.elapsed().as_secs_f64(),
             steps: state.steps,
-            team_fallback: (options.loss == Loss::Team).then(|| {
-                team_coverage(train_samples.iter().map(|s| (&s.graph, s.labels.as_slice())))
-                    .fallback_fraction()
-            }),
+            team_fallback: team.map(|t| t.fallback_fraction()),
+            team_rule_breaking: team.map(|t| t.rule_breaking_fraction()),
         };
         let improved = val_reward > state.best_val_reward;
         if improved {
