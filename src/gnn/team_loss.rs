@@ -359,6 +359,21 @@ mod tests {
         (0..n).map(|i| (((i as u32 * 7 + seed * 13) % 11) as f32 - 5.0) * 0.4).collect()
     }
 
+    /// Asserts that `d` is the gradient of the team loss (`partial` or not) at `logits`, against central
+    /// finite differences.
+    fn assert_gradient(g: &ObsGraph, logits: &[f32], labels: &[u32], partial: bool, d: &[f32]) {
+        for c in 0..logits.len() {
+            let mut up = logits.to_vec();
+            up[c] += 1e-2;
+            let mut down = logits.to_vec();
+            down[c] -= 1e-2;
+            let numeric = (team_cross_entropy(g, &up, labels, 1.0, partial, None)
+                - team_cross_entropy(g, &down, labels, 1.0, partial, None))
+                / 2e-2;
+            assert!((numeric - f64::from(d[c])).abs() < 1e-3, "candidate {c}: {numeric} against {}", d[c]);
+        }
+    }
+
     #[test]
     fn robots_that_share_no_waypoint_are_scored_as_by_the_independent_loss() {
         let g = graph(&[&[0, 1, 2], &[5, 6], &[9, 10, 11, 12]]);
@@ -415,16 +430,7 @@ mod tests {
         let mut d = Vec::new();
         let loss = team_cross_entropy(&g, &logits, &labels, 1.0, false, Some(&mut d));
         assert!(loss > 0.0);
-        for c in 0..logits.len() {
-            let mut up = logits.clone();
-            up[c] += 1e-2;
-            let mut down = logits.clone();
-            down[c] -= 1e-2;
-            let numeric = (team_cross_entropy(&g, &up, &labels, 1.0, false, None)
-                - team_cross_entropy(&g, &down, &labels, 1.0, false, None))
-                / 2e-2;
-            assert!((numeric - f64::from(d[c])).abs() < 1e-3, "candidate {c}: {numeric} against {}", d[c]);
-        }
+        assert_gradient(&g, &logits, &labels, false, &d);
     }
 
     #[test]
@@ -492,16 +498,7 @@ mod tests {
             .sum();
         assert!((fallback - alone).abs() < 1e-9);
         // The gradient against finite differences.
-        for c in 0..logits.len() {
-            let mut up = logits.clone();
-            up[c] += 1e-2;
-            let mut down = logits.clone();
-            down[c] -= 1e-2;
-            let numeric = (team_cross_entropy(&g, &up, &labels, 1.0, true, None)
-                - team_cross_entropy(&g, &down, &labels, 1.0, true, None))
-                / 2e-2;
-            assert!((numeric - f64::from(d[c])).abs() < 1e-3, "candidate {c}: {numeric} against {}", d[c]);
-        }
+        assert_gradient(&g, &logits, &labels, true, &d);
         // Labels that keep the rule: the partial loss is the team loss, to the bit.
         let keep = [0u32, 2, 2];
         let mut d_team = Vec::new();
