@@ -85,8 +85,8 @@ pub(super) fn robot_cross_entropy(logits: &[f32], label: usize, scale: f32, d: O
 /// The team loss of one graph: the sum over its components of `-log P(labels)`, `P` the distribution
 /// over the component's conflict-free joint moves with weights `exp(sum of logits)`; with `d`, writes the
 /// gradient of `scale` times it at each logit (each candidate's marginal probability, less one on the
-/// label's). A component [`scored_jointly`] rejects is scored robot by robot ([`team_coverage`] counts
-/// how often); with `partial` ([`Loss::TeamPartial`]) a component within the bound whose labels break the
+/// label's). A component [`classify`] does not find [`Scoring::Joint`] is scored robot by robot
+/// ([`team_coverage`] counts how often); with `partial` ([`Loss::TeamPartial`]) a component within the bound whose labels break the
 /// rule is scored by [`partial_component_loss`] instead, when some conflict-free joint move agrees with
 /// its other robots' labels.
 pub(super) fn team_cross_entropy(
@@ -106,17 +106,18 @@ pub(super) fn team_cross_entropy(
     let mut loss = 0.0;
     for team in components(labels.len(), |r| g.candidate_waypoints[range(r)].iter().copied()) {
         let chosen: Vec<usize> = team.iter().map(|&r| labels[r] as usize).collect();
-        if scored_jointly(g, &team, &chosen) {
-            loss += component_loss(g, logits, &team, &chosen, scale, d.as_deref_mut());
-            continue;
-        }
-        if partial
-            && team.len() >= 2
-            && within_bound(g, &team)
-            && let Some(l) = partial_component_loss(g, logits, &team, &chosen, scale, d.as_deref_mut())
-        {
-            loss += l;
-            continue;
+        match classify(g, &team, &chosen) {
+            Scoring::Joint => {
+                loss += component_loss(g, logits, &team, &chosen, scale, d.as_deref_mut());
+                continue;
+            }
+            Scoring::RuleBreaking if partial => {
+                if let Some(l) = partial_component_loss(g, logits, &team, &chosen, scale, d.as_deref_mut()) {
+                    loss += l;
+                    continue;
+                }
+            }
+            _ => {}
         }
         for &r in &team {
             let grad = d.as_deref_mut().map(|d| &mut d[range(r)]);
@@ -126,17 +127,33 @@ pub(super) fn team_cross_entropy(
     loss
 }
 
-/// Whether the team loss enumerates the component `team` with the labels `chosen` (a candidate index per
-/// robot): two robots or more, at most [`MAX_ENUMERATED`] joint moves, and labels that keep the move rule.
-fn scored_jointly(g: &ObsGraph, team: &[usize], chosen: &[usize]) -> bool {
-    team.len() >= 2 && within_bound(g, team) && allowed(g, team, chosen)
+/// How a team loss may score a component: the one decision both [`team_cross_entropy`] and
+/// [`team_coverage`] read, so that the loss and its report cannot disagree.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Scoring {
+    /// One robot: nothing to score jointly.
+    Alone,
+    /// More than [`MAX_ENUMERATED`] joint moves.
+    PastBound,
+    /// Within the bound, but the labels break the move rule.
+    RuleBreaking,
+    /// Enumerated, labels and all.
+    Joint,
 }
 
-/// Whether the component `team` has at most [`MAX_ENUMERATED`] joint moves.
-fn within_bound(g: &ObsGraph, team: &[usize]) -> bool {
+/// [`Scoring`] of the component `team` with the labels `chosen` (a candidate index per robot).
+fn classify(g: &ObsGraph, team: &[usize], chosen: &[usize]) -> Scoring {
     let count = |r: usize| (g.candidate_offsets[r + 1] - g.candidate_offsets[r]) as usize;
     let joint_moves = team.iter().try_fold(1usize, |n, &r| n.checked_mul(count(r))).unwrap_or(usize::MAX);
-    joint_moves <= MAX_ENUMERATED
+    if team.len() < 2 {
+        Scoring::Alone
+    } else if joint_moves > MAX_ENUMERATED {
+        Scoring::PastBound
+    } else if !allowed(g, team, chosen) {
+        Scoring::RuleBreaking
+    } else {
+        Scoring::Joint
+    }
 }
 
 /// How the team loss scores a set of labelled graphs: the robots in components of two or more, and how
@@ -176,15 +193,16 @@ pub fn team_coverage<'a>(graphs: impl IntoIterator<Item = (&'a ObsGraph, &'a [u3
     for (g, labels) in graphs {
         let range = |r: usize| g.candidate_offsets[r] as usize..g.candidate_offsets[r + 1] as usize;
         for team in components(labels.len(), |r| g.candidate_waypoints[range(r)].iter().copied()) {
-            if team.len() < 2 {
+            let chosen: Vec<usize> = team.iter().map(|&r| labels[r] as usize).collect();
+            let scoring = classify(g, &team, &chosen);
+            if scoring == Scoring::Alone {
                 continue;
             }
             out.shared += team.len();
-            let chosen: Vec<usize> = team.iter().map(|&r| labels[r] as usize).collect();
-            if !within_bound(g, &team) {
+            if scoring != Scoring::Joint {
                 out.fallback += team.len();
-            } else if !allowed(g, &team, &chosen) {
-                out.fallback += team.len();
+            }
+            if scoring == Scoring::RuleBreaking {
                 out.rule_breaking += team.len();
             }
         }
@@ -217,17 +235,18 @@ fn component_loss(
 ) -> f64 {
     let offsets = &g.candidate_offsets;
     let lo = |i: usize| offsets[team[i]] as usize;
-    let (z, best, marginal) = enumerate(g, logits, team, |_| true);
+    let mut all = Tally::new(g, team);
+    let best = enumerate(g, logits, team, |pick, weight| all.add(pick, weight));
     if let Some(d) = d {
-        for (i, m) in marginal.iter().enumerate() {
+        for (i, m) in all.marginal.iter().enumerate() {
             for (k, &p) in m.iter().enumerate() {
-                d[lo(i) + k] = (p / z) as f32 * scale;
+                d[lo(i) + k] = (p / all.z) as f32 * scale;
             }
             d[lo(i) + chosen[i]] -= scale;
         }
     }
     let label_score: f64 = (0..team.len()).map(|i| f64::from(logits[lo(i) + chosen[i]])).sum();
-    z.ln() + best - label_score
+    all.z.ln() + best - label_score
 }
 
 /// The [`Loss::TeamPartial`] loss of a component whose labels `chosen` break the move rule: each robot
@@ -241,7 +260,7 @@ fn partial_component_loss(
     team: &[usize],
     chosen: &[usize],
     scale: f32,
-    d: Option<&mut Vec<f32>>,
+    mut d: Option<&mut Vec<f32>>,
 ) -> Option<f64> {
     let offsets = &g.candidate_offsets;
     let lo = |i: usize| offsets[team[i]] as usize;
@@ -251,19 +270,22 @@ fn partial_component_loss(
     let n = team.len();
     let free: Vec<bool> =
         (0..n).map(|i| (0..n).any(|j| j != i && conflict(to(j), at(j), to(i), at(i)))).collect();
-    let (z, _, marginal) = enumerate(g, logits, team, |_| true);
-    let (z_agree, _, agree) =
-        enumerate(g, logits, team, |pick| (0..n).all(|i| free[i] || pick[i] == chosen[i]));
-    if z_agree <= 0.0 {
+    let (mut all, mut agree) = (Tally::new(g, team), Tally::new(g, team));
+    enumerate(g, logits, team, |pick, weight| {
+        all.add(pick, weight);
+        if (0..n).all(|i| free[i] || pick[i] == chosen[i]) {
+            agree.add(pick, weight);
+        }
+    });
+    if agree.z <= 0.0 {
         return None;
     }
-    let mut loss = z.ln() - z_agree.ln();
+    let mut loss = all.z.ln() - agree.z.ln();
     let mut own = Vec::new();
-    let mut d = d;
     for i in 0..n {
         if let Some(d) = d.as_deref_mut() {
             for k in 0..hi(i) - lo(i) {
-                d[lo(i) + k] = ((marginal[i][k] / z - agree[i][k] / z_agree) as f32) * scale;
+                d[lo(i) + k] = ((all.marginal[i][k] / all.z - agree.marginal[i][k] / agree.z) as f32) * scale;
             }
         }
         if free[i] {
@@ -281,16 +303,33 @@ fn partial_component_loss(
     Some(loss)
 }
 
-/// The conflict-free joint moves of `team` that `keep` accepts (given a candidate index per robot),
-/// enumerated depth first: their total weight `exp(sum of logits - best)`, `best` (the sum of the robots'
-/// best logits, which no joint move exceeds, so that no weight overflows) and each candidate's share of
-/// the weight (unnormalised marginals, per robot of `team`).
-fn enumerate(
-    g: &ObsGraph,
-    logits: &[f32],
-    team: &[usize],
-    keep: impl Fn(&[usize]) -> bool,
-) -> (f64, f64, Vec<Vec<f64>>) {
+/// A sum of joint moves' weights: the total `z` and each candidate's share of it (unnormalised
+/// marginals, per robot of the component).
+struct Tally {
+    z: f64,
+    marginal: Vec<Vec<f64>>,
+}
+
+impl Tally {
+    /// An empty tally for the component `team`.
+    fn new(g: &ObsGraph, team: &[usize]) -> Self {
+        let count = |r: usize| (g.candidate_offsets[r + 1] - g.candidate_offsets[r]) as usize;
+        Tally { z: 0.0, marginal: team.iter().map(|&r| vec![0.0; count(r)]).collect() }
+    }
+
+    /// Adds the joint move `pick` (a candidate index per robot) of weight `weight`.
+    fn add(&mut self, pick: &[usize], weight: f64) {
+        self.z += weight;
+        for (m, &k) in self.marginal.iter_mut().zip(pick) {
+            m[k] += weight;
+        }
+    }
+}
+
+/// Visits the conflict-free joint moves of `team` depth first, each with its candidate index per robot
+/// and its weight `exp(sum of logits - best)`; returns `best`, the sum of the robots' best logits, which
+/// no joint move exceeds, so that no weight overflows.
+fn enumerate(g: &ObsGraph, logits: &[f32], team: &[usize], mut visit: impl FnMut(&[usize], f64)) -> f64 {
     let offsets = &g.candidate_offsets;
     let lo = |i: usize| offsets[team[i]] as usize;
     let count = |i: usize| offsets[team[i] + 1] as usize - lo(i);
@@ -298,8 +337,6 @@ fn enumerate(
     let best: f64 = (0..team.len())
         .map(|i| f64::from(logits[lo(i)..lo(i) + count(i)].iter().fold(f32::MIN, |m, &v| m.max(v))))
         .sum();
-    let mut z = 0.0f64;
-    let mut marginal: Vec<Vec<f64>> = (0..team.len()).map(|i| vec![0.0; count(i)]).collect();
     let mut pick = vec![0usize; team.len()];
     let mut score = vec![0.0f64; team.len() + 1];
     // Iterative depth-first enumeration: `depth` robots have a move in `pick`; `pick[depth]` is the next
@@ -328,16 +365,10 @@ fn enumerate(
             depth += 1;
             continue;
         }
-        if keep(&pick) {
-            let weight = (score[depth + 1] - best).exp();
-            z += weight;
-            for (i, m) in marginal.iter_mut().enumerate() {
-                m[pick[i]] += weight;
-            }
-        }
+        visit(&pick, (score[depth + 1] - best).exp());
         pick[depth] += 1;
     }
-    (z, best, marginal)
+    best
 }
 
 #[cfg(test)]
