@@ -585,6 +585,42 @@ fn loadgen_is_answered_in_every_snapshot_form() {
 }
 
 #[test]
+fn record_resumes_only_its_own_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = small_ros_map(dir.path());
+    let out = dir.path().join("demos.jsonl");
+    let record = |task: &str, seed: &str| {
+        let (map, out) = (path_str(&map), path_str(&out));
+        let size = ["--robots", "2", "--horizon", "6", "--episodes", "3", "--expert-iterations", "50"];
+        let mut args = vec!["record", "--task", task, "--source", map, "--seed", seed, "--out", out];
+        args.extend(size);
+        covplan(&args)
+    };
+    let first = record("coverage", "5");
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    let whole = std::fs::read_to_string(&out).unwrap();
+    assert_eq!(whole.lines().count(), 3);
+    // Interrupted in the middle of the third episode's line: the resumed run drops the unfinished line
+    // and writes the same dataset as the uninterrupted one.
+    let cut = whole.len() - whole.lines().last().unwrap().len() / 2;
+    std::fs::write(&out, &whole[..cut]).unwrap();
+    let resumed = record("coverage", "5");
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), whole);
+    // Another seed draws other episodes, and the same episodes for another task are other demonstrations:
+    // appending either to this file would mix two datasets.
+    for (task, seed, reason) in
+        [("coverage", "6", "line 1: episode"), ("exploration", "5", "recorded for coverage")]
+    {
+        let refused = record(task, seed);
+        let stderr = String::from_utf8_lossy(&refused.stderr);
+        assert_eq!(refused.status.code(), Some(1), "{stderr}");
+        assert!(stderr.contains(reason) && stderr.contains("another --out"), "{stderr}");
+        assert_eq!(std::fs::read_to_string(&out).unwrap(), whole, "the refused run left the file as it was");
+    }
+}
+
+#[test]
 fn fit_records_trains_packages_and_compares_on_a_users_map_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let map = small_ros_map(dir.path());

@@ -1,16 +1,17 @@
 //! `covplan record`: run the expert on generated (or given) episodes and append demonstrations to a dataset.
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
 use covplan::control::ControllerKind;
 use covplan::core::rng::derive_seed;
+use covplan::core::scenario::Scenario;
 use covplan::core::sim::Task;
 use covplan::eval::{ControllerSpec, build_controller};
 use covplan::routing::SolverOptions;
-use covplan::train::{ExpertView, demonstration_to_json_line, record_episode};
+use covplan::train::{ExpertView, demonstration_to_json_line, parse_demonstrations, record_episode};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::episodes::{ScenarioSource, TaskArgs};
@@ -35,7 +36,9 @@ pub(crate) struct RecordCmd {
     pub(super) privileged: bool,
     #[command(flatten)]
     pub(super) source: ScenarioSource,
-    /// Dataset file (JSON Lines). Episodes already in it are kept and not recorded again.
+    /// Dataset file (JSON Lines). A run resumes it: the episodes already in it are kept and not recorded
+    /// again, a line cut short is dropped, and a file another command wrote (other episodes or task) is
+    /// refused.
     #[arg(long)]
     pub(super) out: PathBuf,
 }
@@ -64,17 +67,7 @@ pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {
         ..ControllerSpec::default()
     };
     let mut controller = build_controller(&spec).map_err(anyhow::Error::msg)?;
-    // Resume: every complete line already written is an episode done (episodes are generated in order).
-    let done = match std::fs::read_to_string(&cmd.out) {
-        Ok(text) => text.lines().filter(|l| l.ends_with('}')).count(),
-        Err(_) => 0,
-    };
-    anyhow::ensure!(
-        done <= scenarios.len(),
-        "{} holds {done} episodes, more than the {} asked for",
-        cmd.out.display(),
-        scenarios.len()
-    );
+    let done = episodes_done(&cmd.out, &scenarios, task)?;
     let mut file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -104,4 +97,61 @@ pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {
     bar.finish_and_clear();
     eprintln!("{}: {} episodes ({} new)", cmd.out.display(), scenarios.len(), scenarios.len() - done);
     Ok(())
+}
+
+/// How to get past a refused resume.
+const ONE_COMMAND: &str =
+    "a resumed run appends only to a file of the same command: delete it or record to another --out";
+
+fn task_name(task: Task) -> String {
+    match task {
+        Task::Coverage => "coverage".into(),
+        Task::Exploration { sensing_radius } => format!("exploration (sensing radius {sensing_radius} m)"),
+    }
+}
+
+/// The episodes of `out` a resumed run keeps: its complete lines, each of which must be the episode this
+/// command generates at that position, with the same task. Appending to a file another command (another
+/// map, seed or task) wrote would make one dataset of two without a word, so that is refused. A line cut
+/// short by an interruption is dropped.
+fn episodes_done(out: &Path, scenarios: &[Scenario], task: Task) -> anyhow::Result<usize> {
+    let text = match std::fs::read_to_string(out) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", out.display())),
+    };
+    let complete = text.rfind('\n').map_or(0, |end| end + 1);
+    let name = out.display().to_string();
+    let demos = parse_demonstrations(&text[..complete], &name)
+        .with_context(|| format!("{name} cannot be resumed: delete it or record to another --out"))?;
+    anyhow::ensure!(
+        demos.len() <= scenarios.len(),
+        "{name} holds {} episodes, more than the {} asked for",
+        demos.len(),
+        scenarios.len()
+    );
+    for (i, (demo, scenario)) in demos.iter().zip(scenarios).enumerate() {
+        let line = i + 1;
+        anyhow::ensure!(
+            demo.scenario == *scenario,
+            "{name} line {line}: episode {} ({}) is not the one this command records there ({}, {}); {ONE_COMMAND}",
+            demo.scenario.name(),
+            demo.scenario.source(),
+            scenario.name(),
+            scenario.source(),
+        );
+        anyhow::ensure!(
+            demo.task == task,
+            "{name} line {line}: episode {} was recorded for {}, this command records {}; {ONE_COMMAND}",
+            demo.scenario.name(),
+            task_name(demo.task),
+            task_name(task),
+        );
+    }
+    if complete < text.len() {
+        eprintln!("{name}: dropping an unfinished last line");
+        let file = std::fs::OpenOptions::new().write(true).open(out)?;
+        file.set_len(complete as u64).with_context(|| format!("cannot truncate {name}"))?;
+    }
+    Ok(demos.len())
 }
