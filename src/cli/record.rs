@@ -103,10 +103,13 @@ pub(crate) fn run(cmd: RecordCmd) -> anyhow::Result<()> {
 const ONE_COMMAND: &str =
     "a resumed run appends only to a file of the same command: delete it or record to another --out";
 
+/// The task's name, with the sensing radius in exploration (two explorations may differ only in it).
 fn task_name(task: Task) -> String {
     match task {
-        Task::Coverage => "coverage".into(),
-        Task::Exploration { sensing_radius } => format!("exploration (sensing radius {sensing_radius} m)"),
+        Task::Exploration { sensing_radius } => {
+            format!("{} (sensing radius {sensing_radius} m)", task.name())
+        }
+        Task::Coverage => task.name().into(),
     }
 }
 
@@ -123,7 +126,7 @@ fn episodes_done(out: &Path, scenarios: &[Scenario], task: Task) -> anyhow::Resu
     let complete = text.rfind('\n').map_or(0, |end| end + 1);
     let name = out.display().to_string();
     let demos = parse_demonstrations(&text[..complete], &name)
-        .with_context(|| format!("{name} cannot be resumed: delete it or record to another --out"))?;
+        .with_context(|| format!("{name} cannot be resumed; {ONE_COMMAND}"))?;
     anyhow::ensure!(
         demos.len() <= scenarios.len(),
         "{name} holds {} episodes, more than the {} asked for",
