@@ -316,6 +316,36 @@ fn the_dagger_lookahead_is_the_labelling_experts() {
     assert_eq!((old.dagger_lookahead, old.init), (19, None));
 }
 
+#[test]
+fn the_dagger_searches_are_the_labelling_experts() {
+    let data = demos(6);
+    let cfg = tiny_nl2();
+    let labels = |searches: usize| {
+        let options = TrainOptions { dagger_searches: searches, ..one_dagger_round(cfg.clone()) };
+        let dir = tempfile::tempdir().unwrap();
+        train(&data, &options, dir.path(), &mut ()).unwrap();
+        let text = std::fs::read_to_string(dir.path().join("dagger-1.jsonl")).unwrap();
+        parse_demonstrations(&text, "dagger").unwrap().into_iter().map(|d| d.targets).collect::<Vec<_>>()
+    };
+    // Deterministic for a number of searches, and the number reaches the expert.
+    assert_eq!(labels(4), labels(4));
+    assert_ne!(labels(1), labels(4));
+    for searches in [0, 9] {
+        let options = TrainOptions { dagger_searches: searches, ..one_dagger_round(cfg.clone()) };
+        let dir = tempfile::tempdir().unwrap();
+        let err = train(&data, &options, dir.path(), &mut ()).unwrap_err().to_string();
+        assert!(err.contains("dagger_searches") && err.contains(&searches.to_string()), "{err}");
+        assert!(!dir.path().join("dagger-1.jsonl").exists());
+    }
+    // Older training states, written before the option existed, read as one search.
+    let old: TrainOptions = serde_json::from_value(serde_json::json!({
+        "config": cfg, "epochs": 1, "batch": 4, "lr": 0.001, "decay": 0.95, "decay_steps": 200, "seed": 0,
+        "val_fraction": 0.1
+    }))
+    .unwrap();
+    assert_eq!(old.dagger_searches, 1);
+}
+
 /// The rollout teacher labels DAgger states with the policy's own moves where no alternative's play-out
 /// collects more, and with the better alternative where one does; it plays coverage only.
 #[test]

@@ -155,6 +155,7 @@ pub(crate) fn run(cmd: FitCmd) -> anyhow::Result<()> {
         dagger_episodes: cmd.episodes,
         privileged: false,
         dagger_lookahead: RecedingHorizonExpert::DEFAULT_LOOKAHEAD,
+        dagger_searches: 1,
         init: None,
         ema: 0.0,
         dagger_cap: 0,

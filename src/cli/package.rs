@@ -134,6 +134,9 @@ pub(crate) fn run(cmd: PackageCmd) -> anyhow::Result<()> {
         if options.dagger_cap > 0 {
             command += &format!(" --dagger-cap {}", options.dagger_cap);
         }
+        if options.dagger_searches > 1 {
+            command += &format!(" --dagger-searches {}", options.dagger_searches);
+        }
         if let covplan::train::DaggerTeacher::Rollout { alternatives, margin } = options.dagger_teacher {
             command += &format!(
                 " --dagger-teacher rollout --rollout-alternatives {alternatives} --rollout-margin {margin}"

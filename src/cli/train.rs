@@ -56,6 +56,10 @@ pub(crate) struct TrainCmd {
     /// left, like the open-loop expert of the demonstrations).
     #[arg(long, default_value_t = RecedingHorizonExpert::DEFAULT_LOOKAHEAD)]
     pub(super) dagger_lookahead: u32,
+    /// Independent searches of the expert per DAgger label, the best plan winning (1 to 8): a stronger
+    /// teacher for about that many times the labelling work.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=8))]
+    pub(super) dagger_searches: u16,
     /// Samples per DAgger epoch at most (0: all): the newest round's and a seeded draw of the older
     /// ones, so that late rounds cost no more than early ones.
     #[arg(long, default_value_t = 0)]
@@ -177,6 +181,7 @@ pub(crate) fn run(cmd: TrainCmd) -> anyhow::Result<()> {
         dagger_episodes: cmd.dagger_episodes,
         privileged: cmd.privileged,
         dagger_lookahead: cmd.dagger_lookahead,
+        dagger_searches: usize::from(cmd.dagger_searches),
         init: cmd.init.clone(),
         dagger_cap: cmd.dagger_cap,
         ema: cmd.ema,

@@ -71,6 +71,12 @@ pub struct TrainOptions {
     /// open-loop expert the demonstrations come from.
     #[serde(default = "default_dagger_lookahead")]
     pub dagger_lookahead: u32,
+    /// Independent searches of the labelling expert per state (each with its own derived seed; the plan
+    /// that covers the most wins): 1 is one search. Why: on the 4-robot validation windows the H = 19
+    /// expert with the best of 4 searches collects about 2 more than with one, where 5 times the
+    /// iterations of one search buy about 1.
+    #[serde(default = "default_dagger_searches")]
+    pub dagger_searches: usize,
     /// A model directory (of the same config) whose weights the run starts from instead of fresh ones.
     #[serde(default)]
     pub init: Option<PathBuf>,
@@ -120,6 +126,10 @@ fn default_dagger_epochs() -> usize {
     4
 }
 
+fn default_dagger_searches() -> usize {
+    1
+}
+
 fn default_dagger_lookahead() -> u32 {
     RecedingHorizonExpert::DEFAULT_LOOKAHEAD
 }
@@ -158,6 +168,7 @@ impl TrainOptions {
             dagger_episodes: 0,
             privileged: false,
             dagger_lookahead: default_dagger_lookahead(),
+            dagger_searches: default_dagger_searches(),
             init: None,
             dagger_cap: 0,
             dagger_teacher: DaggerTeacher::Expert,
@@ -609,6 +620,12 @@ pub fn train(
     if !(0.0..1.0).contains(&options.ema) {
         return Err(TrainError::Invalid(format!("ema: the decay must be in [0, 1), not {}", options.ema)));
     }
+    if !(1..=8).contains(&options.dagger_searches) {
+        return Err(TrainError::Invalid(format!(
+            "dagger_searches: the expert runs 1 to 8 searches per label, not {}",
+            options.dagger_searches
+        )));
+    }
     if demos.is_empty() {
         return Err(TrainError::Invalid("no demonstrations to train on".into()));
     }
@@ -750,7 +767,7 @@ fn dagger_round(
             let mut expert: Box<dyn Controller> = match options.dagger_teacher {
                 DaggerTeacher::Expert => Box::new(RecedingHorizonExpert::new(
                     options.dagger_lookahead,
-                    SolverOptions { seed, threads: 1, ..SolverOptions::default() },
+                    SolverOptions { seed, threads: options.dagger_searches, ..SolverOptions::default() },
                 )),
                 DaggerTeacher::Rollout { alternatives, margin } => {
                     Box::new(RolloutTeacher::new(teacher_kernel.clone(), alternatives, margin))
