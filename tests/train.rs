@@ -295,37 +295,40 @@ fn a_run_can_start_from_a_model_directory_of_its_config_only() {
 #[test]
 fn the_dagger_lookahead_is_the_labelling_experts() {
     // On 8-move episodes a lookahead of one move labels differently from one of the whole episode.
-    let data = demos(6);
     let cfg = tiny_nl2();
     let labels = |lookahead: u32| {
-        // No behaviour cloning first: the round runs before any checkpoint was written.
-        let options = TrainOptions { dagger_lookahead: lookahead, ..one_dagger_round(cfg.clone()) };
-        let dir = tempfile::tempdir().unwrap();
-        train(&data, &options, dir.path(), &mut ()).unwrap();
-        let text = std::fs::read_to_string(dir.path().join("dagger-1.jsonl")).unwrap();
-        parse_demonstrations(&text, "dagger").unwrap().into_iter().map(|d| d.targets).collect::<Vec<_>>()
+        dagger_labels(&TrainOptions { dagger_lookahead: lookahead, ..one_dagger_round(cfg.clone()) })
     };
     assert_eq!(labels(8), labels(8));
     assert_ne!(labels(1), labels(8));
     // Older training states, written before the option existed, read as the paper's 19.
-    let old: TrainOptions = serde_json::from_value(serde_json::json!({
+    let old = options_of_an_old_state(&cfg);
+    assert_eq!((old.dagger_lookahead, old.init), (19, None));
+}
+
+/// The expert's labels of the one DAgger round of `options` on `demos(6)` (no behaviour cloning first: the
+/// round runs before any checkpoint was written).
+fn dagger_labels(options: &TrainOptions) -> Vec<Vec<Vec<u64>>> {
+    let dir = tempfile::tempdir().unwrap();
+    train(&demos(6), options, dir.path(), &mut ()).unwrap();
+    let text = std::fs::read_to_string(dir.path().join("dagger-1.jsonl")).unwrap();
+    parse_demonstrations(&text, "dagger").unwrap().into_iter().map(|d| d.targets).collect()
+}
+
+/// A training state written before the DAgger options existed.
+fn options_of_an_old_state(cfg: &GnnConfig) -> TrainOptions {
+    serde_json::from_value(serde_json::json!({
         "config": cfg, "epochs": 1, "batch": 4, "lr": 0.001, "decay": 0.95, "decay_steps": 200, "seed": 0,
         "val_fraction": 0.1
     }))
-    .unwrap();
-    assert_eq!((old.dagger_lookahead, old.init), (19, None));
+    .unwrap()
 }
 
 #[test]
 fn the_dagger_searches_are_the_labelling_experts() {
-    let data = demos(6);
     let cfg = tiny_nl2();
     let labels = |searches: usize| {
-        let options = TrainOptions { dagger_searches: searches, ..one_dagger_round(cfg.clone()) };
-        let dir = tempfile::tempdir().unwrap();
-        train(&data, &options, dir.path(), &mut ()).unwrap();
-        let text = std::fs::read_to_string(dir.path().join("dagger-1.jsonl")).unwrap();
-        parse_demonstrations(&text, "dagger").unwrap().into_iter().map(|d| d.targets).collect::<Vec<_>>()
+        dagger_labels(&TrainOptions { dagger_searches: searches, ..one_dagger_round(cfg.clone()) })
     };
     // Deterministic for a number of searches, and the number reaches the expert.
     assert_eq!(labels(4), labels(4));
@@ -333,17 +336,12 @@ fn the_dagger_searches_are_the_labelling_experts() {
     for searches in [0, 9] {
         let options = TrainOptions { dagger_searches: searches, ..one_dagger_round(cfg.clone()) };
         let dir = tempfile::tempdir().unwrap();
-        let err = train(&data, &options, dir.path(), &mut ()).unwrap_err().to_string();
+        let err = train(&demos(6), &options, dir.path(), &mut ()).unwrap_err().to_string();
         assert!(err.contains("dagger_searches") && err.contains(&searches.to_string()), "{err}");
         assert!(!dir.path().join("dagger-1.jsonl").exists());
     }
     // Older training states, written before the option existed, read as one search.
-    let old: TrainOptions = serde_json::from_value(serde_json::json!({
-        "config": cfg, "epochs": 1, "batch": 4, "lr": 0.001, "decay": 0.95, "decay_steps": 200, "seed": 0,
-        "val_fraction": 0.1
-    }))
-    .unwrap();
-    assert_eq!(old.dagger_searches, 1);
+    assert_eq!(options_of_an_old_state(&cfg).dagger_searches, 1);
 }
 
 /// The rollout teacher labels DAgger states with the policy's own moves where no alternative's play-out
