@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use covplan::gnn::{Aggregation, Architecture, Decoder, FeatureSet, GnnConfig, Loss};
-use covplan::routing::RecedingHorizonExpert;
+use covplan::routing::{MAX_SEARCHES, RecedingHorizonExpert};
 use covplan::train::{
     DaggerTeacher, Demonstration, EpochReport, TrainObserver, TrainOptions, parse_demonstrations, train,
 };
@@ -58,7 +58,7 @@ pub(crate) struct TrainCmd {
     pub(super) dagger_lookahead: u32,
     /// Independent searches of the expert per DAgger label, the best plan winning (1 to 8): a stronger
     /// teacher for about that many times the labelling work.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=8))]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=MAX_SEARCHES as i64))]
     pub(super) dagger_searches: u16,
     /// Samples per DAgger epoch at most (0: all): the newest round's and a seeded draw of the older
     /// ones, so that late rounds cost no more than early ones.

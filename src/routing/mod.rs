@@ -101,12 +101,16 @@ impl Quota for CancelToken {
     }
 }
 
+/// Parallel searches one solve runs at most.
+pub const MAX_SEARCHES: usize = 8;
+
 /// How the solver runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SolverOptions {
     /// Seed of the search.
     pub seed: u64,
-    /// Independent searches run in parallel (different derived seeds); the best plan wins.
+    /// Independent searches run in parallel (different derived seeds); the best plan wins. More than
+    /// [`MAX_SEARCHES`] run as that many.
     pub threads: usize,
     /// Ruin-and-recreate iterations per search; `None` scales with the instance.
     pub max_iterations: Option<u64>,
@@ -291,7 +295,7 @@ fn solve_in(
         iterations: options.max_iterations.unwrap_or_else(|| default_iterations(&inst)),
         until_stopped: options.until_stopped,
     };
-    let threads = options.threads.min(8);
+    let threads = options.threads.min(MAX_SEARCHES);
     let results: Vec<search::SearchResult> = if threads == 1 {
         vec![search::run(&inst, options.seed, budget, 0, quota, progress)]
     } else {

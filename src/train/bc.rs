@@ -26,7 +26,7 @@ use crate::gnn::{
     GnnConfig, GnnController, GnnPolicy, GraphTensors, Kernel, Loss, ObsGraph, RolloutTeacher,
     load_checked_tensors, random_tensors, save_model_dir,
 };
-use crate::routing::{RecedingHorizonExpert, SolverOptions};
+use crate::routing::{MAX_SEARCHES, RecedingHorizonExpert, SolverOptions};
 use rayon::prelude::*;
 
 /// Training settings (defaults: the paper's, reference 6.2).
@@ -620,9 +620,9 @@ pub fn train(
     if !(0.0..1.0).contains(&options.ema) {
         return Err(TrainError::Invalid(format!("ema: the decay must be in [0, 1), not {}", options.ema)));
     }
-    if !(1..=8).contains(&options.dagger_searches) {
+    if !(1..=MAX_SEARCHES).contains(&options.dagger_searches) {
         return Err(TrainError::Invalid(format!(
-            "dagger_searches: the expert runs 1 to 8 searches per label, not {}",
+            "dagger_searches: the expert runs 1 to {MAX_SEARCHES} searches per label, not {}",
             options.dagger_searches
         )));
     }
